@@ -1,0 +1,1 @@
+"""ManiSkill environments for LeRobot (`--env.type=maniskill`)."""
