@@ -1,0 +1,1 @@
+"""Privileged experts (demonstrators) acting on ManiSkill's flat state."""
