@@ -101,7 +101,7 @@ def _check_assets(task: str) -> None:
 
 def _is_vulkan_error(err: BaseException) -> bool:
     msg = str(err).lower()
-    return any(s in msg for s in ("rendering device", "vulkan", "vk_", "failed to find a render"))
+    return any(s in msg for s in ("rendering device", "vulkan", "vk::", "vk_error", "failed to find a render"))
 
 
 def make_maniskill_env(cfg: ManiSkillEnvConfig, num_envs: int = 1, sim_backend: str = "cpu") -> gym.Env:
@@ -114,7 +114,7 @@ def make_maniskill_env(cfg: ManiSkillEnvConfig, num_envs: int = 1, sim_backend: 
         env = gym.make(cfg.task, **kwargs)
     except RuntimeError as err:
         if _is_vulkan_error(err):
-            raise RuntimeError(f"ManiSkill found no Vulkan rendering device ({err}); fix: {VULKAN_FIX}.") from err
+            raise RuntimeError(f"ManiSkill found no usable Vulkan driver ({err}); fix: {VULKAN_FIX}.") from None
         raise
     layout = derive_state_layout(env)
     if layout != state_layout(cfg.task):
