@@ -72,3 +72,50 @@ def test_eval_cli_rejects_unknown_task_with_clear_error():
     assert isinstance(err.value.__cause__, ValueError)
     assert "Unknown ManiSkill task 'Bogus-v1'" in str(err.value.__cause__)
     assert "PickCube-v1" in str(err.value.__cause__)
+
+
+def test_lerobot_eval_runs_maniskill_end_to_end(tmp_path):
+    """Real `lerobot-eval` subprocess: a saved test policy, 2 short maniskill episodes, eval_info.json."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from eval_test_policy.configuration_linear_test import LinearTestConfig
+    from eval_test_policy.modeling_linear_test import LinearTestPolicy
+    from eval_test_policy.processor_linear_test import make_linear_test_pre_post_processors
+    from lerobot.configs import FeatureType
+    from lerobot.envs.utils import env_to_policy_features
+
+    from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
+
+    env_args = dict(camera_width=32, camera_height=32, render_size=64, episode_length=8)
+    features = env_to_policy_features(ManiSkillEnvConfig(**env_args))
+    config = LinearTestConfig(
+        device="cpu",
+        input_features={k: v for k, v in features.items() if v.type is not FeatureType.ACTION},
+        output_features={"action": features["action"]},
+    )
+    policy = LinearTestPolicy(config)
+    policy_dir = tmp_path / "pretrained_model"
+    policy.save_pretrained(policy_dir)
+    for pipeline in make_linear_test_pre_post_processors(config):
+        pipeline.save_pretrained(policy_dir)
+
+    env = _env_with_repo_first()
+    env["PYTHONPATH"] = os.pathsep.join([env["PYTHONPATH"], str(Path(__file__).parent)])
+    out_dir = tmp_path / "eval"
+    # lerobot 0.6.1 forwards `--policy.discover_packages_path` into the saved config's overrides when
+    # `--policy.path` is given (and rejects it), so the test-policy plugin is loaded through the env prefix.
+    cmd = [sys.executable, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={policy_dir}",
+           "--env.discover_packages_path=eval_test_policy", "--env.type=maniskill",
+           *[f"--env.{k}={v}" for k, v in env_args.items()], "--env.sim_backend=cpu",
+           "--eval.n_episodes=2", "--eval.batch_size=2", "--eval.use_async_envs=false", "--seed=1000",
+           f"--output_dir={out_dir}"]
+    res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-4000:]
+    info = json.loads((out_dir / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 2, info["overall"]
+    task = info["per_task"][0]
+    assert task["task_group"] == "maniskill" and len(task["metrics"]["successes"]) == 2
+    # sparse reward: 0/1 per step, so an 8-step episode returns between 0 and 8
+    assert all(0.0 <= r <= 8.0 for r in task["metrics"]["sum_rewards"])
+    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    videos = info["overall"]["video_paths"]  # rendered through the env's render() (render camera)
+    assert len(videos) == 2 and all(Path(v).stat().st_size > 0 for v in videos), videos

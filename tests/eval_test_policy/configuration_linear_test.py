@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-from lerobot.configs import PreTrainedConfig
+from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim.optimizers import AdamConfig
 
 
@@ -15,6 +15,11 @@ class LinearTestConfig(PreTrainedConfig):
 
     # Never push this test policy anywhere.
     push_to_hub: bool = False
+    # No statistics: identity normalization of every feature type.
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.IDENTITY,
+                                 "ENV": NormalizationMode.IDENTITY, "ACTION": NormalizationMode.IDENTITY}
+    )
 
     @property
     def observation_delta_indices(self) -> None:
