@@ -116,6 +116,11 @@ def make_maniskill_env(cfg: ManiSkillEnvConfig, num_envs: int = 1, sim_backend: 
         if _is_vulkan_error(err):
             raise RuntimeError(f"ManiSkill found no usable Vulkan driver ({err}); fix: {VULKAN_FIX}.") from None
         raise
+    control_freq = env.unwrapped.control_freq
+    if control_freq != cfg.fps:
+        env.close()
+        raise ValueError(f"fps={cfg.fps} differs from {cfg.task}'s control frequency {control_freq} Hz; "
+                         f"set --env.fps={control_freq}.")
     layout = derive_state_layout(env)
     if layout != state_layout(cfg.task):
         env.close()
