@@ -1,6 +1,7 @@
 """Anytime / end success of the scripted privileged expert over N seeds, with 95% Wilson intervals.
 
-    python benchmarks/bench_scripted_expert.py --task PickCube-v1 --control-mode pd_ee_delta_pos --episodes 100
+    python benchmarks/bench_scripted_expert.py --task PickCube-v1 --episodes 100 \
+        --control-mode pd_ee_delta_pos pd_ee_delta_pose
 """
 
 from __future__ import annotations

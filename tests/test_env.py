@@ -100,9 +100,10 @@ def test_privileged_state_equals_maniskill_state_obs_and_layout(rgb_env, state_e
     base = ms_env.unwrapped
     env_state = obs_rgb["environment_state"][0]
     layout = rgb_cfg.state_layout
-    np.testing.assert_allclose(env_state[layout["extra/obj_pose"]], base.cube.pose.raw_pose[0].numpy(), atol=1e-6)
-    np.testing.assert_allclose(env_state[layout["extra/goal_pos"]], base.goal_site.pose.p[0].numpy(), atol=1e-6)
-    np.testing.assert_allclose(env_state[layout["agent/qpos"]], base.agent.robot.get_qpos()[0].numpy(), atol=1e-6)
+    truths = {"extra/obj_pose": base.cube.pose.raw_pose, "extra/goal_pos": base.goal_site.pose.p,
+              "agent/qpos": base.agent.robot.get_qpos()}
+    for name, truth in truths.items():
+        np.testing.assert_allclose(env_state[layout[name]], truth[0].numpy(), atol=1e-6, err_msg=name)
 
 
 def test_vector_env_answers_what_lerobot_eval_asks(rgb_env, rgb_cfg):
@@ -232,7 +233,8 @@ def _write_synthetic_ycb(asset_dir: Path, half: float = 0.02) -> None:
     box = trimesh.creation.box(extents=[2 * half] * 3)
     box.export(model / "collision.ply", encoding="ascii")  # SAPIEN 3.0.3 crashes on trimesh's binary PLY
     box.export(model / "textured.obj")
-    info = {"900_test_box": {"bbox": {"min": [-half] * 3, "max": [half] * 3}, "scales": [1.0], "density": 600}}
+    bbox = {"min": [-half] * 3, "max": [half] * 3}
+    info = {"900_test_box": {"bbox": bbox, "scales": [1.0], "density": 600}}
     (root / "info_pick_v0.json").write_text(json.dumps(info))
 
 
@@ -272,6 +274,12 @@ def test_pick_single_ycb_missing_assets_then_synthetic_assets(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert "python -m mani_skill.utils.download_asset ycb" in res["missing"]
-    assert res["shapes"] == {"agent_pos": [1, 29], "environment_state": [1, 45], "base_camera": [1, 32, 32, 3]}
+    expected = {"agent_pos": [1, 29], "environment_state": [1, 45], "base_camera": [1, 32, 32, 3]}
+    assert res["shapes"] == expected
     assert res["features"]["environment_state"] == [45] and res["features"]["agent_pos"] == [29]
     assert res["success_once"] and res["success_at_end"]
+
+
+def test_fps_must_match_control_frequency():
+    with pytest.raises(ValueError, match=r"fps=30 differs from PickCube-v1's control frequency 20 Hz"):
+        make_maniskill_env(ManiSkillEnvConfig(obs_mode="state", fps=30, render=False), 1, "cpu")

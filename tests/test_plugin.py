@@ -54,7 +54,8 @@ def test_eval_cli_parses_env_type_maniskill():
               "--env.control_mode=pd_ee_delta_pose", "--env.episode_length=20", "--output_dir=unused"],
     )
     assert isinstance(cfg.env, ManiSkillEnvConfig)
-    assert (cfg.env.obs_mode, cfg.env.control_mode, cfg.env.episode_length) == ("state", "pd_ee_delta_pose", 20)
+    parsed = (cfg.env.obs_mode, cfg.env.control_mode, cfg.env.episode_length)
+    assert parsed == ("state", "pd_ee_delta_pose", 20)
     assert cfg.env.privileged_state is True
     assert cfg.env.features["action"].shape == (7,)
     assert cfg.env.features["agent_pos"].shape == (42,)

@@ -123,12 +123,17 @@ class ManiSkillEnvConfig(EnvConfig):
             raise ValueError(f"Unsupported obs_mode {self.obs_mode!r}; choose one of {list(OBS_MODES)}.")
         if self.control_mode not in CONTROL_MODE_ACTION_DIM:
             raise ValueError(
-                f"Unsupported control_mode {self.control_mode!r}; choose one of {list(CONTROL_MODE_ACTION_DIM)}."
+                f"Unsupported control_mode {self.control_mode!r}; "
+                f"choose one of {list(CONTROL_MODE_ACTION_DIM)}."
             )
         if self.reward_mode not in REWARD_MODES:
-            raise ValueError(f"Unsupported reward_mode {self.reward_mode!r}; choose one of {list(REWARD_MODES)}.")
+            raise ValueError(
+                f"Unsupported reward_mode {self.reward_mode!r}; choose one of {list(REWARD_MODES)}."
+            )
         if self.sim_backend not in SIM_BACKENDS:
-            raise ValueError(f"Unsupported sim_backend {self.sim_backend!r}; choose one of {list(SIM_BACKENDS)}.")
+            raise ValueError(
+                f"Unsupported sim_backend {self.sim_backend!r}; choose one of {list(SIM_BACKENDS)}."
+            )
         for name in ("episode_length", "camera_width", "camera_height", "render_size", "fps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")

@@ -40,7 +40,7 @@ _MS_RESET_OPTIONS = ("reconfigure", "env_idx", "reset_to_env_states")
 
 
 def state_layout(task: str) -> dict[str, slice]:
-    """{name: slice} of ManiSkill's flat privileged state of `task` (e.g. "extra/obj_pose" -> slice(25, 32))."""
+    """{name: slice} of ManiSkill's flat privileged state of `task` ("extra/obj_pose" -> slice(29, 36))."""
     if task not in STATE_KEYS:
         raise ValueError(f"Unknown ManiSkill task {task!r}; choose one of {sorted(STATE_KEYS)}.")
     return layout_slices(STATE_KEYS[task])
@@ -101,7 +101,7 @@ def _check_assets(task: str) -> None:
 
 def _is_vulkan_error(err: BaseException) -> bool:
     msg = str(err).lower()
-    return any(s in msg for s in ("rendering device", "vulkan", "vk::", "vk_error", "failed to find a render"))
+    return any(s in msg for s in ("rendering device", "vulkan", "vk::", "vk_error", "find a render"))
 
 
 def make_maniskill_env(cfg: ManiSkillEnvConfig, num_envs: int = 1, sim_backend: str = "cpu") -> gym.Env:
@@ -114,7 +114,8 @@ def make_maniskill_env(cfg: ManiSkillEnvConfig, num_envs: int = 1, sim_backend: 
         env = gym.make(cfg.task, **kwargs)
     except RuntimeError as err:
         if _is_vulkan_error(err):
-            raise RuntimeError(f"ManiSkill found no usable Vulkan driver ({err}); fix: {VULKAN_FIX}.") from None
+            msg = f"ManiSkill found no usable Vulkan driver ({err}); fix: {VULKAN_FIX}."
+            raise RuntimeError(msg) from None
         raise
     control_freq = env.unwrapped.control_freq
     if control_freq != cfg.fps:
@@ -338,7 +339,9 @@ def _merge(old: dict, new: dict, mask: np.ndarray) -> dict:
     return out
 
 
-def make_vector_env(cfg: ManiSkillEnvConfig, n_envs: int, use_async_envs: bool = False) -> gym.vector.VectorEnv:
+def make_vector_env(
+    cfg: ManiSkillEnvConfig, n_envs: int, use_async_envs: bool = False
+) -> gym.vector.VectorEnv:
     """CPU: a Sync/Async VectorEnv of `ManiSkillLeRobotEnv`; GPU: one `ManiSkillGPUVectorEnv`."""
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}.")

@@ -68,7 +68,8 @@ class ScriptedPickExpert:
             raise ValueError(f"ScriptedPickExpert supports tasks {list(SUPPORTED_TASKS)}, got {task!r}.")
         if control_mode not in SUPPORTED_CONTROL_MODES:
             raise ValueError(
-                f"ScriptedPickExpert supports control modes {list(SUPPORTED_CONTROL_MODES)}, got {control_mode!r}."
+                f"ScriptedPickExpert supports control modes {list(SUPPORTED_CONTROL_MODES)}, "
+                f"got {control_mode!r}."
             )
         self.task, self.control_mode = task, control_mode
         self.layout = state_layout(task)
@@ -118,7 +119,8 @@ class ScriptedPickExpert:
         lost = ((ph == CARRY) | (ph == HOLD)) & ~grasped & (np.linalg.norm(obj - tcp, axis=1) > 0.03)
         ph[lost] = APPROACH
         xy_err = np.linalg.norm((hover - tcp)[:, :2], axis=1)
-        ph[(ph == APPROACH) & (xy_err < self.reach_tol) & (np.abs(hover - tcp)[:, 2] < 2 * self.reach_tol)] = DESCEND
+        above = (xy_err < self.reach_tol) & (np.abs(hover - tcp)[:, 2] < 2 * self.reach_tol)
+        ph[(ph == APPROACH) & above] = DESCEND
         ph[(ph == DESCEND) & (np.linalg.norm(grasp_point - tcp, axis=1) < self.reach_tol)] = GRASP
         ph[(ph == GRASP) & grasped & (self.phase_steps >= self.grasp_steps)] = CARRY
         obj_to_goal = goal - obj

@@ -1,4 +1,4 @@
-"""A minimal LeRobot policy plugin used only by the tests (`--policy.discover_packages_path=eval_test_policy`).
+"""A minimal LeRobot policy plugin used only by the tests (`--env.discover_packages_path=eval_test_policy`).
 
 `linear_test`: action = clip(W @ observation.state + b, -1, 1), one linear layer; nothing else.
 """
