@@ -9,7 +9,8 @@ It reads ManiSkill's flat privileged state (tcp pose, object pose, goal, is_gras
     CARRY     move so the object (not the tcp) reaches the goal
     HOLD      stay still at the goal (success at the end needs a static robot)
 
-A lost grasp during CARRY/HOLD sends the env back to APPROACH. Supported control modes:
+A missed grasp (no grasp after `grasp_timeout` closing steps) or a lost grasp during CARRY/HOLD sends
+the env back to APPROACH. Supported control modes:
 `pd_ee_delta_pos` (dx, dy, dz, gripper) and `pd_ee_delta_pose` (dx, dy, dz, rx, ry, rz, gripper; the
 expert also turns the gripper about the vertical axis to align with the object's yaw). Actions are
 normalized to [-1, 1] like ManiSkill's action space (1 = 0.1 m or 0.1 rad per step; gripper 1 open, -1
@@ -54,6 +55,7 @@ class ScriptedPickExpert:
         reach_tol: float = 0.01,
         goal_tol: float = 0.008,
         grasp_steps: int = 3,
+        grasp_timeout: int = 8,
         gain: float = 1.0,
         max_step: float = 0.1,
         yaw_period: float = np.pi / 2,
@@ -61,9 +63,10 @@ class ScriptedPickExpert:
         """Args: task / control_mode: the env's; hover_height: tcp height above the object during
         APPROACH (m); min_grasp_height: lowest tcp z while grasping (m); reach_tol: position tolerance to
         leave APPROACH / DESCEND (m); goal_tol: object-to-goal distance to enter HOLD (m); grasp_steps:
-        minimum gripper-closing steps; gain: fraction of the position error commanded per step;
-        max_step: metres (or radians) that action 1.0 means; yaw_period: symmetry period of the object's
-        yaw used for gripper alignment in pd_ee_delta_pose."""
+        minimum gripper-closing steps; grasp_timeout: closing steps without a grasp before retrying;
+        gain: fraction of the position error commanded per step; max_step: metres (or radians) that
+        action 1.0 means; yaw_period: symmetry period of the object's yaw used for gripper alignment in
+        pd_ee_delta_pose."""
         if task not in SUPPORTED_TASKS:
             raise ValueError(f"ScriptedPickExpert supports tasks {list(SUPPORTED_TASKS)}, got {task!r}.")
         if control_mode not in SUPPORTED_CONTROL_MODES:
@@ -76,7 +79,8 @@ class ScriptedPickExpert:
         self.state_dim = max(s.stop for s in self.layout.values())
         self.action_dim = 4 if control_mode == "pd_ee_delta_pos" else 7
         self.hover_height, self.min_grasp_height = hover_height, min_grasp_height
-        self.reach_tol, self.goal_tol, self.grasp_steps = reach_tol, goal_tol, grasp_steps
+        self.reach_tol, self.goal_tol = reach_tol, goal_tol
+        self.grasp_steps, self.grasp_timeout = grasp_steps, grasp_timeout
         self.gain, self.max_step, self.yaw_period = gain, max_step, yaw_period
         self.phase: np.ndarray | None = None  # (N,) int
         self.phase_steps: np.ndarray | None = None  # (N,) steps spent in the current phase
@@ -123,6 +127,7 @@ class ScriptedPickExpert:
         ph[(ph == APPROACH) & above] = DESCEND
         ph[(ph == DESCEND) & (np.linalg.norm(grasp_point - tcp, axis=1) < self.reach_tol)] = GRASP
         ph[(ph == GRASP) & grasped & (self.phase_steps >= self.grasp_steps)] = CARRY
+        ph[(ph == GRASP) & ~grasped & (self.phase_steps >= self.grasp_timeout)] = APPROACH  # missed: retry
         obj_to_goal = goal - obj
         ph[(ph == CARRY) & (np.linalg.norm(obj_to_goal, axis=1) < self.goal_tol)] = HOLD
         self.phase_steps = np.where(ph == old, self.phase_steps + 1, 0)
