@@ -1,0 +1,1 @@
+"""Policies: flow_matching and flowmpc."""

@@ -1,0 +1,1 @@
+"""FlowMPC: FM proposals refined by MPPI with a learned world model."""
