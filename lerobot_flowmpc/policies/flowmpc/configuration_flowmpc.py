@@ -1,0 +1,258 @@
+"""Configuration of the FlowMPC policy (``--policy.type=flowmpc``).
+
+FlowMPC = a frozen Flow Matching (FM) policy proposing action chunks + a learned world model scoring and
+refining them with MPPI. Defaults follow the paper's PickCube setting (state-space world model, H=1,
+hidden 512, 2 layers, K=512, K_pi=24, cosine learning-rate schedule); ``FlowMPCConfig.picksingleycb()``
+gives the PickSingleYCB setting (latent world model, H=3, hidden 384). Values the paper does not state
+(loss weights, number of Q heads, EMA rate, rho, planner internals) are TD-MPC2's defaults.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import draccus
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.optim import AdamConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+
+from .planner import PlannerConfig
+
+WORLD_MODELS = ("state", "latent")
+MODES = ("flowmpc", "mppi", "fm_only")
+ACTION_SELECTIONS = ("sample_elite", "mean")
+
+
+def load_fm_config_dict(fm_policy_path: str) -> dict[str, Any]:
+    """Read the FM checkpoint's config (local dir or Hub id) as a JSON-ready dict with its "type"."""
+    try:
+        fm_cfg = PreTrainedConfig.from_pretrained(fm_policy_path)
+    except (FileNotFoundError, OSError, ValueError) as e:
+        raise ValueError(
+            f"fm_policy_path={fm_policy_path!r} is not a readable FM checkpoint ({e}); pass the "
+            "'pretrained_model' directory (or Hub id) of a trained flow_matching policy"
+        ) from e
+    if fm_cfg.type != "flow_matching":
+        raise ValueError(f"fm_policy_path={fm_policy_path!r} holds a {fm_cfg.type!r} policy, need flow_matching")
+    return draccus.encode(fm_cfg, PreTrainedConfig)
+
+
+def fm_config_from_dict(fm_config: dict[str, Any], device: str | None = None) -> PreTrainedConfig:
+    """Rebuild the embedded FM config object (its class must be registered)."""
+    d = dict(fm_config)
+    if device is not None:
+        d["device"] = device
+    d["pretrained_path"] = None
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / "config.json").write_text(json.dumps(d))
+        return PreTrainedConfig.from_pretrained(tmp)
+
+
+def _features_from_dict(d: dict[str, Any] | None) -> dict[str, PolicyFeature]:
+    return {k: PolicyFeature(type=FeatureType[v["type"]], shape=tuple(v["shape"])) for k, v in (d or {}).items()}
+
+
+@PreTrainedConfig.register_subclass("flowmpc")
+@dataclass
+class FlowMPCConfig(PreTrainedConfig):
+    """FlowMPC: frozen FM proposals + world model + MPPI. See the module docstring."""
+
+    # --- the frozen FM policy ---
+    # FM checkpoint (local 'pretrained_model' dir or Hub id) whose weights, config and normalizer are embedded.
+    fm_policy_path: str | None = None
+    # Embedded FM config (filled from fm_policy_path; makes the checkpoint self-contained).
+    fm_config: dict[str, Any] | None = None
+
+    # --- world model (paper: "TD-MPC2 Adaptations", "Training Objectives") ---
+    # "state": predict x_{t+1} directly from one-step transitions; "latent": TD-MPC2 encoder + H-step unroll.
+    world_model: str = "state"
+    # Width of every hidden layer (paper: 512 PickCube, 384 PickSingleYCB).
+    hidden_dim: int = 512
+    # Hidden layers per MLP (paper: 2).
+    num_layers: int = 2
+    # Latent size of the latent variant (TD-MPC2 uses 512; the paper does not state it).
+    latent_dim: int = 128
+    # SimNorm group size of the latent variant (TD-MPC2: 8).
+    simnorm_dim: int = 8
+    # Q heads in the ensemble (TD-MPC2: 5); TD targets take the min over all target heads.
+    num_q: int = 5
+    # Discount gamma (TD-MPC2's heuristic for 50-step episodes: 0.95).
+    gamma: float = 0.95
+    # EMA rate of the target networks (TD-MPC2: 0.01).
+    tau: float = 0.01
+    # Per-step loss down-weighting rho^t over the latent unroll (TD-MPC2: 0.5).
+    rho: float = 0.5
+    # Weight of the dynamics (state) / consistency (latent) loss (TD-MPC2: 20).
+    dynamics_coef: float = 20.0
+    # Weight of the reward BCE loss (TD-MPC2: 0.1).
+    reward_coef: float = 0.1
+    # Weight of the Q MSE loss (TD-MPC2: 0.1).
+    value_coef: float = 0.1
+    # Weight of the pi_BC MSE loss.
+    bc_coef: float = 0.5
+
+    # --- planner (paper: "Planning Objective"; TD-MPC2 defaults) ---
+    # FlowMPC: MPPI over FM proposals; mppi: no FM proposals (num_fm_samples=0); fm_only: FM acts alone.
+    mode: str = "flowmpc"
+    # Planning horizon H (paper: 1 PickCube, 3 PickSingleYCB); the latent variant also trains on H steps.
+    horizon: int = 1
+    # K, trajectories evaluated per MPPI iteration.
+    num_samples: int = 512
+    # K_pi, trajectories proposed by the FM policy (first H actions of its chunks).
+    num_fm_samples: int = 24
+    # MPPI iterations per env step.
+    iterations: int = 6
+    # Elites used in the MPPI update.
+    num_elites: int = 64
+    # MPPI temperature.
+    temperature: float = 0.5
+    # Lower bound of the sampling std.
+    min_std: float = 0.05
+    # Upper bound and initial value of the sampling std.
+    max_std: float = 2.0
+    # Executed action: "sample_elite" (an elite drawn by MPPI weight, TD-MPC2 eval) or "mean".
+    action_selection: str = "sample_elite"
+    # Reward discount inside the planning score J (1.0: the paper's undiscounted sum).
+    planning_discount: float = 1.0
+    # Seed of the policy's planner/FM-sampling generator (reseeded by ``policy.seed``).
+    seed: int = 0
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+
+    # --- optimisation ---
+    # Adam learning rate (TD-MPC2: 3e-4).
+    optimizer_lr: float = 3e-4
+    # Adam weight decay.
+    optimizer_weight_decay: float = 0.0
+    # Gradient clipping norm (TD-MPC2: 20).
+    optimizer_grad_clip_norm: float = 20.0
+    # Cosine schedule warmup steps.
+    scheduler_warmup_steps: int = 0
+    # Cosine schedule length (scaled down to the run's steps when shorter).
+    scheduler_decay_steps: int = 100_000
+    # Learning rate at the end of the cosine schedule.
+    scheduler_decay_lr: float = 1e-5
+
+    def __post_init__(self):
+        super().__post_init__()
+        checks = [
+            (self.world_model in WORLD_MODELS, f"world_model must be one of {WORLD_MODELS}"),
+            (self.mode in MODES, f"mode must be one of {MODES}"),
+            (self.action_selection in ACTION_SELECTIONS, f"action_selection must be one of {ACTION_SELECTIONS}"),
+            (self.horizon >= 1, "horizon must be >= 1"),
+            (self.hidden_dim >= 1 and self.num_layers >= 1, "hidden_dim and num_layers must be >= 1"),
+            (self.num_q >= 1, "num_q must be >= 1"),
+            (self.latent_dim % self.simnorm_dim == 0, "latent_dim must be divisible by simnorm_dim"),
+            (0.0 < self.gamma <= 1.0, "gamma must be in (0, 1]"),
+            (0.0 < self.tau <= 1.0, "tau must be in (0, 1]"),
+            (0.0 < self.rho <= 1.0, "rho must be in (0, 1]"),
+            (self.num_samples >= 1 and self.iterations >= 1, "num_samples and iterations must be >= 1"),
+            (0 <= self.num_fm_samples <= self.num_samples, "num_fm_samples must be in [0, num_samples]"),
+            (1 <= self.num_elites <= self.num_samples, "num_elites must be in [1, num_samples]"),
+            (0.0 < self.min_std <= self.max_std, "need 0 < min_std <= max_std"),
+            (self.temperature > 0.0, "temperature must be > 0"),
+        ]
+        values = (
+            f"world_model={self.world_model!r}, mode={self.mode!r}, action_selection={self.action_selection!r}, "
+            f"horizon={self.horizon}, hidden_dim={self.hidden_dim}, num_layers={self.num_layers}, "
+            f"num_q={self.num_q}, latent_dim={self.latent_dim}, simnorm_dim={self.simnorm_dim}, "
+            f"gamma={self.gamma}, tau={self.tau}, rho={self.rho}, num_samples={self.num_samples}, "
+            f"iterations={self.iterations}, num_fm_samples={self.num_fm_samples}, "
+            f"num_elites={self.num_elites}, min_std={self.min_std}, max_std={self.max_std}, "
+            f"temperature={self.temperature}"
+        )
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(f"FlowMPCConfig: {msg} (got {values})")
+        if self.fm_config is None and self.fm_policy_path:
+            self.fm_config = load_fm_config_dict(self.fm_policy_path)
+        if self.fm_config is not None:
+            # The FM policy's inputs and normalization are FlowMPC's (proposals stay in its distribution).
+            self.input_features = _features_from_dict(self.fm_config.get("input_features"))
+            fm_map = self.fm_config.get("normalization_mapping") or {}
+            self.normalization_mapping = {k: NormalizationMode(v) for k, v in fm_map.items()} or (
+                self.normalization_mapping
+            )
+
+    # --- presets -------------------------------------------------------------------------------
+    @classmethod
+    def pickcube(cls, **kwargs) -> FlowMPCConfig:
+        """Paper setting for PickCube-v1: state-space world model, H=1, hidden 512, 2 layers."""
+        return cls(**{"world_model": "state", "horizon": 1, "hidden_dim": 512, "num_layers": 2, **kwargs})
+
+    @classmethod
+    def picksingleycb(cls, **kwargs) -> FlowMPCConfig:
+        """Paper setting for PickSingleYCB-v1: latent world model, H=3, hidden 384, 2 layers."""
+        return cls(**{"world_model": "latent", "horizon": 3, "hidden_dim": 384, "num_layers": 2, **kwargs})
+
+    # --- derived -------------------------------------------------------------------------------
+    @property
+    def train_horizon(self) -> int:
+        """Transitions per training sample: 1 for the state model (one-step tuples), H for the latent one."""
+        return 1 if self.world_model == "state" else self.horizon
+
+    @property
+    def effective_num_fm_samples(self) -> int:
+        return 0 if self.mode == "mppi" else self.num_fm_samples
+
+    def planner_config(self) -> PlannerConfig:
+        return PlannerConfig(
+            horizon=self.horizon,
+            num_samples=self.num_samples,
+            iterations=self.iterations,
+            num_elites=self.num_elites,
+            temperature=self.temperature,
+            min_std=self.min_std,
+            max_std=self.max_std,
+            action_selection=self.action_selection,
+            planning_discount=self.planning_discount,
+        )
+
+    def get_optimizer_preset(self) -> AdamConfig:
+        return AdamConfig(
+            lr=self.optimizer_lr,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+        )
+
+    def validate_features(self) -> None:
+        if self.fm_config is None:
+            raise ValueError(
+                "FlowMPC needs a trained FM policy: pass --policy.fm_policy_path=<flow_matching checkpoint dir "
+                "or Hub id>"
+            )
+        if not self.robot_state_feature:
+            raise ValueError("FlowMPC needs 'observation.state' among the FM policy's input features")
+
+    # lerobot-train slices: observations [0..T], actions and rewards [0..T-1], T = train_horizon.
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(self.train_horizon + 1))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.train_horizon))
+
+    @property
+    def reward_delta_indices(self) -> list[int]:
+        return list(range(self.train_horizon))

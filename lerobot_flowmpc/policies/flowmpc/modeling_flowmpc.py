@@ -1,0 +1,230 @@
+"""FlowMPC policy: a frozen FM policy proposes action chunks, a world model + MPPI refines them.
+
+Model state (paper, "Overall Training Paradigm"): x_t = [s_t, z_viz,t] with s_t the FM-normalized
+``observation.state`` and z_viz,t the frozen FM visual encoder's latent (absent for state-only FM policies).
+
+``forward(batch)`` is the single home of the world-model losses (offline ``lerobot-train`` and online training
+both call it). ``select_action`` plans one action per env step; the warm-start mean and the FM observation
+history live in the policy and are cleared by ``reset()``. The FM policy is frozen (no gradients, eval mode)
+and its weights and config are embedded in the FlowMPC checkpoint.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE, REWARD
+
+from .configuration_flowmpc import FlowMPCConfig, fm_config_from_dict
+from .planner import plan
+from .world_model import LatentWorldModel, StateWorldModel, WorldModelLossWeights
+
+DONE = "next.done"
+COLLECT_HINT = (
+    "record them with datasets_scripts/collect_demos.py (it writes next.reward, next.done and next.success)"
+)
+
+
+def check_dataset_features(features: dict[str, Any]) -> None:
+    """Raise a one-line ValueError when a dataset lacks what world-model training needs."""
+    missing = [k for k in (REWARD, DONE, ACTION, OBS_STATE) if k not in features]
+    if missing:
+        raise ValueError(f"FlowMPC world-model training needs dataset features {missing}: {COLLECT_HINT}")
+
+
+def _flow_matching_policy_class():
+    try:
+        from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
+    except ImportError as e:  # pragma: no cover - only without the FM module
+        raise ImportError(f"FlowMPC needs the flow_matching policy module: {e}") from e
+    return FlowMatchingPolicy
+
+
+class FlowMPCPolicy(PreTrainedPolicy):
+    config_class = FlowMPCConfig
+    name = "flowmpc"
+
+    def __init__(
+        self,
+        config: FlowMPCConfig,
+        dataset_stats: dict | None = None,
+        dataset_meta: Any | None = None,
+        _from_checkpoint: bool = False,
+        **kwargs: Any,
+    ):
+        super().__init__(config)
+        config.validate_features()
+        if dataset_meta is not None:
+            check_dataset_features(dataset_meta.features)
+        fm_cls = _flow_matching_policy_class()
+        fm_cfg = fm_config_from_dict(config.fm_config, device=config.device)
+        if _from_checkpoint:
+            self.fm = fm_cls(fm_cfg)  # weights are loaded from this checkpoint's model.safetensors
+        elif config.fm_policy_path:
+            self.fm = fm_cls.from_pretrained(config.fm_policy_path, config=fm_cfg)
+        else:
+            raise ValueError(
+                "FlowMPCPolicy got an embedded fm_config but no weights: pass fm_policy_path or load a "
+                "FlowMPC checkpoint with FlowMPCPolicy.from_pretrained"
+            )
+        self.fm.requires_grad_(False)
+        self.fm.eval()
+        self.fm_config = fm_cfg
+        if fm_cfg.horizon < config.horizon and config.effective_num_fm_samples > 0:
+            raise ValueError(
+                f"FM chunks have horizon {fm_cfg.horizon} < planning horizon {config.horizon}: lower "
+                "--policy.horizon or use an FM policy with longer chunks"
+            )
+
+        self.state_dim = config.robot_state_feature.shape[0]
+        self.viz_dim = int(self.fm.viz_dim)
+        self.x_dim = self.state_dim + self.viz_dim
+        action_ft = config.action_feature or fm_cfg.action_feature
+        self.action_dim = action_ft.shape[0]
+        wm_kw = dict(
+            num_q=config.num_q,
+            gamma=config.gamma,
+            tau=config.tau,
+            rho=config.rho,
+            loss_weights=WorldModelLossWeights(
+                config.dynamics_coef, config.reward_coef, config.value_coef, config.bc_coef
+            ),
+        )
+        if config.world_model == "state":
+            self.world_model = StateWorldModel(
+                self.x_dim, self.action_dim, config.hidden_dim, config.num_layers, **wm_kw
+            )
+        else:
+            self.world_model = LatentWorldModel(
+                self.x_dim,
+                self.action_dim,
+                config.hidden_dim,
+                config.num_layers,
+                latent_dim=config.latent_dim,
+                simnorm_dim=config.simnorm_dim,
+                **wm_kw,
+            )
+        self.image_keys = list(config.image_features)
+        self.explore = False  # exploration noise on the executed action (online collection sets it)
+        self._generator: torch.Generator | None = None
+        self.reset()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, strict: bool = True, **kwargs):
+        """Load a FlowMPC checkpoint; the FM weights come from it, not from ``fm_policy_path``."""
+        kwargs["_from_checkpoint"] = True
+        return super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
+
+    # ---- bookkeeping -------------------------------------------------------------------------
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.fm.eval()  # the FM policy stays frozen in eval mode
+        return self
+
+    def get_optim_params(self) -> dict:
+        return [p for p in self.world_model.parameters() if p.requires_grad]
+
+    def update(self) -> None:
+        """EMA of the world model's target networks (called by lerobot-train after each step)."""
+        self.world_model.update()
+
+    def reset(self) -> None:
+        self._prev_mean: Tensor | None = None
+        self._history: deque = deque(maxlen=self.fm_config.n_obs_steps)
+        self.fm.reset()
+
+    def seed(self, seed: int) -> None:
+        """Reseed the generator used for planning noise and FM proposals."""
+        self._get_generator().manual_seed(seed)
+
+    def _get_generator(self) -> torch.Generator:
+        device = next(self.world_model.parameters()).device
+        if self._generator is None or self._generator.device != device:
+            self._generator = torch.Generator(device=device).manual_seed(self.config.seed)
+        return self._generator
+
+    # ---- model states ------------------------------------------------------------------------
+    @torch.no_grad()
+    def encode_viz(self, frames: dict[str, Tensor]) -> Tensor | None:
+        """Frozen FM visual latent of normalized frames (state (B, T, Ds), images (B, T, C, H, W))."""
+        if self.viz_dim == 0:
+            return None
+        return self.fm.encode_observations(frames)  # (B, T, viz_dim)
+
+    def model_states(self, batch: dict[str, Tensor]) -> Tensor:
+        """x = [s, z_viz] for every frame of a batch: observation.state (B, T, Ds) -> (B, T, Dx)."""
+        frames = {k: batch[k] for k in [OBS_STATE, *self.image_keys]}
+        if frames[OBS_STATE].dim() == 2:
+            frames = {k: v.unsqueeze(1) for k, v in frames.items()}  # (B, 1, ...)
+        z_viz = self.encode_viz(frames)
+        state = frames[OBS_STATE]
+        return state if z_viz is None else torch.cat([state, z_viz.to(state.dtype)], -1)  # (B, T, Dx)
+
+    # ---- training ----------------------------------------------------------------------------
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """World-model losses (paper, "Training Objectives") on a normalized batch of T-step slices:
+        observation.* (B, T+1, ...), action (B, T, A), next.reward (B, T), next.done (B,) or (B, T)."""
+        if reduction != "mean":
+            raise ValueError(f"FlowMPCPolicy.forward supports reduction='mean' only, got {reduction!r}")
+        missing = [k for k in (REWARD, DONE) if k not in batch]
+        if missing:
+            raise ValueError(f"FlowMPC world-model training needs {missing} in the batch: {COLLECT_HINT}")
+        t = self.config.train_horizon
+        b = batch[ACTION].shape[0]
+        x = self.model_states(batch)  # (B, T+1, Dx)
+        if x.shape[1] != t + 1:
+            raise ValueError(
+                f"FlowMPC ({self.config.world_model}) trains on {t}-step slices: observation.state needs "
+                f"{t + 1} frames, got {x.shape[1]}; use the policy's delta indices"
+            )
+        action = batch[ACTION].reshape(b, t, self.action_dim)  # (B, T, A)
+        reward = batch[REWARD].reshape(b, -1)[:, :t].to(x.dtype)  # (B, T)
+        done_in = batch[DONE].reshape(b, -1).bool()  # (B, 1) or (B, T)
+        done = torch.zeros(b, t, dtype=torch.bool, device=x.device)  # (B, T)
+        done[:, : done_in.shape[1]] = done_in[:, :t]
+
+        def not_pad(key: str, sl: slice) -> Tensor:
+            pad = batch.get(f"{key}_is_pad")
+            return torch.ones(b, t, dtype=torch.bool, device=x.device) if pad is None else ~pad[:, sl]
+
+        valid = not_pad(ACTION, slice(0, t)) & not_pad(REWARD, slice(0, t)) & not_pad(OBS_STATE, slice(0, t))
+        next_valid = not_pad(OBS_STATE, slice(1, t + 1))  # (B, T): x_{t+1} is real data
+        loss, info = self.world_model.loss(x, action, reward, done, valid, next_valid)
+        return loss, info
+
+    # ---- acting ------------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """One planned action as a chunk of length 1: (B, 1, A) (advances the warm start)."""
+        return self.select_action(batch).unsqueeze(1)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """Plan the next normalized action (B, A) from normalized observations (state (B, Ds), images)."""
+        if self.config.mode == "fm_only":
+            return self.fm.select_action(batch)
+        frame = {k: batch[k].unsqueeze(1) for k in [OBS_STATE, *self.image_keys]}  # (B, 1, ...)
+        z_viz = self.encode_viz(frame)  # (B, 1, viz) or None
+        if not self._history:
+            self._history.extend([(frame, z_viz)] * self._history.maxlen)  # pad history with the first frame
+        else:
+            self._history.append((frame, z_viz))
+        state = frame[OBS_STATE][:, 0]
+        x = state if z_viz is None else torch.cat([state, z_viz[:, 0].to(state.dtype)], -1)  # (B, Dx)
+
+        gen = self._get_generator()
+        proposals = None
+        k_pi = self.config.effective_num_fm_samples
+        if k_pi > 0:
+            hist = {k: torch.cat([f[k] for f, _ in self._history], 1) for k in frame}  # (B, n_obs, ...)
+            hist_z = None if z_viz is None else torch.cat([z for _, z in self._history], 1)  # (B, n_obs, viz)
+            proposals = self.fm.sample_action_chunks(hist, k_pi, generator=gen, z_viz=hist_z)  # (B, K_pi, Hf, A)
+        action, self._prev_mean = plan(
+            self.world_model, x, proposals, self._prev_mean, self.config.planner_config(), gen, self.explore
+        )
+        return action
