@@ -7,5 +7,6 @@ Importing this package registers, with LeRobot's config registries:
 """
 
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
+from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 
-__all__ = ["ManiSkillEnvConfig"]
+__all__ = ["FlowMatchingConfig", "ManiSkillEnvConfig"]
