@@ -1,1 +1,1 @@
-"""Policies: flow_matching and flowmpc."""
+"""LeRobot policies of lerobot_flowmpc."""
