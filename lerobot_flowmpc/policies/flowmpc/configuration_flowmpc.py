@@ -181,6 +181,8 @@ class FlowMPCConfig(PreTrainedConfig):
         if self.fm_config is not None:
             # The FM policy's inputs and normalization are FlowMPC's (proposals stay in its distribution).
             self.input_features = _features_from_dict(self.fm_config.get("input_features"))
+            if not self.output_features:
+                self.output_features = _features_from_dict(self.fm_config.get("output_features"))
             fm_map = self.fm_config.get("normalization_mapping") or {}
             self.normalization_mapping = {k: NormalizationMode(v) for k, v in fm_map.items()} or (
                 self.normalization_mapping

@@ -1,0 +1,209 @@
+"""FlowMPC policy: losses through forward, frozen FM, planner modes, self-contained checkpoints, processors."""
+
+import shutil
+
+import pytest
+import torch
+
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
+from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy, check_dataset_features
+from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors
+
+from flowmpc_helpers import ACT, ACTION_DIM, CAM, IMG, STATE, fake_stats, save_fm_checkpoint
+
+D_S, B = 7, 4
+
+
+@pytest.fixture(scope="module")
+def fm_dirs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fm")
+    return {
+        True: save_fm_checkpoint(root / "cam", D_S, with_camera=True),
+        False: save_fm_checkpoint(root / "state", D_S, with_camera=False),
+    }
+
+
+def small_cfg(fm_dir, **kw) -> FlowMPCConfig:
+    args = dict(
+        fm_policy_path=str(fm_dir), device="cpu", hidden_dim=32, num_layers=1, num_q=2, latent_dim=16,
+        num_samples=32, num_fm_samples=8, num_elites=8, iterations=2, push_to_hub=False,
+    )
+    args.update(kw)
+    return FlowMPCConfig(**args)
+
+
+def make_batch(steps: int, with_camera: bool, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    batch = {
+        STATE: torch.rand(B, steps + 1, D_S, generator=g) * 2 - 1,
+        ACT: torch.rand(B, steps, ACTION_DIM, generator=g) * 2 - 1,
+        "next.reward": (torch.rand(B, steps, 1, generator=g) > 0.5).float(),
+        "next.done": torch.tensor([[False], [True], [False], [False]]),
+        "observation.state_is_pad": torch.zeros(B, steps + 1, dtype=torch.bool),
+        "action_is_pad": torch.zeros(B, steps, dtype=torch.bool),
+    }
+    if with_camera:
+        batch[CAM] = torch.randn(B, steps + 1, 3, IMG, IMG, generator=g)
+    return batch
+
+
+def obs(with_camera: bool, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    o = {STATE: torch.rand(2, D_S, generator=g) * 2 - 1}
+    if with_camera:
+        o[CAM] = torch.randn(2, 3, IMG, IMG, generator=g)
+    return o
+
+
+@pytest.mark.parametrize("variant,horizon", [("state", 1), ("latent", 3)])
+def test_forward_trains_world_model_and_fm_stays_frozen(fm_dirs, variant, horizon):
+    torch.manual_seed(0)
+    policy = FlowMPCPolicy(small_cfg(fm_dirs[True], world_model=variant, horizon=horizon))
+    assert policy.x_dim == D_S + policy.fm.viz_dim and policy.fm.viz_dim > 0
+    fm_before = {k: v.clone() for k, v in policy.fm.state_dict().items()}
+    batch = make_batch(policy.config.train_horizon, with_camera=True)
+    snapshot = {k: v.clone() for k, v in batch.items()}
+    policy.train()
+    assert not policy.fm.training
+    opt = torch.optim.Adam(policy.get_optim_params(), lr=3e-3)
+    losses = []
+    for _ in range(25):
+        loss, info = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        policy.update()
+        losses.append(loss.item())
+        assert all(torch.isfinite(torch.tensor(v)) for v in info.values())
+    assert losses[-1] < losses[0]
+    assert all(p.grad is None for p in policy.fm.parameters())
+    for k, v in policy.fm.state_dict().items():
+        assert torch.equal(v, fm_before[k]), k
+    assert batch.keys() == snapshot.keys() and all(torch.equal(batch[k], snapshot[k]) for k in batch)
+
+
+def test_wrong_slice_length_and_missing_reward_are_clear_errors(fm_dirs):
+    policy = FlowMPCPolicy(small_cfg(fm_dirs[False], world_model="latent", horizon=2))
+    with pytest.raises(ValueError, match="3 frames"):
+        policy.forward(make_batch(1, with_camera=False))
+    batch = make_batch(2, with_camera=False)
+    del batch["next.reward"]
+    with pytest.raises(ValueError, match="collect_demos.py"):
+        policy.forward(batch)
+    with pytest.raises(ValueError, match="collect_demos.py"):
+        check_dataset_features({STATE: {}, ACT: {}})
+
+
+@pytest.mark.parametrize("with_camera", [True, False])
+def test_modes_fm_calls_and_warm_start(fm_dirs, with_camera):
+    policy = FlowMPCPolicy(small_cfg(fm_dirs[with_camera], horizon=2)).eval()
+    calls = []
+    orig = policy.fm.sample_action_chunks
+
+    def counting(batch, num_samples, generator=None, z_viz=None):
+        calls.append(num_samples)
+        assert batch[STATE].shape[1] == policy.fm_config.n_obs_steps
+        return orig(batch, num_samples, generator=generator, z_viz=z_viz)
+
+    policy.fm.sample_action_chunks = counting
+    a = policy.select_action(obs(with_camera))
+    policy.select_action(obs(with_camera, seed=1))
+    assert a.shape == (2, ACTION_DIM) and a.abs().max() <= 1
+    assert calls == [8, 8] and policy._prev_mean.shape == (2, 2, ACTION_DIM)
+    policy.reset()
+    assert policy._prev_mean is None and len(policy._history) == 0
+
+    def no_fm(*args, **kwargs):
+        raise AssertionError("the FM policy must not be sampled with num_fm_samples=0")
+
+    for cfg_kw in ({"mode": "mppi"}, {"num_fm_samples": 0}):
+        p = FlowMPCPolicy(small_cfg(fm_dirs[with_camera], horizon=2, **cfg_kw)).eval()
+        p.fm.sample_action_chunks = no_fm
+        assert p.select_action(obs(with_camera)).shape == (2, ACTION_DIM)
+
+
+def test_fm_only_mode_is_the_fm_policy(fm_dirs):
+    policy = FlowMPCPolicy(small_cfg(fm_dirs[True], mode="fm_only")).eval()
+    o = obs(True)
+    torch.manual_seed(5)
+    a = policy.select_action(o)
+    policy.reset()
+    torch.manual_seed(5)
+    assert torch.equal(a, policy.fm.select_action(o))
+
+
+@pytest.mark.parametrize("variant", ["state", "latent"])
+def test_self_contained_checkpoint_round_trip(fm_dirs, tmp_path, variant):
+    fm_copy = tmp_path / "fm_copy"
+    shutil.copytree(fm_dirs[True], fm_copy)
+    torch.manual_seed(0)
+    policy = FlowMPCPolicy(small_cfg(fm_copy, world_model=variant, horizon=2))
+    opt = torch.optim.Adam(policy.get_optim_params(), lr=1e-3)
+    for _ in range(3):
+        loss, _ = policy.forward(make_batch(policy.config.train_horizon, with_camera=True))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        policy.update()
+    ckpt = tmp_path / "ckpt"
+    policy.save_pretrained(ckpt)
+    pre, post = make_flowmpc_pre_post_processors(policy.config)
+    pre.save_pretrained(ckpt)
+    post.save_pretrained(ckpt)
+    shutil.rmtree(fm_copy)  # the FM checkpoint is gone: loading must not need it
+
+    loaded = FlowMPCPolicy.from_pretrained(ckpt)
+    policy.eval().reset()
+    policy.seed(0)
+    loaded.seed(0)
+    for step in range(3):
+        o = obs(True, seed=step)
+        assert torch.equal(policy.select_action(o), loaded.select_action(o))
+    sd, sd2 = policy.state_dict(), loaded.state_dict()
+    assert sd.keys() == sd2.keys() and all(torch.equal(sd[k], sd2[k]) for k in sd)
+
+    from lerobot.processor import PolicyProcessorPipeline
+
+    pre2 = PolicyProcessorPipeline.from_pretrained(ckpt, config_filename="policy_preprocessor.json")
+    norm = next(s for s in pre2.steps if type(s).__name__ == "NormalizerProcessorStep")
+    torch.testing.assert_close(torch.as_tensor(norm.stats[STATE]["max"]), fake_stats(D_S, True)[STATE]["max"])
+
+
+def test_processor_uses_fm_stats_not_dataset_stats(fm_dirs):
+    cfg = small_cfg(fm_dirs[True])
+    pre, post = make_flowmpc_pre_post_processors(cfg, dataset_stats=fake_stats(D_S, True, offset=3.0))
+    names = [s.__class__.__name__ for s in pre.steps]
+    assert names == ["RenameObservationsProcessorStep", "AddBatchDimensionProcessorStep", "DeviceProcessorStep",
+                     "NormalizerProcessorStep"]
+    fm = fake_stats(D_S, True)
+    out = pre({STATE: torch.full((D_S,), 1.0), CAM: torch.full((3, IMG, IMG), 0.75),
+               ACT: torch.full((ACTION_DIM,), 2.0)})
+    torch.testing.assert_close(out[STATE], torch.ones(1, D_S))  # max of the FM stats -> +1
+    torch.testing.assert_close(out[CAM], torch.ones(1, 3, IMG, IMG))  # (0.75 - 0.5) / 0.25
+    act = post(torch.ones(1, ACTION_DIM))
+    torch.testing.assert_close(act, fm[ACT]["max"][None])
+
+
+def test_config_validation_delta_indices_and_presets(fm_dirs):
+    cfg = small_cfg(fm_dirs[False], world_model="latent", horizon=3)
+    assert cfg.observation_delta_indices == [0, 1, 2, 3]
+    assert cfg.action_delta_indices == cfg.reward_delta_indices == [0, 1, 2]
+    cfg = small_cfg(fm_dirs[False], world_model="state", horizon=3)
+    assert cfg.observation_delta_indices == [0, 1] and cfg.action_delta_indices == [0]
+    assert cfg.input_features == {STATE: PolicyFeature(FeatureType.STATE, (D_S,))}
+    assert isinstance(cfg.get_scheduler_preset().peak_lr, float)
+    pc, ycb = FlowMPCConfig.pickcube(device="cpu"), FlowMPCConfig.picksingleycb(device="cpu")
+    assert (pc.world_model, pc.horizon, pc.hidden_dim, pc.num_layers) == ("state", 1, 512, 2)
+    assert (ycb.world_model, ycb.horizon, ycb.hidden_dim, ycb.num_layers) == ("latent", 3, 384, 2)
+    assert (pc.num_samples, pc.num_fm_samples) == (512, 24)
+    for bad, msg in [({"mode": "x"}, "mode='x'"), ({"num_elites": 64, "num_samples": 32}, "num_elites=64"),
+                     ({"gamma": 1.5}, "gamma=1.5"), ({"world_model": "pixels"}, "world_model='pixels'")]:
+        with pytest.raises(ValueError, match=msg):
+            small_cfg(fm_dirs[False], **bad)
+    with pytest.raises(ValueError, match="fm_policy_path"):
+        FlowMPCConfig(device="cpu").validate_features()
+    with pytest.raises(ValueError, match="not a readable FM checkpoint"):
+        FlowMPCConfig(device="cpu", fm_policy_path=str(fm_dirs[False] / "missing"))
+    with pytest.raises(ValueError, match="planning horizon"):
+        FlowMPCPolicy(small_cfg(fm_dirs[False], horizon=6))  # FM chunks have 4 steps
