@@ -1,0 +1,180 @@
+"""Planning cost of FlowMPC per env step: both world-model variants, H in {1, 3}, env batch in {1, 8, 64}.
+
+Prints one table: ms per planning call (world model + MPPI only), env-steps/s, FLOPs per env step counted from
+the layer sizes, achieved GFLOP/s and its fraction of the measured fp32 matmul peak, the FM proposal cost
+(K_pi chunks), the full FlowMPC step, and the FM-only acting latency with the ratio FlowMPC / FM-only.
+
+    python benchmarks/bench_planner.py                    # paper sizes (hidden 512 state / 384 latent)
+    python benchmarks/bench_planner.py --preset cpu       # the CPU preset of configs/flowmpc_pickcube_cpu.json
+    python benchmarks/bench_planner.py --device cuda      # same table on a GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
+from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
+from lerobot_flowmpc.policies.flowmpc.planner import PlannerConfig, plan
+from lerobot_flowmpc.policies.flowmpc.world_model import LatentWorldModel, QEnsemble, StateWorldModel
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def linear_macs(module: nn.Module) -> int:
+    """Multiply-accumulates of one forward pass of one sample through every Linear / Q-ensemble layer."""
+    total = 0
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            total += m.in_features * m.out_features
+        elif isinstance(m, QEnsemble):
+            total += sum(w.numel() for w in m.weights)  # num_q * d_in * d_out per layer
+    return total
+
+
+def plan_flops(wm, cfg: PlannerConfig) -> int:
+    """FLOPs (2 x MACs) of one planning call per env: encode once, then per iteration K samples x H steps of
+    (reward + dynamics) and the terminal pi + Q ensemble."""
+    enc = linear_macs(wm._encoder) if hasattr(wm, "_encoder") else 0
+    step = linear_macs(wm._reward) + linear_macs(wm._dynamics)
+    term = linear_macs(wm._pi) + linear_macs(wm._q)
+    return 2 * (enc + cfg.iterations * cfg.num_samples * (cfg.horizon * step + term))
+
+
+def matmul_peak(device: torch.device, n: int = 1024, reps: int = 20) -> float:
+    """Measured fp32 GFLOP/s of an n x n matmul."""
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    for _ in range(3):
+        a @ b
+    sync(device)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    sync(device)
+    return 2 * n**3 * reps / (time.perf_counter() - t0) / 1e9
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def timeit(fn, device, reps: int, warmup: int = 2) -> float:
+    """Median seconds per call."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        sync(device)
+        t0 = time.perf_counter()
+        fn()
+        sync(device)
+        times.append(time.perf_counter() - t0)
+    return sorted(times)[len(times) // 2]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=["paper", "cpu"], default="paper")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--batches", default="1,8,64")
+    p.add_argument("--horizons", default="1,3")
+    p.add_argument("--state-dim", type=int, default=29, help="PickCube rgb-mode observation.state")
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--reps", type=int, default=5)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
+    p.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    args = p.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+
+    planner_kw = dict(num_samples=512, iterations=6, num_elites=64)
+    sizes = {"state": dict(hidden_dim=512, num_q=5), "latent": dict(hidden_dim=384, num_q=5, latent_dim=128)}
+    k_pi = 24
+    if args.preset == "cpu":
+        pol = json.loads((ROOT / "configs" / "flowmpc_pickcube_cpu.json").read_text())["policy"]
+        planner_kw = {k: pol[k] for k in ("num_samples", "iterations", "num_elites")}
+        k_pi = pol["num_fm_samples"]
+        base = dict(hidden_dim=pol["hidden_dim"], num_q=pol["num_q"])
+        sizes = {"state": base, "latent": dict(base, latent_dim=pol["latent_dim"])}
+
+    # FM policy with a camera (small conv encoder) sized like the CPU FM preset: proposals + FM-only latency.
+    fm_cfg = FlowMatchingConfig(
+        device=device.type,
+        input_features={
+            "observation.state": PolicyFeature(FeatureType.STATE, (args.state_dim,)),
+            "observation.images.base_camera": PolicyFeature(FeatureType.VISUAL, (3, args.image_size, args.image_size)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
+        vision_backbone="small_conv",
+        down_dims=(64, 128, 256),
+        push_to_hub=False,
+    )
+    fm = FlowMatchingPolicy(fm_cfg).to(device).eval()
+    x_dim, a_dim = args.state_dim + fm.viz_dim, 4
+    peak = matmul_peak(device)
+    print(f"device={device}  torch threads={torch.get_num_threads()}  measured fp32 matmul peak={peak:.1f} GFLOP/s")
+    print(f"x_dim={x_dim} (state {args.state_dim} + z_viz {fm.viz_dim}), action_dim={a_dim}, K={planner_kw['num_samples']}"
+          f", K_pi={k_pi}, iterations={planner_kw['iterations']}, elites={planner_kw['num_elites']}, "
+          f"FM: {fm_cfg.num_inference_steps} Euler steps, horizon {fm_cfg.horizon}, n_action_steps "
+          f"{fm_cfg.n_action_steps}")
+    header = (f"{'variant':<7}{'H':>3}{'envs':>6}{'plan ms':>10}{'env-st/s':>10}{'GFLOP/st':>10}{'GFLOP/s':>9}"
+              f"{'%peak':>7}{'FM24 ms':>9}{'FlowMPC ms':>12}{'FM-only ms':>12}{'ratio':>7}")
+    print(header)
+    print("-" * len(header))
+    rows = []
+    gen = torch.Generator(device=device).manual_seed(0)
+    with torch.no_grad():
+        for b in [int(v) for v in args.batches.split(",")]:
+            obs = {
+                "observation.state": torch.rand(b, fm_cfg.n_obs_steps, args.state_dim, device=device),
+                "observation.images.base_camera": torch.randn(
+                    b, fm_cfg.n_obs_steps, 3, args.image_size, args.image_size, device=device
+                ),
+            }
+            z_viz = fm.encode_observations(obs)  # (B, T, viz)
+            t_enc = timeit(lambda: fm.encode_observations({k: v[:, -1:] for k, v in obs.items()}), device, args.reps)
+            t_fm24 = t_enc + timeit(
+                lambda: fm.sample_action_chunks(obs, k_pi, generator=gen, z_viz=z_viz), device, args.reps
+            )
+            # FM alone: one chunk per n_action_steps env steps (its action queue), encoding every step.
+            t_chunk = timeit(lambda: fm.sample_action_chunks(obs, 1, generator=gen, z_viz=z_viz), device, args.reps)
+            t_fm_only = t_enc + t_chunk / fm_cfg.n_action_steps
+            for variant in ("state", "latent"):
+                for h in [int(v) for v in args.horizons.split(",")]:
+                    kw = dict(gamma=0.95, tau=0.01, rho=0.5, **sizes[variant])
+                    cls = StateWorldModel if variant == "state" else LatentWorldModel
+                    wm = cls(x_dim, a_dim, num_layers=2, **kw).to(device).eval()
+                    cfg = PlannerConfig(horizon=h, **planner_kw)
+                    x = torch.randn(b, x_dim, device=device)
+                    props = torch.rand(b, k_pi, fm_cfg.horizon, a_dim, device=device) * 2 - 1 if k_pi else None
+                    t_plan = timeit(lambda: plan(wm, x, props, None, cfg, gen), device, args.reps)
+                    flops = plan_flops(wm, cfg)
+                    achieved = flops * b / t_plan / 1e9
+                    t_total = t_plan + (t_fm24 if k_pi else t_enc)
+                    row = dict(variant=variant, H=h, envs=b, plan_ms=1e3 * t_plan, env_steps_per_s=b / t_total,
+                               gflop_per_step=flops / 1e9, gflops=achieved, frac_peak=achieved / peak,
+                               fm24_ms=1e3 * t_fm24, flowmpc_ms=1e3 * t_total, fm_only_ms=1e3 * t_fm_only,
+                               ratio=t_total / t_fm_only)
+                    rows.append(row)
+                    print(f"{variant:<7}{h:>3}{b:>6}{row['plan_ms']:>10.1f}{row['env_steps_per_s']:>10.1f}"
+                          f"{row['gflop_per_step']:>10.3f}{achieved:>9.1f}{100 * row['frac_peak']:>6.1f}%"
+                          f"{row['fm24_ms']:>9.1f}{row['flowmpc_ms']:>12.1f}{row['fm_only_ms']:>12.2f}"
+                          f"{row['ratio']:>7.1f}")
+    print("plan ms: world model + MPPI per call (all envs); env-st/s counts the full FlowMPC step (FM proposals "
+          "+ plan); FM-only ms: per env step, encoder every step + one chunk every n_action_steps.")
+    if args.json:
+        args.json.write_text(json.dumps(dict(device=str(device), peak_gflops=peak, rows=rows), indent=2))
+
+
+if __name__ == "__main__":
+    main()
