@@ -5,7 +5,7 @@ the layer sizes, achieved GFLOP/s and its fraction of the measured fp32 matmul p
 (K_pi chunks), the full FlowMPC step, and the FM-only acting latency with the ratio FlowMPC / FM-only.
 
     python benchmarks/bench_planner.py                    # paper sizes (hidden 512 state / 384 latent)
-    python benchmarks/bench_planner.py --preset cpu       # the CPU preset of configs/flowmpc_pickcube_cpu.json
+    python benchmarks/bench_planner.py --preset cpu       # sizes of configs/flowmpc_pickcube_cpu.json
     python benchmarks/bench_planner.py --device cuda      # same table on a GPU
 """
 
@@ -112,7 +112,9 @@ def main() -> None:
         device=device.type,
         input_features={
             "observation.state": PolicyFeature(FeatureType.STATE, (args.state_dim,)),
-            "observation.images.base_camera": PolicyFeature(FeatureType.VISUAL, (3, args.image_size, args.image_size)),
+            "observation.images.base_camera": PolicyFeature(
+                FeatureType.VISUAL, (3, args.image_size, args.image_size)
+            ),
         },
         output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
         vision_backbone="small_conv",
@@ -122,13 +124,21 @@ def main() -> None:
     fm = FlowMatchingPolicy(fm_cfg).to(device).eval()
     x_dim, a_dim = args.state_dim + fm.viz_dim, 4
     peak = matmul_peak(device)
-    print(f"device={device}  torch threads={torch.get_num_threads()}  measured fp32 matmul peak={peak:.1f} GFLOP/s")
-    print(f"x_dim={x_dim} (state {args.state_dim} + z_viz {fm.viz_dim}), action_dim={a_dim}, K={planner_kw['num_samples']}"
-          f", K_pi={k_pi}, iterations={planner_kw['iterations']}, elites={planner_kw['num_elites']}, "
-          f"FM: {fm_cfg.num_inference_steps} Euler steps, horizon {fm_cfg.horizon}, n_action_steps "
-          f"{fm_cfg.n_action_steps}")
-    header = (f"{'variant':<7}{'H':>3}{'envs':>6}{'plan ms':>10}{'env-st/s':>10}{'GFLOP/st':>10}{'GFLOP/s':>9}"
-              f"{'%peak':>7}{'FM24 ms':>9}{'FlowMPC ms':>12}{'FM-only ms':>12}{'ratio':>7}")
+    print(
+        f"device={device}  torch threads={torch.get_num_threads()}  "
+        f"measured fp32 matmul peak={peak:.1f} GFLOP/s"
+    )
+    print(
+        f"x_dim={x_dim} (state {args.state_dim} + z_viz {fm.viz_dim}), action_dim={a_dim}, "
+        f"K={planner_kw['num_samples']}"
+        f", K_pi={k_pi}, iterations={planner_kw['iterations']}, elites={planner_kw['num_elites']}, "
+        f"FM: {fm_cfg.num_inference_steps} Euler steps, horizon {fm_cfg.horizon}, n_action_steps "
+        f"{fm_cfg.n_action_steps}"
+    )
+    header = (
+        f"{'variant':<7}{'H':>3}{'envs':>6}{'plan ms':>10}{'env-st/s':>10}{'GFLOP/st':>10}{'GFLOP/s':>9}"
+        f"{'%peak':>7}{'FM24 ms':>9}{'FlowMPC ms':>12}{'FM-only ms':>12}{'ratio':>7}"
+    )
     print(header)
     print("-" * len(header))
     rows = []
@@ -142,12 +152,16 @@ def main() -> None:
                 ),
             }
             z_viz = fm.encode_observations(obs)  # (B, T, viz)
-            t_enc = timeit(lambda: fm.encode_observations({k: v[:, -1:] for k, v in obs.items()}), device, args.reps)
+            t_enc = timeit(
+                lambda: fm.encode_observations({k: v[:, -1:] for k, v in obs.items()}), device, args.reps
+            )
             t_fm24 = t_enc + timeit(
                 lambda: fm.sample_action_chunks(obs, k_pi, generator=gen, z_viz=z_viz), device, args.reps
             )
             # FM alone: one chunk per n_action_steps env steps (its action queue), encoding every step.
-            t_chunk = timeit(lambda: fm.sample_action_chunks(obs, 1, generator=gen, z_viz=z_viz), device, args.reps)
+            t_chunk = timeit(
+                lambda: fm.sample_action_chunks(obs, 1, generator=gen, z_viz=z_viz), device, args.reps
+            )
             t_fm_only = t_enc + t_chunk / fm_cfg.n_action_steps
             for variant in ("state", "latent"):
                 for h in [int(v) for v in args.horizons.split(",")]:
@@ -156,22 +170,39 @@ def main() -> None:
                     wm = cls(x_dim, a_dim, num_layers=2, **kw).to(device).eval()
                     cfg = PlannerConfig(horizon=h, **planner_kw)
                     x = torch.randn(b, x_dim, device=device)
-                    props = torch.rand(b, k_pi, fm_cfg.horizon, a_dim, device=device) * 2 - 1 if k_pi else None
+                    props = (
+                        torch.rand(b, k_pi, fm_cfg.horizon, a_dim, device=device) * 2 - 1 if k_pi else None
+                    )
                     t_plan = timeit(lambda: plan(wm, x, props, None, cfg, gen), device, args.reps)
                     flops = plan_flops(wm, cfg)
                     achieved = flops * b / t_plan / 1e9
                     t_total = t_plan + (t_fm24 if k_pi else t_enc)
-                    row = dict(variant=variant, H=h, envs=b, plan_ms=1e3 * t_plan, env_steps_per_s=b / t_total,
-                               gflop_per_step=flops / 1e9, gflops=achieved, frac_peak=achieved / peak,
-                               fm24_ms=1e3 * t_fm24, flowmpc_ms=1e3 * t_total, fm_only_ms=1e3 * t_fm_only,
-                               ratio=t_total / t_fm_only)
+                    row = dict(
+                        variant=variant,
+                        H=h,
+                        envs=b,
+                        plan_ms=1e3 * t_plan,
+                        env_steps_per_s=b / t_total,
+                        gflop_per_step=flops / 1e9,
+                        gflops=achieved,
+                        frac_peak=achieved / peak,
+                        fm24_ms=1e3 * t_fm24,
+                        flowmpc_ms=1e3 * t_total,
+                        fm_only_ms=1e3 * t_fm_only,
+                        ratio=t_total / t_fm_only,
+                    )
                     rows.append(row)
-                    print(f"{variant:<7}{h:>3}{b:>6}{row['plan_ms']:>10.1f}{row['env_steps_per_s']:>10.1f}"
-                          f"{row['gflop_per_step']:>10.3f}{achieved:>9.1f}{100 * row['frac_peak']:>6.1f}%"
-                          f"{row['fm24_ms']:>9.1f}{row['flowmpc_ms']:>12.1f}{row['fm_only_ms']:>12.2f}"
-                          f"{row['ratio']:>7.1f}")
-    print("plan ms: world model + MPPI per call (all envs); env-st/s counts the full FlowMPC step (FM proposals "
-          "+ plan); FM-only ms: per env step, encoder every step + one chunk every n_action_steps.")
+                    print(
+                        f"{variant:<7}{h:>3}{b:>6}{row['plan_ms']:>10.1f}{row['env_steps_per_s']:>10.1f}"
+                        f"{row['gflop_per_step']:>10.3f}{achieved:>9.1f}{100 * row['frac_peak']:>6.1f}%"
+                        f"{row['fm24_ms']:>9.1f}{row['flowmpc_ms']:>12.1f}{row['fm_only_ms']:>12.2f}"
+                        f"{row['ratio']:>7.1f}"
+                    )
+    print(
+        "plan ms: world model + MPPI per call (all envs); env-st/s counts the full FlowMPC step "
+        "(FM proposals "
+        "+ plan); FM-only ms: per env step, encoder every step + one chunk every n_action_steps."
+    )
     if args.json:
         args.json.write_text(json.dumps(dict(device=str(device), peak_gflops=peak, rows=rows), indent=2))
 

@@ -16,8 +16,15 @@ STATE, ACT, CAM = "observation.state", "action", "observation.images.base_camera
 ACTION_DIM, IMG = 4, 32
 
 
-def write_dataset(root: Path, state_dim: int, with_camera: bool, n_episodes: int = 2, episode_len: int = 10,
-                  with_reward: bool = True, seed: int = 0):
+def write_dataset(
+    root: Path,
+    state_dim: int,
+    with_camera: bool,
+    n_episodes: int = 2,
+    episode_len: int = 10,
+    with_reward: bool = True,
+    seed: int = 0,
+):
     """LeRobotDataset v3 with the project's features; reward 1 on the last two frames of each episode."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -31,8 +38,9 @@ def write_dataset(root: Path, state_dim: int, with_camera: bool, n_episodes: int
         features["next.success"] = {"dtype": "bool", "shape": (1,), "names": None}
     if with_camera:
         features[CAM] = {"dtype": "video", "shape": (IMG, IMG, 3), "names": ["height", "width", "channels"]}
-    ds = LeRobotDataset.create(repo_id="local/flowmpc_tiny", fps=20, features=features, root=root,
-                               use_videos=with_camera)
+    ds = LeRobotDataset.create(
+        repo_id="local/flowmpc_tiny", fps=20, features=features, root=root, use_videos=with_camera
+    )
     rng = np.random.default_rng(seed)
     for _ in range(n_episodes):
         state = rng.uniform(-1, 1, state_dim).astype(np.float32)
@@ -49,7 +57,9 @@ def write_dataset(root: Path, state_dim: int, with_camera: bool, n_episodes: int
                 img[r : r + 4, :, 0] = 255
                 frame[CAM] = img
             ds.add_frame(frame)
-            state = np.clip(state + 0.1 * np.pad(action, (0, state_dim - ACTION_DIM)), -1, 1).astype(np.float32)
+            state = np.clip(state + 0.1 * np.pad(action, (0, state_dim - ACTION_DIM)), -1, 1).astype(
+                np.float32
+            )
         ds.save_episode()
     ds.finalize()
     return ds
@@ -60,9 +70,18 @@ def fm_config(state_dim: int, with_camera: bool, **kw) -> FlowMatchingConfig:
     if with_camera:
         inputs[CAM] = PolicyFeature(FeatureType.VISUAL, (3, IMG, IMG))
     args = dict(
-        device="cpu", input_features=inputs, output_features={ACT: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
-        horizon=4, n_action_steps=2, down_dims=(16, 32), time_embed_dim=16, vision_backbone="small_conv",
-        small_conv_channels=(8, 8), spatial_softmax_num_keypoints=4, crop_shape=(28, 28), num_inference_steps=2,
+        device="cpu",
+        input_features=inputs,
+        output_features={ACT: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+        horizon=4,
+        n_action_steps=2,
+        down_dims=(16, 32),
+        time_embed_dim=16,
+        vision_backbone="small_conv",
+        small_conv_channels=(8, 8),
+        spatial_softmax_num_keypoints=4,
+        crop_shape=(28, 28),
+        num_inference_steps=2,
         push_to_hub=False,
     )
     args.update(kw)
@@ -72,16 +91,23 @@ def fm_config(state_dim: int, with_camera: bool, **kw) -> FlowMatchingConfig:
 def fake_stats(state_dim: int, with_camera: bool, offset: float = 0.0) -> dict[str, dict[str, torch.Tensor]]:
     """Normalizer statistics with distinct values (``offset`` tells two sets apart)."""
     stats = {
-        STATE: {"min": torch.full((state_dim,), -1.0 - offset), "max": torch.full((state_dim,), 1.0 + offset)},
-        ACT: {"min": torch.full((ACTION_DIM,), -2.0 - offset), "max": torch.full((ACTION_DIM,), 2.0 + offset)},
+        STATE: {
+            "min": torch.full((state_dim,), -1.0 - offset),
+            "max": torch.full((state_dim,), 1.0 + offset),
+        },
+        ACT: {
+            "min": torch.full((ACTION_DIM,), -2.0 - offset),
+            "max": torch.full((ACTION_DIM,), 2.0 + offset),
+        },
     }
     if with_camera:
         stats[CAM] = {"mean": torch.full((3, 1, 1), 0.5 + offset), "std": torch.full((3, 1, 1), 0.25)}
     return stats
 
 
-def save_fm_checkpoint(out: Path, state_dim: int, with_camera: bool, stats: dict | None = None,
-                       seed: int = 0) -> Path:
+def save_fm_checkpoint(
+    out: Path, state_dim: int, with_camera: bool, stats: dict | None = None, seed: int = 0
+) -> Path:
     """Save a (randomly initialised) FM policy with its processors (``stats`` or fake ones)."""
     torch.manual_seed(seed)
     cfg = fm_config(state_dim, with_camera)

@@ -15,8 +15,9 @@ from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 def _run(args, cwd):
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", WANDB_MODE="disabled")
     t0 = time.time()
-    proc = subprocess.run([sys.executable, "-m", *args], cwd=cwd, env=env, capture_output=True, text=True,
-                          timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600
+    )
     print(f"{args[0]}: {time.time() - t0:.1f} s")
     assert proc.returncode == 0, f"{args[0]} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
     return proc.stdout + proc.stderr
@@ -27,14 +28,34 @@ def test_lerobot_train_then_lerobot_eval(tmp_path):
     ds = write_dataset(tmp_path / "data", state_dim=state_dim, with_camera=False)
     fm_dir = save_fm_checkpoint(tmp_path / "fm", state_dim, with_camera=False, stats=ds.meta.stats)
     out = tmp_path / "train"
-    _run([
-        "lerobot.scripts.lerobot_train", "--policy.type=flowmpc", f"--policy.fm_policy_path={fm_dir}",
-        "--policy.world_model=latent", "--policy.horizon=2", "--policy.hidden_dim=32", "--policy.num_layers=1",
-        "--policy.latent_dim=16", "--policy.num_q=2", "--policy.num_samples=32", "--policy.num_fm_samples=4",
-        "--policy.num_elites=8", "--policy.iterations=2", "--policy.device=cpu", "--policy.push_to_hub=false",
-        "--dataset.repo_id=local/flowmpc_tiny", f"--dataset.root={tmp_path / 'data'}", "--steps=3",
-        "--batch_size=4", "--num_workers=0", "--save_freq=3", "--log_freq=1", f"--output_dir={out}",
-    ], cwd=tmp_path)
+    _run(
+        [
+            "lerobot.scripts.lerobot_train",
+            "--policy.type=flowmpc",
+            f"--policy.fm_policy_path={fm_dir}",
+            "--policy.world_model=latent",
+            "--policy.horizon=2",
+            "--policy.hidden_dim=32",
+            "--policy.num_layers=1",
+            "--policy.latent_dim=16",
+            "--policy.num_q=2",
+            "--policy.num_samples=32",
+            "--policy.num_fm_samples=4",
+            "--policy.num_elites=8",
+            "--policy.iterations=2",
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            "--dataset.repo_id=local/flowmpc_tiny",
+            f"--dataset.root={tmp_path / 'data'}",
+            "--steps=3",
+            "--batch_size=4",
+            "--num_workers=0",
+            "--save_freq=3",
+            "--log_freq=1",
+            f"--output_dir={out}",
+        ],
+        cwd=tmp_path,
+    )
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     cfg = json.loads((ckpt / "config.json").read_text())
     assert cfg["type"] == "flowmpc" and cfg["fm_config"]["type"] == "flow_matching"
@@ -43,10 +64,20 @@ def test_lerobot_train_then_lerobot_eval(tmp_path):
     }
     shutil.rmtree(fm_dir)  # evaluation must work from the FlowMPC checkpoint alone
 
-    log = _run([
-        "lerobot.scripts.lerobot_eval", f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=maniskill",
-        "--env.obs_mode=state", "--env.render=false", "--env.episode_length=3", "--eval.n_episodes=1", "--eval.batch_size=1",
-        f"--output_dir={tmp_path / 'eval'}",
-    ], cwd=tmp_path)
+    log = _run(
+        [
+            "lerobot.scripts.lerobot_eval",
+            f"--policy.path={ckpt}",
+            "--policy.device=cpu",
+            "--env.type=maniskill",
+            "--env.obs_mode=state",
+            "--env.render=false",
+            "--env.episode_length=3",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            f"--output_dir={tmp_path / 'eval'}",
+        ],
+        cwd=tmp_path,
+    )
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert "overall" in info or "per_task" in info, log[-2000:]

@@ -1,4 +1,4 @@
-"""FlowMPC policy: losses through forward, frozen FM, planner modes, self-contained checkpoints, processors."""
+"""FlowMPC policy: losses via forward, frozen FM, planner modes, self-contained checkpoints, processors."""
 
 import shutil
 
@@ -26,8 +26,17 @@ def fm_dirs(tmp_path_factory):
 
 def small_cfg(fm_dir, **kw) -> FlowMPCConfig:
     args = dict(
-        fm_policy_path=str(fm_dir), device="cpu", hidden_dim=32, num_layers=1, num_q=2, latent_dim=16,
-        num_samples=32, num_fm_samples=8, num_elites=8, iterations=2, push_to_hub=False,
+        fm_policy_path=str(fm_dir),
+        device="cpu",
+        hidden_dim=32,
+        num_layers=1,
+        num_q=2,
+        latent_dim=16,
+        num_samples=32,
+        num_fm_samples=8,
+        num_elites=8,
+        iterations=2,
+        push_to_hub=False,
     )
     args.update(kw)
     return FlowMPCConfig(**args)
@@ -174,11 +183,20 @@ def test_processor_uses_fm_stats_not_dataset_stats(fm_dirs):
     cfg = small_cfg(fm_dirs[True])
     pre, post = make_flowmpc_pre_post_processors(cfg, dataset_stats=fake_stats(D_S, True, offset=3.0))
     names = [s.__class__.__name__ for s in pre.steps]
-    assert names == ["RenameObservationsProcessorStep", "AddBatchDimensionProcessorStep", "DeviceProcessorStep",
-                     "NormalizerProcessorStep"]
+    assert names == [
+        "RenameObservationsProcessorStep",
+        "AddBatchDimensionProcessorStep",
+        "DeviceProcessorStep",
+        "NormalizerProcessorStep",
+    ]
     fm = fake_stats(D_S, True)
-    out = pre({STATE: torch.full((D_S,), 1.0), CAM: torch.full((3, IMG, IMG), 0.75),
-               ACT: torch.full((ACTION_DIM,), 2.0)})
+    out = pre(
+        {
+            STATE: torch.full((D_S,), 1.0),
+            CAM: torch.full((3, IMG, IMG), 0.75),
+            ACT: torch.full((ACTION_DIM,), 2.0),
+        }
+    )
     torch.testing.assert_close(out[STATE], torch.ones(1, D_S))  # max of the FM stats -> +1
     torch.testing.assert_close(out[CAM], torch.ones(1, 3, IMG, IMG))  # (0.75 - 0.5) / 0.25
     act = post(torch.ones(1, ACTION_DIM))
@@ -197,8 +215,12 @@ def test_config_validation_delta_indices_and_presets(fm_dirs):
     assert (pc.world_model, pc.horizon, pc.hidden_dim, pc.num_layers) == ("state", 1, 512, 2)
     assert (ycb.world_model, ycb.horizon, ycb.hidden_dim, ycb.num_layers) == ("latent", 3, 384, 2)
     assert (pc.num_samples, pc.num_fm_samples) == (512, 24)
-    for bad, msg in [({"mode": "x"}, "mode='x'"), ({"num_elites": 64, "num_samples": 32}, "num_elites=64"),
-                     ({"gamma": 1.5}, "gamma=1.5"), ({"world_model": "pixels"}, "world_model='pixels'")]:
+    for bad, msg in [
+        ({"mode": "x"}, "mode='x'"),
+        ({"num_elites": 64, "num_samples": 32}, "num_elites=64"),
+        ({"gamma": 1.5}, "gamma=1.5"),
+        ({"world_model": "pixels"}, "world_model='pixels'"),
+    ]:
         with pytest.raises(ValueError, match=msg):
             small_cfg(fm_dirs[False], **bad)
     with pytest.raises(ValueError, match="fm_policy_path"):

@@ -79,14 +79,20 @@ def test_batched_equals_each_env_alone():
     wm = StateWorldModel(6, 2, hidden_dim=32, num_layers=2, num_q=3, gamma=0.9, tau=0.01, rho=0.5).double()
     b = 3
     x = torch.randn(b, 6, dtype=torch.float64)
-    proposals = (torch.rand(b, 5, 4, 2, dtype=torch.float64) * 2 - 1)
+    proposals = torch.rand(b, 5, 4, 2, dtype=torch.float64) * 2 - 1
     prev = torch.rand(b, 3, 2, dtype=torch.float64) * 2 - 1
     cfg = PlannerConfig(horizon=3, num_samples=64, num_elites=8, iterations=4)
     gens = [torch.Generator().manual_seed(10 + i) for i in range(b)]
     action, mean = plan(wm, x, proposals, prev, cfg, gens)
     for i in range(b):
-        a_i, m_i = plan(wm, x[i : i + 1], proposals[i : i + 1], prev[i : i + 1], cfg,
-                        [torch.Generator().manual_seed(10 + i)])
+        a_i, m_i = plan(
+            wm,
+            x[i : i + 1],
+            proposals[i : i + 1],
+            prev[i : i + 1],
+            cfg,
+            [torch.Generator().manual_seed(10 + i)],
+        )
         torch.testing.assert_close(a_i[0], action[i], atol=1e-12, rtol=0)
         torch.testing.assert_close(m_i[0], mean[i], atol=1e-12, rtol=0)
 

@@ -39,7 +39,9 @@ def load_fm_config_dict(fm_policy_path: str) -> dict[str, Any]:
             "'pretrained_model' directory (or Hub id) of a trained flow_matching policy"
         ) from e
     if fm_cfg.type != "flow_matching":
-        raise ValueError(f"fm_policy_path={fm_policy_path!r} holds a {fm_cfg.type!r} policy, need flow_matching")
+        raise ValueError(
+            f"fm_policy_path={fm_policy_path!r} holds a {fm_cfg.type!r} policy, need flow_matching"
+        )
     return draccus.encode(fm_cfg, PreTrainedConfig)
 
 
@@ -55,7 +57,9 @@ def fm_config_from_dict(fm_config: dict[str, Any], device: str | None = None) ->
 
 
 def _features_from_dict(d: dict[str, Any] | None) -> dict[str, PolicyFeature]:
-    return {k: PolicyFeature(type=FeatureType[v["type"]], shape=tuple(v["shape"])) for k, v in (d or {}).items()}
+    return {
+        k: PolicyFeature(type=FeatureType[v["type"]], shape=tuple(v["shape"])) for k, v in (d or {}).items()
+    }
 
 
 @PreTrainedConfig.register_subclass("flowmpc")
@@ -64,7 +68,7 @@ class FlowMPCConfig(PreTrainedConfig):
     """FlowMPC: frozen FM proposals + world model + MPPI. See the module docstring."""
 
     # --- the frozen FM policy ---
-    # FM checkpoint (local 'pretrained_model' dir or Hub id) whose weights, config and normalizer are embedded.
+    # FM checkpoint (local 'pretrained_model' dir or Hub id); its weights, config and normalizer get embedded.
     fm_policy_path: str | None = None
     # Embedded FM config (filled from fm_policy_path; makes the checkpoint self-contained).
     fm_config: dict[str, Any] | None = None
@@ -150,7 +154,10 @@ class FlowMPCConfig(PreTrainedConfig):
         checks = [
             (self.world_model in WORLD_MODELS, f"world_model must be one of {WORLD_MODELS}"),
             (self.mode in MODES, f"mode must be one of {MODES}"),
-            (self.action_selection in ACTION_SELECTIONS, f"action_selection must be one of {ACTION_SELECTIONS}"),
+            (
+                self.action_selection in ACTION_SELECTIONS,
+                f"action_selection must be one of {ACTION_SELECTIONS}",
+            ),
             (self.horizon >= 1, "horizon must be >= 1"),
             (self.hidden_dim >= 1 and self.num_layers >= 1, "hidden_dim and num_layers must be >= 1"),
             (self.num_q >= 1, "num_q must be >= 1"),
@@ -165,7 +172,8 @@ class FlowMPCConfig(PreTrainedConfig):
             (self.temperature > 0.0, "temperature must be > 0"),
         ]
         values = (
-            f"world_model={self.world_model!r}, mode={self.mode!r}, action_selection={self.action_selection!r}, "
+            f"world_model={self.world_model!r}, mode={self.mode!r}, "
+            f"action_selection={self.action_selection!r}, "
             f"horizon={self.horizon}, hidden_dim={self.hidden_dim}, num_layers={self.num_layers}, "
             f"num_q={self.num_q}, latent_dim={self.latent_dim}, simnorm_dim={self.simnorm_dim}, "
             f"gamma={self.gamma}, tau={self.tau}, rho={self.rho}, num_samples={self.num_samples}, "
@@ -240,7 +248,8 @@ class FlowMPCConfig(PreTrainedConfig):
     def validate_features(self) -> None:
         if self.fm_config is None:
             raise ValueError(
-                "FlowMPC needs a trained FM policy: pass --policy.fm_policy_path=<flow_matching checkpoint dir "
+                "FlowMPC needs a trained FM policy: pass "
+                "--policy.fm_policy_path=<flow_matching checkpoint dir "
                 "or Hub id>"
             )
         if not self.robot_state_feature:

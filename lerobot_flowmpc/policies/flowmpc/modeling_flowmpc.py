@@ -223,7 +223,9 @@ class FlowMPCPolicy(PreTrainedPolicy):
         if k_pi > 0:
             hist = {k: torch.cat([f[k] for f, _ in self._history], 1) for k in frame}  # (B, n_obs, ...)
             hist_z = None if z_viz is None else torch.cat([z for _, z in self._history], 1)  # (B, n_obs, viz)
-            proposals = self.fm.sample_action_chunks(hist, k_pi, generator=gen, z_viz=hist_z)  # (B, K_pi, Hf, A)
+            proposals = self.fm.sample_action_chunks(
+                hist, k_pi, generator=gen, z_viz=hist_z
+            )  # (B, K_pi, Hf, A)
         action, self._prev_mean = plan(
             self.world_model, x, proposals, self._prev_mean, self.config.planner_config(), gen, self.explore
         )

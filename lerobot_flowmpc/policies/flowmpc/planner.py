@@ -68,12 +68,17 @@ def _categorical(probs: Tensor, generator: Generators) -> Tensor:
     """One index per row of probs (B, E) -> (B,)."""
     if generator is None or isinstance(generator, torch.Generator):
         return torch.multinomial(probs, 1, generator=generator).squeeze(1)
-    return torch.cat([torch.multinomial(p[None], 1, generator=g)[0] for p, g in zip(probs, generator, strict=True)])
+    return torch.cat(
+        [torch.multinomial(p[None], 1, generator=g)[0] for p, g in zip(probs, generator, strict=True)]
+    )
 
 
 @torch.no_grad()
 def evaluate_trajectories(world_model: PlannerWorldModel, z: Tensor, actions: Tensor, discount: float = 1.0):
-    """J = sum_h r_hat_h + Q(z_H, pi_BC(z_H)) (paper eq. for J^(k)); z (B, K, Z), actions (B, K, H, A) -> (B, K)."""
+    """J = sum_h r_hat_h + Q(z_H, pi_BC(z_H)) (paper eq. for J^(k)).
+
+    z (B, K, Z), actions (B, K, H, A) -> (B, K).
+    """
     value = torch.zeros(z.shape[:-1], device=z.device, dtype=z.dtype)  # (B, K)
     w = 1.0
     for h in range(actions.shape[2]):

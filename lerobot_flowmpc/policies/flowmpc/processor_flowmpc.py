@@ -56,7 +56,8 @@ def make_flowmpc_pre_post_processors(
     """
     if not config.fm_policy_path:
         raise ValueError(
-            "FlowMPC processors take the FM policy's normalizer: set --policy.fm_policy_path (a saved FlowMPC "
+            "FlowMPC processors take the FM policy's normalizer: set --policy.fm_policy_path "
+            "(a saved FlowMPC "
             "checkpoint already carries its processors)"
         )
     stats = load_fm_normalizer_stats(config.fm_policy_path)

@@ -292,7 +292,9 @@ class LatentWorldModel(_WorldModelBase):
         self.x_dim = x_dim
         self._encoder = mlp(x_dim, hidden_dim, latent_dim, num_layers, out_act=SimNorm(simnorm_dim))
         self._encoder_target = copy.deepcopy(self._encoder).requires_grad_(False)
-        self._dynamics = mlp(latent_dim + action_dim, hidden_dim, latent_dim, num_layers, SimNorm(simnorm_dim))
+        self._dynamics = mlp(
+            latent_dim + action_dim, hidden_dim, latent_dim, num_layers, SimNorm(simnorm_dim)
+        )
 
     def _target_pairs(self) -> list[tuple[nn.Module, nn.Module]]:
         return [(self._q, self._q_target), (self._encoder, self._encoder_target)]
