@@ -113,6 +113,17 @@ def _fit_obs_steps(x: Tensor, n_obs_steps: int) -> Tensor:
     return torch.cat([pad, x], dim=1)  # (B, n_obs_steps, ...)
 
 
+def _repeat_last_valid(actions: Tensor, is_pad: Tensor) -> Tensor:
+    """Replace padded steps of (B, horizon, A) chunks by the last valid step before them (copy padding).
+
+    The U-Net mixes time steps, so padded values in x_t would leak into the loss of valid steps; with copy
+    padding the loss depends on valid actions only (LeRobot's datasets already pad by copying).
+    """
+    steps = torch.arange(actions.shape[1], device=actions.device).expand_as(is_pad)  # (B, horizon)
+    last_valid = torch.where(is_pad, torch.zeros_like(steps), steps).cummax(dim=1).values  # (B, horizon)
+    return actions.gather(1, last_valid.unsqueeze(-1).expand_as(actions))  # (B, horizon, A)
+
+
 class FlowMatchingPolicy(PreTrainedPolicy):
     """Flow Matching policy: conditional 1D U-Net velocity field over action chunks (t=1 noise, t=0 data)."""
 
@@ -173,6 +184,9 @@ class FlowMatchingPolicy(PreTrainedPolicy):
             if key not in batch:
                 raise ValueError(f"The training batch lacks {key!r}; the flow_matching policy needs it.")
         actions = batch[ACTION]  # (B, horizon, A)
+        is_pad = batch.get(ACTION_IS_PAD)
+        if is_pad is not None:
+            actions = _repeat_last_valid(actions, is_pad.bool())  # padded values never reach the network
         if actions.shape[1] != self.config.horizon:
             raise ValueError(
                 f"action chunk has {actions.shape[1]} steps but horizon={self.config.horizon}; the dataset "
@@ -187,8 +201,8 @@ class FlowMatchingPolicy(PreTrainedPolicy):
         target = noise - actions  # u = dx_t/dt = n - a
         pred = self.velocity(x_t, t, global_cond)  # (B, horizon, A)
         err = F.mse_loss(pred, target, reduction="none")  # (B, horizon, A)
-        if ACTION_IS_PAD in batch:
-            mask = (~batch[ACTION_IS_PAD].bool()).unsqueeze(-1).to(err.dtype)  # (B, horizon, 1)
+        if is_pad is not None:
+            mask = (~is_pad.bool()).unsqueeze(-1).to(err.dtype)  # (B, horizon, 1)
         else:
             mask = torch.ones_like(err[..., :1])  # (B, horizon, 1)
         valid = mask.sum(dim=(1, 2)) * err.shape[-1]  # (B,)
@@ -248,6 +262,7 @@ class FlowMatchingPolicy(PreTrainedPolicy):
             z = z.reshape(bsz * steps, -1)  # (B*T, N*F)
         return z.reshape(bsz, steps, -1)  # (B, T, viz_dim)
 
+    @torch.no_grad()
     def sample_action_chunks(
         self,
         batch: dict[str, Tensor],
