@@ -22,13 +22,15 @@ def make_tiny_dataset(
     image_size: int = 32,
     repo_id: str = "local/fm_tiny",
     seed: int = 0,
+    state_dim: int = STATE_DIM,
+    action_dim: int = ACTION_DIM,
 ):
     """Write a dataset whose action is a smooth function of the state (so there is something to learn)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     features = {
-        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
-        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": None},
+        "observation.state": {"dtype": "float32", "shape": (state_dim,), "names": None},
+        "action": {"dtype": "float32", "shape": (action_dim,), "names": None},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
         "next.done": {"dtype": "bool", "shape": (1,), "names": None},
         "next.success": {"dtype": "bool", "shape": (1,), "names": None},
@@ -42,9 +44,9 @@ def make_tiny_dataset(
     ds = LeRobotDataset.create(repo_id=repo_id, fps=20, features=features, root=root, use_videos=with_camera)
     rng = np.random.default_rng(seed)
     for _ in range(n_episodes):
-        state = rng.uniform(-1, 1, STATE_DIM).astype(np.float32)
+        state = rng.uniform(-1, 1, state_dim).astype(np.float32)
         for t in range(episode_len):
-            action = np.tanh(state[:ACTION_DIM] * 2.0).astype(np.float32)
+            action = np.tanh(np.resize(state, action_dim) * 2.0).astype(np.float32)
             done = t == episode_len - 1
             frame = {
                 "observation.state": state,
@@ -61,7 +63,7 @@ def make_tiny_dataset(
                 img[:, :, 2] = rng.integers(0, 40, (image_size, image_size), dtype=np.uint8)
                 frame[f"observation.images.{CAMERA}"] = img
             ds.add_frame(frame)
-            state = (state + 0.1 * action.mean() + rng.normal(0, 0.02, STATE_DIM)).astype(np.float32)
+            state = (state + 0.1 * action.mean() + rng.normal(0, 0.02, state_dim)).astype(np.float32)
         ds.save_episode()
     ds.finalize()
     return ds

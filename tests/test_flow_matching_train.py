@@ -1,0 +1,113 @@
+"""End-to-end: real lerobot-train / lerobot-eval subprocess runs of the flow_matching policy on CPU."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fm_tiny_dataset import make_tiny_dataset
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+# PickCube-v1 observation.state sizes: flat privileged state (obs_mode=state), proprio (obs_mode=rgb).
+STATE_DIM = {"state": 42, "rgb": 29}
+IMG = 32
+TINY_POLICY = [
+    "--policy.type=flow_matching",
+    "--policy.push_to_hub=false",
+    "--policy.device=cpu",
+    "--policy.horizon=8",
+    "--policy.n_action_steps=4",
+    "--policy.down_dims=[16,32]",
+    "--policy.time_embed_dim=16",
+    "--policy.vision_backbone=small_conv",
+    "--policy.small_conv_channels=[8,8]",
+    "--policy.spatial_softmax_num_keypoints=4",
+    "--policy.crop_shape=[28,28]",
+]
+
+
+def run(module: str, *args: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    proc = subprocess.run(
+        [sys.executable, "-m", module, *args], cwd=REPO_ROOT, env=env, capture_output=True, text=True,
+        timeout=600,
+    )
+    return proc
+
+
+def check(proc: subprocess.CompletedProcess) -> None:
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
+
+
+def train(root: Path, out: Path, steps: int, *extra: str) -> subprocess.CompletedProcess:
+    return run(
+        "lerobot.scripts.lerobot_train", *TINY_POLICY, "--dataset.repo_id=local/fm_tiny",
+        f"--dataset.root={root}", f"--output_dir={out}", f"--steps={steps}", f"--save_freq={steps}",
+        "--batch_size=4", "--num_workers=0", "--log_freq=1", "--wandb.enable=false", *extra,
+    )
+
+
+def evaluate(ckpt: Path, out: Path, obs_mode: str) -> dict:
+    proc = run(
+        "lerobot.scripts.lerobot_eval", f"--policy.path={ckpt}", "--policy.device=cpu",
+        "--env.type=maniskill", f"--env.obs_mode={obs_mode}", f"--env.camera_width={IMG}",
+        f"--env.camera_height={IMG}", "--env.episode_length=5", "--env.sim_backend=cpu", "--env.render=false",
+        "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={out}",
+    )
+    check(proc)
+    return json.loads((out / "eval_info.json").read_text())
+
+
+def training_step(out: Path) -> int:
+    state = out / "checkpoints" / "last" / "training_state" / "training_step.json"
+    return json.loads(state.read_text())["step"]
+
+
+@pytest.mark.parametrize("obs_mode", ["state", "rgb"])
+def test_lerobot_train_resume_and_eval(tmp_path, obs_mode):
+    with_camera = obs_mode == "rgb"
+    root = tmp_path / "data"
+    make_tiny_dataset(root, with_camera=with_camera, state_dim=STATE_DIM[obs_mode], image_size=IMG)
+    out = tmp_path / "train"
+    proc = train(root, out, 2)
+    check(proc)
+    assert "fm_loss" in proc.stdout + proc.stderr
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    config = json.loads((ckpt / "config.json").read_text())
+    assert config["type"] == "flow_matching"
+    assert ("observation.images.base_camera" in config["input_features"]) == with_camera
+    assert training_step(out) == 2
+
+    if obs_mode == "state":  # resume once (the code path does not depend on the cameras)
+        proc = run(
+            "lerobot.scripts.lerobot_train", "--resume=true",
+            f"--config_path={ckpt / 'train_config.json'}", "--steps=3", "--save_freq=3",
+        )
+        check(proc)
+        assert training_step(out) == 3
+        assert (out / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors").is_file()
+
+    info = evaluate(ckpt, tmp_path / "eval", obs_mode)
+    assert info["overall"]["n_episodes"] == 1
+    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+
+
+def test_feature_mismatch_fails_before_training(tmp_path):
+    """What lerobot-train does before its first update: make_policy on the dataset metadata."""
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy
+
+    from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
+
+    root = tmp_path / "data"
+    make_tiny_dataset(root, with_camera=True, image_size=IMG, n_episodes=1, episode_len=4)
+    meta = LeRobotDatasetMetadata("local/fm_tiny", root=root)
+    with pytest.raises(ValueError, match="Camera mismatch.*hand_camera.*base_camera"):
+        make_policy(FlowMatchingConfig(device="cpu", camera_names=["hand_camera"]), ds_meta=meta)
+    meta.info.features.pop("action")
+    with pytest.raises(ValueError, match="needs an 'action' feature"):
+        make_policy(FlowMatchingConfig(device="cpu"), ds_meta=meta)
