@@ -1,0 +1,213 @@
+"""Roll out a privileged expert in the `maniskill` env and record a LeRobotDataset v3 through LeRobot's API.
+
+Frame t of an episode holds the observation the env returned before step t, the expert's action t and that
+action's outcome: `next.reward` (the env's reward, binary with reward_mode="sparse"), `next.done`
+(terminated | truncated) and `next.success` (ManiSkill's success flag after the action). The observation
+after the last action is not stored. Episode i is reset with seed `seed + i` (kept or not), so a collection
+is reproducible. fps = the env's control frequency; the task string is the env's task description.
+
+The expert always sees `environment_state` (the env is built with privileged state for it); the dataset
+stores `observation.environment_state` only when the env config asks for it (`privileged_state=True`).
+An episode is buffered in memory until it is known to be kept, then written with add_frame/save_episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from tqdm import tqdm
+
+from lerobot_flowmpc.datasets.common import (
+    DONE,
+    REWARD,
+    SUCCESS,
+    abandon_dataset,
+    atomic_output_dir,
+    env_metadata,
+    lerobot_features,
+    write_env_metadata,
+)
+from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
+
+logger = logging.getLogger(__name__)
+EXPERTS = ("scripted", "sac")
+SUCCESS_CRITERIA = ("at_end", "once")
+
+
+class Expert(Protocol):
+    """What collection needs from an expert (see the team interface)."""
+
+    def reset(self) -> None: ...
+
+    def act(self, environment_state: np.ndarray) -> np.ndarray: ...  # (N, D_priv) -> (N, A) float32
+
+
+@dataclasses.dataclass
+class CollectResult:
+    """What a collection wrote."""
+
+    root: Path
+    num_episodes: int
+    num_frames: int
+    attempts: int
+    success_rate: float  # over all attempted episodes, by the chosen success criterion
+    seconds: float
+
+
+def make_expert(kind: str, env_cfg: ManiSkillEnvConfig, expert_path: str | Path | None = None) -> Expert:
+    """"scripted": the scripted pick expert; "sac": a SAC checkpoint at `expert_path` (checked against the env)."""
+    if kind == "scripted":
+        if expert_path is not None:
+            raise ValueError("--expert_path is only used with --expert=sac; drop it for the scripted expert.")
+        from lerobot_flowmpc.experts.scripted import ScriptedPickExpert
+
+        return ScriptedPickExpert(task=env_cfg.task, control_mode=env_cfg.control_mode)
+    if kind == "sac":
+        if expert_path is None:
+            raise ValueError("--expert=sac needs --expert_path=<SAC checkpoint dir from train_sac_expert.py>.")
+        try:
+            from lerobot_flowmpc.experts.sac import SACExpert
+        except ImportError as err:
+            raise ValueError(f"The SAC expert is not available in this install ({err}).") from err
+        expert = SACExpert.load(expert_path)
+        if hasattr(expert, "check_env"):
+            expert.check_env(env_cfg.task, env_cfg.control_mode)
+        return expert
+    raise ValueError(f"Unknown expert {kind!r}; choose one of {list(EXPERTS)}.")
+
+
+def _expert_env_cfg(env_cfg: ManiSkillEnvConfig) -> ManiSkillEnvConfig:
+    """The env the rollout runs in: `env_cfg` with privileged state on (the expert's input), CPU, no render."""
+    return dataclasses.replace(env_cfg, privileged_state=True, render=False, sim_backend="cpu")
+
+
+def rollout_episode(env: Any, expert: Expert, seed: int, store_env_state: bool, cameras: tuple[str, ...],
+                    task: str) -> tuple[list[dict[str, Any]], bool, bool]:
+    """One episode -> (frames ready for add_frame, success_at_end, success_once)."""
+    obs, _ = env.reset(seed=seed)
+    expert.reset()
+    frames: list[dict[str, Any]] = []
+    success = success_once = False
+    done = False
+    while not done:
+        action = np.asarray(expert.act(obs["environment_state"][None]), dtype=np.float32)[0]  # (A,)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        done = bool(terminated or truncated)
+        success = bool(info["is_success"])
+        success_once |= success
+        frame: dict[str, Any] = {"task": task, "observation.state": obs["agent_pos"].copy()}
+        for cam in cameras:
+            frame[f"observation.images.{cam}"] = obs["pixels"][cam].copy()
+        if store_env_state:
+            frame["observation.environment_state"] = obs["environment_state"].copy()
+        frame["action"] = action
+        frame[REWARD] = np.array([reward], dtype=np.float32)
+        frame[DONE] = np.array([done])
+        frame[SUCCESS] = np.array([success])
+        frames.append(frame)
+        obs = next_obs
+    return frames, success, success_once
+
+
+def collect_demos(
+    env_cfg: ManiSkillEnvConfig,
+    root: str | Path,
+    num_episodes: int,
+    repo_id: str = "local/maniskill_demos",
+    expert: str = "scripted",
+    expert_path: str | Path | None = None,
+    seed: int = 0,
+    keep_only_successful: bool = False,
+    success_criterion: str = "at_end",
+    max_attempts: int | None = None,
+    use_videos: bool = True,
+    progress: bool = True,
+) -> CollectResult:
+    """Record `num_episodes` expert episodes of `env_cfg` into a new LeRobotDataset at `root` (must not exist).
+
+    keep_only_successful: discard failed episodes and go on until `num_episodes` are kept (at most
+    `max_attempts` rollouts, default 3 * num_episodes); success is judged `at_end` (success_at_end) or
+    `once` (success at any step).
+    """
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}.")
+    if success_criterion not in SUCCESS_CRITERIA:
+        raise ValueError(f"success_criterion must be one of {list(SUCCESS_CRITERIA)}, got {success_criterion!r}.")
+    max_attempts = max_attempts if max_attempts is not None else (3 * num_episodes if keep_only_successful
+                                                                  else num_episodes)
+    if max_attempts < num_episodes:
+        raise ValueError(f"max_attempts ({max_attempts}) must be >= num_episodes ({num_episodes}).")
+    root = Path(root)
+    if root.exists():
+        raise FileExistsError(f"Output folder {root} already exists; pick another --root or remove it first.")
+    from lerobot_flowmpc.envs.maniskill import ManiSkillLeRobotEnv
+
+    policy = make_expert(expert, env_cfg, expert_path)
+    t0 = time.perf_counter()
+    env = ManiSkillLeRobotEnv(_expert_env_cfg(env_cfg))
+    kept = frames_written = attempts = successes = 0
+    try:
+        with atomic_output_dir(root) as tmp:
+            ds = LeRobotDataset.create(
+                repo_id=repo_id,
+                fps=env_cfg.fps,
+                features=lerobot_features(env_cfg, use_videos),
+                root=tmp,
+                robot_type="panda",
+                use_videos=use_videos,
+                # Episodes are added in one burst; a queue holding a whole episode never drops a frame.
+                streaming_encoding=use_videos and bool(env_cfg.cameras),
+                encoder_queue_maxsize=env_cfg.episode_length + 1,
+            )
+            try:
+                bar = tqdm(total=num_episodes, desc=f"collect {env_cfg.task}", unit="ep", disable=not progress)
+                while kept < num_episodes:
+                    if attempts >= max_attempts:
+                        raise RuntimeError(
+                            f"Only {kept}/{num_episodes} successful episodes in {attempts} attempts "
+                            f"(success rate {successes / attempts:.0%}); raise --max_attempts or check the expert."
+                        )
+                    frames, at_end, once = rollout_episode(
+                        env, policy, seed + attempts, env_cfg.privileged_state, env_cfg.cameras,
+                        env_cfg.task_description,
+                    )
+                    attempts += 1
+                    ok = at_end if success_criterion == "at_end" else once
+                    successes += ok
+                    if ok or not keep_only_successful:
+                        for frame in frames:
+                            ds.add_frame(frame)
+                        ds.save_episode()
+                        kept += 1
+                        frames_written += len(frames)
+                        bar.update(1)
+                    bar.set_postfix(success=f"{successes / attempts:.0%}", tries=attempts)
+                bar.close()
+                ds.finalize()
+            except BaseException:
+                abandon_dataset(ds)
+                raise
+            write_env_metadata(
+                tmp, env_metadata(env_cfg, source="collect", expert=expert, seed=seed,
+                                  keep_only_successful=keep_only_successful,
+                                  success_criterion=success_criterion, attempts=attempts)
+            )
+    finally:
+        env.close()
+    return CollectResult(root, kept, frames_written, attempts, successes / attempts, time.perf_counter() - t0)
+
+
+
+def push_dataset(repo_id: str, root: str | Path, private: bool = False) -> None:
+    """Upload a finished dataset at `root` (with its env metadata) to the Hub as `repo_id`."""
+    ds = LeRobotDataset(repo_id, root=root)
+    ds.push_to_hub(private=private)
+
+
+__all__ = ["CollectResult", "collect_demos", "make_expert", "push_dataset", "rollout_episode"]

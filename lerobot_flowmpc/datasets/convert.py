@@ -1,0 +1,394 @@
+"""ManiSkill trajectory files (`.h5` + `.json` from `RecordEpisode`, `replay_trajectory`, RL or motion-planning
+demos) -> LeRobotDataset v3, written through LeRobot's own API (`create` / `add_frame` / `save_episode` /
+`finalize`), in the layout `collect.py` writes.
+
+Alignment: a ManiSkill trajectory of T transitions has T+1 observations and T actions / rewards / flags.
+LeRobot frame t (t = 0..T-1) holds observation t, action t and the outcome of that action:
+`next.reward` = reward t, `next.done` = terminated t | truncated t, `next.success` = success t. The last
+observation (after the final action) has no action and is dropped, as LeRobot datasets do.
+
+Observations are mapped by the env's own `map_observation` (so cameras and `observation.state` are exactly
+what the `maniskill` env returns): the file's obs is first put into the env's internal form, a flat
+privileged state vector (+ `sensor_data` for cameras). Supported file obs modes: "state" (flat vector),
+"rgb+state" (flat `obs/state` + cameras), and "rgb" / "rgb+state_dict" / "state_dict" (`obs/agent` +
+`obs/extra` [+ cameras]; entries of the privileged vector that the file lacks, e.g. the object pose of a plain
+"rgb" file, make `--privileged_state` and `--obs_mode=state` fail with a clear error).
+
+Rewards: with reward_mode "sparse" (binary, the paper's) the file's rewards are used when it was recorded
+with reward_mode="sparse", otherwise they are derived from its success (and fail) flags exactly like
+ManiSkill's sparse reward (success - fail). Other reward modes need a file recorded in that mode.
+
+Episodes are streamed one at a time (h5py reads one trajectory's arrays; memory is flat in the number of
+episodes). Everything is written into a temporary sibling folder that is renamed at the end, so a failed
+conversion leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from tqdm import tqdm
+
+from lerobot_flowmpc.datasets.common import (
+    DONE,
+    REWARD,
+    SUCCESS,
+    abandon_dataset,
+    atomic_output_dir,
+    env_metadata,
+    lerobot_features,
+    write_env_metadata,
+)
+from lerobot_flowmpc.envs.configuration_maniskill import (
+    CONTROL_MODE_ACTION_DIM,
+    PROPRIO_KEYS,
+    STATE_KEYS,
+    ManiSkillEnvConfig,
+)
+from lerobot_flowmpc.envs.maniskill import map_observation
+
+logger = logging.getLogger(__name__)
+
+
+class ConversionError(ValueError):
+    """A trajectory file that cannot be converted; the message names the problem and the fix."""
+
+
+@dataclasses.dataclass
+class ConvertResult:
+    """What a conversion wrote."""
+
+    root: Path
+    num_episodes: int
+    num_frames: int
+    env_cfg: ManiSkillEnvConfig
+    seconds: float = 0.0
+
+
+def load_trajectory_json(h5_path: Path) -> dict[str, Any]:
+    """The `.json` next to `h5_path` (same base name), with a clear error when missing or unreadable."""
+    json_path = h5_path.with_suffix(".json")
+    if not json_path.is_file():
+        raise ConversionError(
+            f"{json_path} not found: ManiSkill writes it next to the .h5 (env id, control mode, episodes); "
+            "pass the .h5 whose .json sits beside it."
+        )
+    try:
+        data = json.loads(json_path.read_text())
+    except json.JSONDecodeError as err:
+        raise ConversionError(f"{json_path} is not valid JSON ({err}); the file is truncated or corrupt.") from err
+    for key in ("env_info", "episodes"):
+        if key not in data or data[key] is None:
+            raise ConversionError(f"{json_path} has no '{key}'; it is not a ManiSkill trajectory json.")
+    return data
+
+
+def _file_obs_mode(meta: dict[str, Any]) -> str | None:
+    return (meta["env_info"].get("env_kwargs") or {}).get("obs_mode")
+
+
+def env_config_from_trajectory(
+    meta: dict[str, Any], obs_mode: str | None = None, privileged_state: bool = False,
+    reward_mode: str = "sparse", camera_size: tuple[int, int] | None = None,
+) -> ManiSkillEnvConfig:
+    """A `ManiSkillEnvConfig` matching the file's env (task, control mode, camera size, episode length).
+
+    `obs_mode` None: "rgb" when the file has cameras, else "state". `camera_size` (H, W) from the file when
+    None; otherwise it must equal the file's (this converter does not resize).
+    """
+    env_info = meta["env_info"]
+    env_id = env_info.get("env_id")
+    if env_id not in STATE_KEYS:
+        raise ConversionError(f"Trajectory env {env_id!r} is not supported; supported: {sorted(STATE_KEYS)}.")
+    modes = {ep.get("control_mode") for ep in meta["episodes"]}
+    modes.add((env_info.get("env_kwargs") or {}).get("control_mode"))
+    modes.discard(None)
+    if len(modes) != 1:
+        raise ConversionError(
+            f"Trajectory control mode is {'missing' if not modes else 'mixed: ' + str(sorted(modes))}; "
+            "convert files recorded with one control mode (see `control_mode` in the .json)."
+        )
+    (control_mode,) = modes
+    if control_mode not in CONTROL_MODE_ACTION_DIM:
+        raise ConversionError(
+            f"Unknown control mode {control_mode!r} in the trajectory json; supported: "
+            f"{list(CONTROL_MODE_ACTION_DIM)} (replay it into one with mani_skill.trajectory.replay_trajectory "
+            "--target-control-mode)."
+        )
+    file_mode = _file_obs_mode(meta) or ""
+    has_cams = "rgb" in file_mode.split("+")
+    if obs_mode is None:
+        obs_mode = "rgb" if has_cams else "state"
+    if obs_mode == "rgb" and not has_cams:
+        raise ConversionError(
+            f"Cameras were asked for (obs_mode='rgb') but the file was recorded with obs_mode={file_mode!r} "
+            "(no camera images); use --obs_mode=state or replay it with images (replay_trajectory --obs-mode rgb)."
+        )
+    sensor = (env_info.get("env_kwargs") or {}).get("sensor_configs") or {}
+    kwargs: dict[str, Any] = dict(
+        task=env_id,
+        obs_mode=obs_mode,
+        control_mode=control_mode,
+        reward_mode=reward_mode,
+        privileged_state=privileged_state,
+        episode_length=int(env_info.get("max_episode_steps") or 50),
+        sim_backend="cpu",
+    )
+    if camera_size is not None:
+        kwargs["camera_height"], kwargs["camera_width"] = camera_size
+    elif "width" in sensor and "height" in sensor:
+        kwargs["camera_height"], kwargs["camera_width"] = int(sensor["height"]), int(sensor["width"])
+    try:
+        return ManiSkillEnvConfig(**kwargs)
+    except ValueError as err:
+        raise ConversionError(str(err)) from err
+
+
+def _require(group: h5py.Group, path: str, traj: str, hint: str) -> h5py.Dataset | h5py.Group:
+    if path not in group:
+        raise ConversionError(f"{traj} has no '{path}' in the .h5; {hint}")
+    return group[path]
+
+
+class _Trajectory:
+    """Lazy view of one `traj_<i>` group; `validate()` checks structure and shapes without reading data."""
+
+    def __init__(self, group: h5py.Group, name: str, cfg: ManiSkillEnvConfig, reward_from_file: bool):
+        self.g, self.name, self.cfg, self.reward_from_file = group, name, cfg, reward_from_file
+
+    def validate(self) -> int:
+        """Number of transitions T; raises ConversionError on missing groups or inconsistent lengths."""
+        g, name, cfg = self.g, self.name, self.cfg
+        actions = _require(g, "actions", name, "the file is truncated or not a ManiSkill trajectory.")
+        if not isinstance(actions, h5py.Dataset) or actions.ndim != 2 or actions.shape[1] != cfg.action_dim:
+            raise ConversionError(
+                f"{name}/actions has shape {getattr(actions, 'shape', None)}, expected (T, {cfg.action_dim}) for "
+                f"control_mode={cfg.control_mode!r}; the json and h5 disagree."
+            )
+        T = actions.shape[0]
+        lengths = {"actions": T}
+        for key in ("terminated", "truncated", "success"):
+            lengths[key] = _require(g, key, name, "success/termination flags are needed for next.*").shape[0]
+        if self.reward_from_file:
+            lengths["rewards"] = _require(g, "rewards", name, "record with record_reward=True").shape[0]
+        if "fail" in g:
+            lengths["fail"] = g["fail"].shape[0]
+        obs = _require(g, "obs", name, "record the trajectory with observations (RecordEpisode obs_mode != none).")
+        for path in self._obs_paths(obs):
+            lengths[f"obs/{path}"] = obs[path].shape[0] - 1 if path else obs.shape[0] - 1
+        bad = {k: v for k, v in lengths.items() if v != T}
+        if bad:
+            raise ConversionError(
+                f"{name}: inconsistent lengths (T={T} actions, expected T+1 obs and T flags), got {bad}; "
+                "the file is truncated or corrupt."
+            )
+        for cam in cfg.cameras:
+            shape = obs[f"sensor_data/{cam}/rgb"].shape[1:]
+            if shape != (cfg.camera_height, cfg.camera_width, 3):
+                raise ConversionError(
+                    f"{name}: camera {cam} images are {shape}, expected "
+                    f"({cfg.camera_height}, {cfg.camera_width}, 3); pass the file's camera size."
+                )
+        return T
+
+    def _obs_paths(self, obs: h5py.Group | h5py.Dataset) -> list[str]:
+        """h5 paths under obs/ that the mapping reads ('' = obs itself is the flat state)."""
+        cfg, name = self.cfg, self.name
+        paths = [f"sensor_data/{cam}/rgb" for cam in cfg.cameras]
+        if paths and isinstance(obs, h5py.Dataset):
+            raise ConversionError(f"{name}/obs is a state-only vector but cameras were asked for; use --obs_mode=state.")
+        for p in paths:
+            _require(obs, p, name, "the file has no camera images for it; use --obs_mode=state.")
+        if isinstance(obs, h5py.Dataset):  # obs_mode="state": flat privileged vector (T+1, D)
+            if obs.ndim != 2 or obs.shape[1] != cfg.state_dim:
+                raise ConversionError(
+                    f"{name}/obs has shape {obs.shape}, expected (T+1, {cfg.state_dim}) (flat state of {cfg.task})."
+                )
+            return paths + [""]
+        if "state" in obs and isinstance(obs["state"], h5py.Dataset):  # obs_mode="rgb+state"
+            if obs["state"].shape[1:] != (cfg.state_dim,):
+                raise ConversionError(f"{name}/obs/state has shape {obs['state'].shape}, expected (T+1, {cfg.state_dim}).")
+            return paths + ["state"]
+        # dict observations: agent/* and extra/* entries of the privileged layout
+        needed = [k for k, _ in STATE_KEYS[cfg.task]] if self._needs_full_state() else list(PROPRIO_KEYS)
+        missing = [k for k in needed if k not in obs]
+        if missing:
+            what = "privileged state (--privileged_state / --obs_mode=state)" if self._needs_full_state() else "state"
+            raise ConversionError(
+                f"{name}/obs lacks {missing}, needed for the {what}; record with obs_mode 'state', 'rgb+state' or "
+                "'rgb+state_dict', or convert without the privileged state."
+            )
+        return paths + [k for k, _ in STATE_KEYS[cfg.task] if k in obs]
+
+    def _needs_full_state(self) -> bool:
+        return self.cfg.privileged_state or self.cfg.obs_mode == "state"
+
+    def ms_observation(self) -> dict[str, Any] | torch.Tensor:
+        """The episode's T+1 observations in the env's internal form (what `map_observation` takes)."""
+        obs, cfg = self.g["obs"], self.cfg
+        if isinstance(obs, h5py.Dataset):
+            state = obs[:]  # (T+1, D_priv)
+        elif "state" in obs and isinstance(obs["state"], h5py.Dataset):
+            state = obs["state"][:]  # (T+1, D_priv)
+        else:  # assemble the flat vector by name; entries the file lacks stay NaN (never used, see _obs_paths)
+            cols = []
+            n = obs["agent/qpos"].shape[0]
+            for key, width in STATE_KEYS[cfg.task]:
+                if key in obs:
+                    cols.append(np.asarray(obs[key][:], dtype=np.float32).reshape(n, width))  # (T+1, width)
+                else:
+                    cols.append(np.full((n, width), np.nan, dtype=np.float32))
+            state = np.concatenate(cols, axis=1)  # (T+1, D_priv)
+        state_t = torch.from_numpy(np.ascontiguousarray(state, dtype=np.float32))
+        if cfg.obs_mode == "state":
+            return state_t
+        sensors = {cam: {"rgb": torch.from_numpy(obs[f"sensor_data/{cam}/rgb"][:])} for cam in cfg.cameras}
+        return {"state": state_t, "sensor_data": sensors}  # rgb: (T+1, H, W, 3) uint8
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """next.reward (T,) float32, next.done (T,) bool, next.success (T,) bool, action (T, A) float32."""
+        g = self.g
+        success = g["success"][:].astype(bool)
+        if self.reward_from_file:
+            reward = g["rewards"][:].astype(np.float32)
+        else:  # ManiSkill's sparse reward: success - fail
+            reward = success.astype(np.float32)
+            if "fail" in g:
+                reward = reward - g["fail"][:].astype(np.float32)
+        return {
+            "action": g["actions"][:].astype(np.float32),
+            REWARD: reward,
+            DONE: g["terminated"][:].astype(bool) | g["truncated"][:].astype(bool),
+            SUCCESS: success,
+        }
+
+
+def _episode_frames(traj: _Trajectory, task: str) -> Iterator[dict[str, Any]]:
+    cfg = traj.cfg
+    mapped = map_observation(traj.ms_observation(), cfg)  # batched over the T+1 observations
+    cols = traj.columns()
+    T = cols["action"].shape[0]
+    for t in range(T):
+        frame: dict[str, Any] = {"task": task, "observation.state": mapped["agent_pos"][t]}
+        for cam in cfg.cameras:
+            frame[f"observation.images.{cam}"] = mapped["pixels"][cam][t]
+        if cfg.privileged_state:
+            frame["observation.environment_state"] = mapped["environment_state"][t]
+        frame["action"] = cols["action"][t]
+        for key in (REWARD, DONE, SUCCESS):
+            frame[key] = cols[key][t : t + 1]  # (1,)
+        yield frame
+
+
+def convert_maniskill(
+    h5_path: str | Path,
+    root: str | Path,
+    repo_id: str = "local/maniskill_demos",
+    obs_mode: str | None = None,
+    privileged_state: bool = False,
+    reward_mode: str = "sparse",
+    camera_size: tuple[int, int] | None = None,
+    use_videos: bool = True,
+    only_successful: bool = False,
+    max_episodes: int | None = None,
+    progress: bool = True,
+) -> ConvertResult:
+    """Convert one ManiSkill `.h5` (+ `.json`) into a new LeRobotDataset at `root` (must not exist).
+
+    Raises ConversionError (a ValueError) for bad input and FileExistsError when `root` exists; nothing is
+    left at `root` (or beside it) when it fails.
+    """
+    t0 = time.perf_counter()
+    h5_path, root = Path(h5_path), Path(root)
+    if root.exists():
+        raise FileExistsError(f"Output folder {root} already exists; pick another --root or remove it first.")
+    if not h5_path.is_file():
+        raise ConversionError(f"Trajectory file {h5_path} not found; pass the path of a ManiSkill .h5 file.")
+    meta = load_trajectory_json(h5_path)
+    cfg = env_config_from_trajectory(meta, obs_mode, privileged_state, reward_mode, camera_size)
+    file_reward_mode = (meta["env_info"].get("env_kwargs") or {}).get("reward_mode", "normalized_dense")
+    reward_from_file = file_reward_mode == reward_mode
+    if not reward_from_file and reward_mode != "sparse":
+        raise ConversionError(
+            f"reward_mode={reward_mode!r} needs a file recorded with it (this one used {file_reward_mode!r}); "
+            "use reward_mode='sparse' (derived from success flags) or re-record."
+        )
+    try:
+        f = h5py.File(h5_path, "r")
+    except OSError as err:
+        raise ConversionError(f"Cannot open {h5_path} as HDF5 ({err}); the file is truncated or corrupt.") from err
+    with f:
+        episodes = meta["episodes"][:max_episodes] if max_episodes is not None else meta["episodes"]
+        trajs = []
+        try:
+            for ep in episodes:
+                name = f"traj_{ep['episode_id']}"
+                if name not in f:
+                    raise ConversionError(
+                        f"{h5_path.name} has no {name} although the json lists it; the .h5 is truncated "
+                        "(recording interrupted?) or belongs to another json."
+                    )
+                traj = _Trajectory(f[name], name, cfg, reward_from_file)
+                T = traj.validate()
+                if T != ep.get("elapsed_steps", T):
+                    raise ConversionError(
+                        f"{name} has {T} steps but the json says {ep['elapsed_steps']}; the file is truncated."
+                    )
+                if only_successful and not bool(traj.g["success"][-1]):
+                    continue
+                trajs.append((traj, T))
+        except (OSError, KeyError) as err:
+            raise ConversionError(f"Reading {h5_path} failed ({err}); the file is truncated or corrupt.") from err
+        if not trajs:
+            raise ConversionError(f"No episode of {h5_path} to convert (only_successful={only_successful}).")
+        max_len = max(T for _, T in trajs)
+        num_frames = 0
+        with atomic_output_dir(root) as tmp:
+            ds = LeRobotDataset.create(
+                repo_id=repo_id,
+                fps=cfg.fps,
+                features=lerobot_features(cfg, use_videos),
+                root=tmp,
+                robot_type="panda",
+                use_videos=use_videos,
+                # Frames go straight to the encoder thread; a queue holding a whole episode never drops one.
+                streaming_encoding=use_videos and bool(cfg.cameras),
+                encoder_queue_maxsize=max_len + 1,
+            )
+            try:
+                bar = tqdm(trajs, desc="convert", unit="ep", disable=not progress)
+                for traj, _ in bar:
+                    try:
+                        for frame in _episode_frames(traj, cfg.task_description):
+                            ds.add_frame(frame)
+                            num_frames += 1
+                    except (OSError, KeyError) as err:
+                        raise ConversionError(
+                            f"Reading {traj.name} of {h5_path} failed ({err}); the file is truncated or corrupt."
+                        ) from err
+                    ds.save_episode()
+                    bar.set_postfix(frames=num_frames)
+                ds.finalize()
+            except BaseException:
+                abandon_dataset(ds)
+                raise
+            write_env_metadata(
+                tmp, env_metadata(cfg, source="convert", source_file=h5_path.name,
+                                  source_obs_mode=_file_obs_mode(meta), source_reward_mode=file_reward_mode,
+                                  source_type=meta.get("source_type"))
+            )
+    return ConvertResult(root, len(trajs), num_frames, cfg, time.perf_counter() - t0)
+
+
+
+__all__ = ["ConversionError", "ConvertResult", "convert_maniskill", "env_config_from_trajectory"]
