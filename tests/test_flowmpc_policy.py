@@ -229,3 +229,22 @@ def test_config_validation_delta_indices_and_presets(fm_dirs):
         FlowMPCConfig(device="cpu", fm_policy_path=str(fm_dirs[False] / "missing"))
     with pytest.raises(ValueError, match="planning horizon"):
         FlowMPCPolicy(small_cfg(fm_dirs[False], horizon=6))  # FM chunks have 4 steps
+
+
+def test_forward_maps_done_and_padding_to_the_world_model(fm_dirs):
+    policy = FlowMPCPolicy(small_cfg(fm_dirs[False], world_model="latent", horizon=2))
+    batch = make_batch(2, with_camera=False)
+    batch["observation.state_is_pad"][2, 2] = True  # sample 2: the episode ends after step 1
+    batch["action_is_pad"][3, 1] = True  # sample 3: the second action is padding
+    seen = {}
+
+    def capture(x, action, reward, done, valid, next_valid):
+        seen.update(x=x, reward=reward, done=done, valid=valid, next_valid=next_valid)
+        return x.sum() * 0, {}
+
+    policy.world_model.loss = capture
+    policy.forward(batch)
+    assert seen["x"].shape == (B, 3, D_S) and seen["reward"].shape == (B, 2)
+    assert seen["done"].tolist() == [[False, False], [True, False], [False, False], [False, False]]
+    assert seen["next_valid"].tolist() == [[True, True], [True, True], [True, False], [True, True]]
+    assert seen["valid"].tolist() == [[True, True], [True, True], [True, True], [True, False]]

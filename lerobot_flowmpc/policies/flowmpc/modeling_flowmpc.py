@@ -217,6 +217,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
         state = frame[OBS_STATE][:, 0]
         x = state if z_viz is None else torch.cat([state, z_viz[:, 0].to(state.dtype)], -1)  # (B, Dx)
 
+        if self._prev_mean is not None and self._prev_mean.shape[0] != x.shape[0]:
+            self._prev_mean = None  # the number of envs changed: no warm start
         gen = self._get_generator()
         proposals = None
         k_pi = self.config.effective_num_fm_samples
