@@ -248,3 +248,26 @@ def test_forward_maps_done_and_padding_to_the_world_model(fm_dirs):
     assert seen["done"].tolist() == [[False, False], [True, False], [False, False], [False, False]]
     assert seen["next_valid"].tolist() == [[True, True], [True, True], [True, False], [True, True]]
     assert seen["valid"].tolist() == [[True, True], [True, True], [True, True], [True, False]]
+
+
+@pytest.mark.parametrize(
+    "name,expected",
+    [
+        ("flowmpc_pickcube_paper.json", ("state", 1, 512, 24)),
+        ("flowmpc_picksingleycb_paper.json", ("latent", 3, 384, 24)),
+        ("flowmpc_pickcube_cpu.json", ("state", 1, 256, 24)),
+    ],
+)
+def test_config_files_parse_as_lerobot_train_configs(name, expected):
+    from pathlib import Path
+
+    import draccus
+
+    from lerobot.configs.train import TrainPipelineConfig
+
+    path = Path(__file__).resolve().parents[1] / "configs" / name
+    with draccus.config_type("json"):
+        cfg = draccus.parse(TrainPipelineConfig, str(path), args=["--policy.device=cpu"])
+    pol = cfg.policy
+    assert isinstance(pol, FlowMPCConfig)
+    assert (pol.world_model, pol.horizon, pol.hidden_dim, pol.num_fm_samples) == expected
