@@ -8,11 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from fm_tiny_dataset import make_tiny_dataset
+from lerobot_flowmpc.datasets.collect import collect_demos
+from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-# PickCube-v1 observation.state sizes: flat privileged state (obs_mode=state), proprio (obs_mode=rgb).
-STATE_DIM = {"state": 42, "rgb": 29}
 IMG = 32
 TINY_POLICY = [
     "--policy.type=flow_matching",
@@ -27,6 +26,14 @@ TINY_POLICY = [
     "--policy.spatial_softmax_num_keypoints=4",
     "--policy.crop_shape=[28,28]",
 ]
+
+
+def collect(root: Path, obs_mode: str, episodes: int = 2, length: int = 8) -> None:
+    """Tiny PickCube dataset recorded by the project's collection code (scripted expert)."""
+    env_cfg = ManiSkillEnvConfig(
+        obs_mode=obs_mode, camera_width=IMG, camera_height=IMG, episode_length=length, sim_backend="cpu"
+    )
+    collect_demos(env_cfg, root, episodes, repo_id="local/fm_tiny", expert="scripted", seed=0, progress=False)
 
 
 def run(module: str, *args: str) -> subprocess.CompletedProcess:
@@ -71,7 +78,7 @@ def training_step(out: Path) -> int:
 def test_lerobot_train_resume_and_eval(tmp_path, obs_mode):
     with_camera = obs_mode == "rgb"
     root = tmp_path / "data"
-    make_tiny_dataset(root, with_camera=with_camera, state_dim=STATE_DIM[obs_mode], image_size=IMG)
+    collect(root, obs_mode)
     out = tmp_path / "train"
     proc = train(root, out, 2)
     check(proc)
@@ -101,13 +108,17 @@ def test_feature_mismatch_fails_before_training(tmp_path):
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy
 
+    from lerobot_flowmpc.datasets.common import lerobot_features
     from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 
-    root = tmp_path / "data"
-    make_tiny_dataset(root, with_camera=True, image_size=IMG, n_episodes=1, episode_len=4)
-    meta = LeRobotDatasetMetadata("local/fm_tiny", root=root)
+    env_cfg = ManiSkillEnvConfig(obs_mode="rgb", camera_width=IMG, camera_height=IMG)
+    features = lerobot_features(env_cfg)
+    meta = LeRobotDatasetMetadata.create("local/fm_tiny", fps=20, features=features, root=tmp_path / "a")
     with pytest.raises(ValueError, match="Camera mismatch.*hand_camera.*base_camera"):
         make_policy(FlowMatchingConfig(device="cpu", camera_names=["hand_camera"]), ds_meta=meta)
-    meta.info.features.pop("action")
-    with pytest.raises(ValueError, match="needs an 'action' feature"):
-        make_policy(FlowMatchingConfig(device="cpu"), ds_meta=meta)
+    make_policy(FlowMatchingConfig(device="cpu", camera_names=["base_camera"], down_dims=(16, 32)), ds_meta=meta)
+    for missing, message in (("action", "needs an 'action' feature"), ("observation.state", "observation.state")):
+        feats = {k: v for k, v in features.items() if k != missing}
+        meta = LeRobotDatasetMetadata.create("local/fm_tiny", fps=20, features=feats, root=tmp_path / missing)
+        with pytest.raises(ValueError, match=message):
+            make_policy(FlowMatchingConfig(device="cpu", down_dims=(16, 32)), ds_meta=meta)
