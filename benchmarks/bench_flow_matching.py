@@ -177,8 +177,9 @@ def main() -> None:
     torch.manual_seed(0)
     fm = make_fm(args)
     n_params = sum(p.numel() for p in fm.parameters())
+    chunk, props = fm_latencies(fm, obs, args)
     rows[f"flow_matching (Euler {args.fm_steps})"] = {
-        "train": train_throughput(fm, batch, args), **dict(zip(("chunk", "props"), fm_latencies(fm, obs, args)))
+        "train": train_throughput(fm, batch, args), "chunk": chunk, "props": props
     }
     try:
         import diffusers  # noqa: F401
@@ -189,14 +190,12 @@ def main() -> None:
         ddim = make_diffusion(args, "DDIM", args.fm_steps)
         n_params_diff = sum(p.numel() for p in ddim.parameters())
         train = train_throughput(ddim, batch, args)  # training does not depend on the sampler
-        rows[f"diffusion (DDIM {args.fm_steps})"] = {
-            "train": train, **dict(zip(("chunk", "props"), diffusion_latencies(ddim, obs, args, args.infer_iters)))
-        }
+        chunk, props = diffusion_latencies(ddim, obs, args, args.infer_iters)
+        rows[f"diffusion (DDIM {args.fm_steps})"] = {"train": train, "chunk": chunk, "props": props}
         ddpm = make_diffusion(args, "DDPM", None)
         ddpm.load_state_dict(ddim.state_dict())
-        rows["diffusion (DDPM 100)"] = {
-            "train": train, **dict(zip(("chunk", "props"), diffusion_latencies(ddpm, obs, args, args.ddpm_iters)))
-        }
+        chunk, props = diffusion_latencies(ddpm, obs, args, args.ddpm_iters)
+        rows["diffusion (DDPM 100)"] = {"train": train, "chunk": chunk, "props": props}
         print(f"parameters: flow_matching {n_params / 1e6:.2f} M, diffusion {n_params_diff / 1e6:.2f} M")
 
     print(
@@ -205,8 +204,11 @@ def main() -> None:
         f"n_obs_steps={args.n_obs_steps} proposals={args.num_samples}"
     )
     fm_row = next(iter(rows.values()))
-    header = (f"{'policy':<26}{'train samples/s':>16}{'ms / chunk':>12}{'ms / ' + str(args.num_samples) + ' props':>16}"
-              f"{'train x':>9}{'chunk x':>9}{'props x':>9}")
+    props_col = f"ms / {args.num_samples} props"
+    header = (
+        f"{'policy':<26}{'train samples/s':>16}{'ms / chunk':>12}{props_col:>16}"
+        f"{'train x':>9}{'chunk x':>9}{'props x':>9}"
+    )
     print(header)
     print("-" * len(header))
     for name, r in rows.items():
@@ -215,7 +217,7 @@ def main() -> None:
             f"{fm_row['train'] / r['train']:>9.2f}{r['chunk'] / fm_row['chunk']:>9.2f}"
             f"{r['props'] / fm_row['props']:>9.2f}"
         )
-    print("x columns: flow_matching's speed-up over that row (throughput ratio FM/row, latency ratio row/FM).")
+    print("x columns: flow_matching's speed-up over that row (FM/row for throughput, row/FM for latency).")
 
 
 if __name__ == "__main__":

@@ -116,8 +116,10 @@ def test_feature_mismatch_fails_before_training(tmp_path):
     meta = LeRobotDatasetMetadata.create("local/fm_tiny", fps=20, features=features, root=tmp_path / "a")
     with pytest.raises(ValueError, match="Camera mismatch.*hand_camera.*base_camera"):
         make_policy(FlowMatchingConfig(device="cpu", camera_names=["hand_camera"]), ds_meta=meta)
-    make_policy(FlowMatchingConfig(device="cpu", camera_names=["base_camera"], down_dims=(16, 32)), ds_meta=meta)
-    for missing, message in (("action", "needs an 'action' feature"), ("observation.state", "observation.state")):
+    ok = FlowMatchingConfig(device="cpu", camera_names=["base_camera"], down_dims=(16, 32))
+    make_policy(ok, ds_meta=meta)
+    cases = (("action", "needs an 'action' feature"), ("observation.state", "observation.state"))
+    for missing, message in cases:
         feats = {k: v for k, v in features.items() if k != missing}
         meta = LeRobotDatasetMetadata.create("local/fm_tiny", fps=20, features=feats, root=tmp_path / missing)
         with pytest.raises(ValueError, match=message):

@@ -1,8 +1,8 @@
 """Configuration of the Flow Matching (FM) policy, ``--policy.type=flow_matching``.
 
-Defaults are GPU-sized and follow the Diffusion Policy recipe the paper builds on (ResNet18 visual encoder with
-spatial softmax, 1D temporal U-Net with down_dims 256/512/1024). ``configs/fm_pickcube_cpu.json`` holds a small
-preset for CPU training.
+Defaults are GPU-sized and follow the Diffusion Policy recipe the paper builds on (ResNet18 visual encoder
+with spatial softmax, 1D temporal U-Net with down_dims 256/512/1024). ``configs/fm_pickcube_*_cpu.json`` hold
+small presets for CPU training (see ``configs/fm_pickcube_cpu.md``).
 """
 
 from dataclasses import dataclass, field
@@ -199,11 +199,14 @@ class FlowMatchingConfig(PreTrainedConfig):
                 f"features: {sorted(self.output_features or {})}); record actions under the key 'action'."
             )
         if len(self.action_feature.shape) != 1:
-            raise ValueError(f"'action' must be a 1-D vector per step, got shape {self.action_feature.shape}.")
+            raise ValueError(
+                f"'action' must be a 1-D vector per step, got shape {self.action_feature.shape}."
+            )
         if self.robot_state_feature is None:
             raise ValueError(
                 "The flow_matching policy needs an 'observation.state' feature, but the inputs are "
-                f"{sorted(self.input_features or {})}; record the proprioceptive state as 'observation.state'."
+                f"{sorted(self.input_features or {})}; record the proprioceptive state as "
+                "'observation.state'."
             )
         images = self.image_features
         if self.camera_names is not None:
@@ -211,15 +214,16 @@ class FlowMatchingConfig(PreTrainedConfig):
             if set(images) != expected:
                 raise ValueError(
                     f"Camera mismatch: the policy expects {sorted(expected)} (camera_names="
-                    f"{self.camera_names}) but the dataset provides {sorted(images)}; record the env's cameras "
-                    "or set --policy.camera_names (or --rename_map) to match."
+                    f"{self.camera_names}) but the dataset provides {sorted(images)}; record the env's "
+                    "cameras or set --policy.camera_names (or --rename_map) to match."
                 )
         if images:
             first_key, first = next(iter(images.items()))
             for key, ft in images.items():
                 if ft.shape != first.shape:
                     raise ValueError(
-                        f"All cameras must have one shape: {key} is {ft.shape} but {first_key} is {first.shape}."
+                        f"All cameras must have one shape: {key} is {ft.shape} but {first_key} is "
+                        f"{first.shape}."
                     )
             if len(first.shape) != 3:
                 raise ValueError(f"Images must be (C, H, W), got {first.shape} for {first_key}.")
@@ -227,8 +231,8 @@ class FlowMatchingConfig(PreTrainedConfig):
                 h, w = self.resize_shape if self.resize_shape is not None else first.shape[1:]
                 if self.crop_shape[0] > h or self.crop_shape[1] > w:
                     raise ValueError(
-                        f"crop_shape={self.crop_shape} does not fit in the (resized) images of size {(h, w)}; "
-                        "choose a smaller crop_shape."
+                        f"crop_shape={self.crop_shape} does not fit in the (resized) images of size "
+                        f"{(h, w)}; choose a smaller crop_shape."
                     )
 
     @property

@@ -52,7 +52,9 @@ class SmallConvRgbEncoder(nn.Module):
         if config.crop_shape is not None:
             self.center_crop = torchvision.transforms.CenterCrop(config.crop_shape)
             self.random_crop = (
-                torchvision.transforms.RandomCrop(config.crop_shape) if config.crop_is_random else self.center_crop
+                torchvision.transforms.RandomCrop(config.crop_shape)
+                if config.crop_is_random
+                else self.center_crop
             )
         channels, height, width = next(iter(config.image_features.values())).shape
         if config.crop_shape is not None:
@@ -63,7 +65,8 @@ class SmallConvRgbEncoder(nn.Module):
         in_ch = channels
         for i, out_ch in enumerate(config.small_conv_channels):
             stride = 2 if i < 2 else 1
-            layers += [nn.Conv2d(in_ch, out_ch, 3, stride=stride, padding=1), nn.GroupNorm(1, out_ch), nn.Mish()]
+            conv = nn.Conv2d(in_ch, out_ch, 3, stride=stride, padding=1)
+            layers += [conv, nn.GroupNorm(1, out_ch), nn.Mish()]
             in_ch = out_ch
         self.backbone = nn.Sequential(*layers)
         with torch.no_grad():
@@ -177,7 +180,9 @@ class FlowMatchingPolicy(PreTrainedPolicy):
         self, batch: dict[str, Tensor], reduction: str = "mean", generator: torch.Generator | None = None
     ) -> tuple[Tensor, dict]:
         """Flow-matching loss on a training batch (state (B, T, D_s), images (B, T, C, H, W), action
-        (B, horizon, A), action_is_pad (B, horizon)). ``reduction``: "mean" (scalar) or "none" (per sample)."""
+        (B, horizon, A), action_is_pad (B, horizon)).
+
+        ``reduction``: "mean" (scalar) or "none" (per sample, for LeRobot's sample weighting)."""
         if reduction not in ("mean", "none"):
             raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}.")
         for key in (OBS_STATE, ACTION):
