@@ -7,7 +7,7 @@ import subprocess
 import sys
 import time
 
-from flowmpc_helpers import save_fm_checkpoint, write_dataset
+from flowmpc_fixtures import save_fm_checkpoint, write_dataset
 
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 

@@ -10,7 +10,7 @@ from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
 from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy, check_dataset_features
 from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors
 
-from flowmpc_helpers import ACT, ACTION_DIM, CAM, IMG, STATE, fake_stats, save_fm_checkpoint
+from flowmpc_fixtures import ACT, ACTION_DIM, CAM, IMG, STATE, fake_stats, save_fm_checkpoint
 
 D_S, B = 7, 4
 
