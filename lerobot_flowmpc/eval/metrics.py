@@ -1,0 +1,136 @@
+"""The paper's success metrics with 95% confidence intervals.
+
+- anytime success: the episode reached ``success`` at any step (ManiSkill's ``success_once``);
+- end success: ``success`` holds at the episode's last step (ManiSkill's ``success_at_end``).
+
+Confidence intervals are Wilson score intervals (Wilson, 1927). We use Wilson rather than the normal
+(Wald) interval because success rates here sit near 0 or 1 (the paper reports 93-99%), where the Wald
+interval collapses to zero width and leaves [0, 1]; Wilson stays inside [0, 1], has non-zero width at
+k = 0 and k = n, and its coverage is close to nominal without Clopper-Pearson's over-conservatism.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass
+from statistics import NormalDist
+
+import numpy as np
+import torch
+
+CONFIDENCE = 0.95
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """Outcome of one evaluation episode."""
+
+    seed: int | None  # env seed of the episode (None when unseeded)
+    anytime: bool  # success at any step of the episode
+    end: bool  # success at the episode's last step
+    sum_reward: float  # undiscounted return
+    length: int  # number of env steps taken (up to and including the first done)
+
+
+def wilson_interval(successes: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion ``successes / n``.
+
+    The bounds are the two roots p of ``(p_hat - p)^2 = z^2 p (1 - p) / n``.
+    """
+    if n <= 0:
+        raise ValueError(f"wilson_interval needs n >= 1 episodes, got n={n}")
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be in [0, n={n}], got {successes}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    z = NormalDist().inv_cdf(0.5 + confidence / 2.0)
+    p_hat = successes / n
+    denom = 1.0 + z * z / n
+    center = (p_hat + z * z / (2.0 * n)) / denom
+    half = z / denom * math.sqrt(p_hat * (1.0 - p_hat) / n + z * z / (4.0 * n * n))
+    # At k = 0 (k = n) the lower (upper) root is exactly 0 (1); set it so round-off cannot move it.
+    low = 0.0 if successes == 0 else max(0.0, center - half)
+    high = 1.0 if successes == n else min(1.0, center + half)
+    return low, high
+
+
+def episodes_from_rollout(rollout_data: dict, seeds: Sequence[int | None] | None = None) -> list[EpisodeResult]:
+    """Per-episode results from the dict returned by ``lerobot.scripts.lerobot_eval.rollout``.
+
+    ``rollout_data["success"]`` and ``["done"]`` are (B, T) per-step tensors (``done`` cumulative); steps
+    after an episode's first done are ignored (the vector env keeps stepping until all envs are done).
+    """
+    success = torch.as_tensor(rollout_data["success"]).bool()  # (B, T)
+    done = torch.as_tensor(rollout_data["done"]).bool()  # (B, T)
+    reward = torch.as_tensor(rollout_data["reward"]).double()  # (B, T)
+    if success.shape != done.shape or success.ndim != 2:
+        raise ValueError(
+            f"rollout 'success' and 'done' must both be (batch, steps), got {tuple(success.shape)} "
+            f"and {tuple(done.shape)}"
+        )
+    batch, steps = success.shape
+    if seeds is not None and len(seeds) != batch:
+        raise ValueError(f"got {len(seeds)} seeds for a rollout batch of {batch} episodes")
+    # First done step per episode; an episode that never reports done ends at the last recorded step.
+    any_done = done.any(dim=1)  # (B,)
+    last = torch.where(any_done, done.int().argmax(dim=1), torch.full((batch,), steps - 1))  # (B,)
+    valid = torch.arange(steps)[None, :] <= last[:, None]  # (B, T)
+    anytime = (success & valid).any(dim=1)  # (B,)
+    end = success.gather(1, last[:, None]).squeeze(1)  # (B,)
+    sum_reward = (reward * valid).sum(dim=1)  # (B,)
+    return [
+        EpisodeResult(
+            seed=None if seeds is None or seeds[i] is None else int(seeds[i]),
+            anytime=bool(anytime[i]),
+            end=bool(end[i]),
+            sum_reward=float(sum_reward[i]),
+            length=int(last[i]) + 1,
+        )
+        for i in range(batch)
+    ]
+
+
+def rate_with_ci(flags: Iterable[bool], confidence: float = CONFIDENCE) -> dict:
+    """Success rate of boolean ``flags`` with its Wilson interval."""
+    flags = [bool(f) for f in flags]
+    k, n = sum(flags), len(flags)
+    low, high = wilson_interval(k, n, confidence)
+    return {"rate": k / n, "ci_low": low, "ci_high": high, "successes": k, "n": n}
+
+
+def aggregate(episodes: Sequence[EpisodeResult], confidence: float = CONFIDENCE) -> dict:
+    """Anytime and end success (with Wilson CIs) and mean return over one checkpoint's episodes."""
+    if len(episodes) == 0:
+        raise ValueError("aggregate needs at least one episode result")
+    return {
+        "n_episodes": len(episodes),
+        "confidence": confidence,
+        "anytime": rate_with_ci((e.anytime for e in episodes), confidence),
+        "end": rate_with_ci((e.end for e in episodes), confidence),
+        "avg_sum_reward": float(np.mean([e.sum_reward for e in episodes])),
+        "seeds": [e.seed for e in episodes],
+    }
+
+
+def episodes_to_json(episodes: Sequence[EpisodeResult]) -> list[dict]:
+    """Episode results as JSON-ready dicts."""
+    return [asdict(e) for e in episodes]
+
+
+def _fmt(metric: dict) -> str:
+    return f"{100 * metric['rate']:.1f} [{100 * metric['ci_low']:.1f}, {100 * metric['ci_high']:.1f}]"
+
+
+def markdown_table(results: dict[str, dict]) -> str:
+    """Markdown table of ``{label: aggregate(...)}``: end and anytime success in % with 95% CIs."""
+    lines = [
+        "| policy | episodes | end success % [95% CI] | anytime success % [95% CI] | avg return |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for label, agg in results.items():
+        lines.append(
+            f"| {label} | {agg['n_episodes']} | {_fmt(agg['end'])} | {_fmt(agg['anytime'])} "
+            f"| {agg['avg_sum_reward']:.2f} |"
+        )
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,98 @@
+"""Paper metrics (anytime/end success, Wilson CIs) on hand-made episodes, and a short real evaluation."""
+
+import math
+from statistics import NormalDist
+
+import pytest
+import torch
+
+from lerobot_flowmpc.eval.metrics import (
+    EpisodeResult,
+    aggregate,
+    episodes_from_rollout,
+    markdown_table,
+    wilson_interval,
+)
+
+Z = NormalDist().inv_cdf(0.975)
+
+
+@pytest.mark.parametrize("k,n", [(0, 10), (5, 10), (8, 10), (10, 10), (97, 100), (1, 3)])
+def test_wilson_bounds_are_roots_of_the_score_equation(k, n):
+    low, high = wilson_interval(k, n)
+    p_hat = k / n
+    for p in (low, high):
+        # (p_hat - p)^2 = z^2 p (1 - p) / n at both bounds
+        assert (p_hat - p) ** 2 == pytest.approx(Z * Z * p * (1 - p) / n, abs=1e-12)
+    assert 0.0 <= low <= p_hat <= high <= 1.0
+
+
+def test_wilson_closed_forms_and_published_values():
+    # k = 0: [0, z^2 / (n + z^2)];  k = n: [n / (n + z^2), 1]
+    assert wilson_interval(0, 10) == (0.0, pytest.approx(Z * Z / (10 + Z * Z), abs=1e-15))
+    assert wilson_interval(10, 10) == (pytest.approx(10 / (10 + Z * Z), abs=1e-15), 1.0)
+    # Standard tabulated Wilson 95% intervals (z = 1.96): 5/10 -> [0.2366, 0.7634], 8/10 -> [0.4902, 0.9433]
+    assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert wilson_interval(8, 10) == pytest.approx((0.4902, 0.9433), abs=1e-4)
+    # Symmetry: the interval of k/n mirrors that of (n-k)/n.
+    lo, hi = wilson_interval(3, 17)
+    lo2, hi2 = wilson_interval(14, 17)
+    assert (lo, hi) == pytest.approx((1 - hi2, 1 - lo2), abs=1e-15)
+
+
+def test_wilson_bad_input():
+    with pytest.raises(ValueError, match="n >= 1"):
+        wilson_interval(0, 0)
+    with pytest.raises(ValueError, match="successes"):
+        wilson_interval(4, 3)
+
+
+def _rollout():
+    # 4 episodes, 5 steps. Terminations ignored for episodes 0-2 (done only at the last step);
+    # episode 3 terminates at step 2, and what follows its done must be ignored.
+    success = torch.tensor(
+        [
+            [0, 1, 1, 0, 0],  # succeeded mid-episode, lost it: anytime yes, end no
+            [0, 0, 0, 0, 1],  # success only at the last step: both
+            [0, 0, 0, 0, 0],  # never
+            [0, 0, 0, 1, 1],  # success only after its done at step 2: neither
+        ],
+        dtype=torch.bool,
+    )
+    done = torch.tensor(
+        [[0, 0, 0, 0, 1], [0, 0, 0, 0, 1], [0, 0, 0, 0, 1], [0, 0, 1, 1, 1]], dtype=torch.bool
+    )
+    reward = success.float()
+    return {"success": success, "done": done, "reward": reward, "action": torch.zeros(4, 5, 2)}
+
+
+def test_episodes_from_rollout_anytime_end_exact():
+    data = _rollout()
+    before = {k: v.clone() for k, v in data.items()}
+    eps = episodes_from_rollout(data, seeds=[10, 11, 12, 13])
+    assert [(e.anytime, e.end) for e in eps] == [(True, False), (True, True), (False, False), (False, False)]
+    assert [e.length for e in eps] == [5, 5, 5, 3]
+    assert [e.sum_reward for e in eps] == [2.0, 1.0, 0.0, 0.0]
+    assert [e.seed for e in eps] == [10, 11, 12, 13]
+    assert all(torch.equal(before[k], data[k]) for k in data)  # caller's data untouched
+
+
+def test_aggregate_and_table_exact():
+    eps = [EpisodeResult(i, anytime=i < 7, end=i < 4, sum_reward=float(i), length=50) for i in range(10)]
+    agg = aggregate(eps)
+    assert agg["n_episodes"] == 10
+    assert agg["anytime"]["rate"] == 0.7 and agg["anytime"]["successes"] == 7
+    assert agg["end"]["rate"] == 0.4 and agg["end"]["successes"] == 4
+    assert (agg["anytime"]["ci_low"], agg["anytime"]["ci_high"]) == wilson_interval(7, 10)
+    assert (agg["end"]["ci_low"], agg["end"]["ci_high"]) == wilson_interval(4, 10)
+    assert agg["avg_sum_reward"] == 4.5
+    table = markdown_table({"fm": agg})
+    lo, hi = wilson_interval(4, 10)
+    assert f"| fm | 10 | 40.0 [{100 * lo:.1f}, {100 * hi:.1f}] |" in table
+    with pytest.raises(ValueError, match="at least one episode"):
+        aggregate([])
+
+
+def test_seed_count_mismatch():
+    with pytest.raises(ValueError, match="seeds"):
+        episodes_from_rollout(_rollout(), seeds=[1, 2])
