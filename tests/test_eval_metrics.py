@@ -96,3 +96,81 @@ def test_aggregate_and_table_exact():
 def test_seed_count_mismatch():
     with pytest.raises(ValueError, match="seeds"):
         episodes_from_rollout(_rollout(), seeds=[1, 2])
+
+
+def _save_random_act_checkpoint(out_dir, env_cfg, seed):
+    """An untrained (but real, LeRobot-format) ACT checkpoint: any LeRobot policy type must evaluate."""
+    from lerobot.policies import make_policy, make_pre_post_processors
+    from lerobot.policies.act.configuration_act import ACTConfig
+
+    torch.manual_seed(seed)
+    cfg = ACTConfig(dim_model=32, n_heads=2, dim_feedforward=64, n_encoder_layers=1, n_decoder_layers=1,
+                    chunk_size=5, n_action_steps=5, use_vae=False, device="cpu", push_to_hub=False)
+    policy = make_policy(cfg, env_cfg=env_cfg)
+    d_s, d_a = env_cfg.agent_pos_dim, env_cfg.action_dim
+    stats = {
+        "observation.state": {"mean": torch.zeros(d_s), "std": torch.ones(d_s)},
+        "observation.environment_state": {"mean": torch.zeros(d_s), "std": torch.ones(d_s)},
+        "action": {"mean": torch.zeros(d_a), "std": torch.ones(d_a)},
+    }
+    pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
+    for obj in (policy, pre, post):
+        obj.save_pretrained(out_dir)
+
+
+def test_real_evaluation_of_two_checkpoints_and_curves(tmp_path):
+    """flowmpc-eval on real ManiSkill (CPU): two checkpoints + a checkpoints/ curve -> JSON, table, PNGs."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
+
+    env_cfg = ManiSkillEnvConfig(obs_mode="state", privileged_state=True, episode_length=8, sim_backend="cpu")
+    a, b = tmp_path / "a", tmp_path / "b"
+    _save_random_act_checkpoint(a, env_cfg, 0)
+    _save_random_act_checkpoint(b, env_cfg, 1)
+    train = tmp_path / "train_run"
+    for step, src in ((100, a), (200, b)):
+        (train / "checkpoints" / f"{step:06d}").mkdir(parents=True)
+        os.symlink(src, train / "checkpoints" / f"{step:06d}" / "pretrained_model")
+    os.symlink("000200", train / "checkpoints" / "last")  # lerobot-train's link must be skipped
+    out = tmp_path / "eval"
+    cmd = [
+        sys.executable, "-m", "lerobot_flowmpc.eval.evaluate",
+        "--env.type=maniskill", "--env.obs_mode=state", "--env.privileged_state=true",
+        "--env.episode_length=8", "--env.sim_backend=cpu",
+        f"--policy.path={a}", "--label=A", f"--policy.path={b}", "--label=B",
+        f"--train_dir={train}", "--n_episodes=3", "--batch_size=2", "--seed=7", f"--output_dir={out}",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "comparison.png", "curves.json", "curves.png", "results.json", "results.md"
+    ]
+    for png in ("comparison.png", "curves.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    res = json.loads((out / "results.json").read_text())["results"]
+    assert list(res) == ["A", "B"]
+    for agg in res.values():
+        eps = agg["episodes"]
+        assert [e["seed"] for e in eps] == [7, 8, 9]  # same fixed seeds for every checkpoint
+        assert all(e["length"] == 8 for e in eps)  # terminations ignored: full-length episodes
+        for metric in ("anytime", "end"):
+            k = sum(e[metric] for e in eps)
+            assert agg[metric]["successes"] == k
+            assert (agg[metric]["ci_low"], agg[metric]["ci_high"]) == pytest.approx(wilson_interval(k, 3))
+        assert all(e["anytime"] or not e["end"] for e in eps)  # end success implies anytime success
+    md = (out / "results.md").read_text()
+    assert "| A | 3 |" in md and "| B | 3 |" in md and "train_run @ 100" in md and "train_run @ 200" in md
+    curves = json.loads((out / "curves.json").read_text())
+    assert [p["step"] for p in curves["train_run"]] == [100, 200]
+    # Refuses to overwrite results it already wrote, and leaves them intact.
+    from lerobot_flowmpc.eval.evaluate import write_outputs
+
+    before = (out / "results.json").read_bytes()
+    with pytest.raises(SystemExit, match="not empty"):
+        write_outputs(out, {}, None, {})
+    assert (out / "results.json").read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".eval.tmp")] == []
