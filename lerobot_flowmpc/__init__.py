@@ -8,5 +8,6 @@ Importing this package registers, with LeRobot's config registries:
 
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
+from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
 
-__all__ = ["FlowMatchingConfig", "ManiSkillEnvConfig"]
+__all__ = ["FlowMPCConfig", "FlowMatchingConfig", "ManiSkillEnvConfig"]
