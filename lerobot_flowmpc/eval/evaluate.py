@@ -266,6 +266,7 @@ def write_outputs(
         raise SystemExit(f"output_dir {output_dir} exists and is not empty: pass a new --output_dir")
     output_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{output_dir.name}.tmp-", dir=output_dir.parent))
+    tmp.chmod(0o755)
     try:
         md = []
         if results:
