@@ -1,0 +1,148 @@
+"""Online training: replay == LeRobotDataset sampling, a real short run, kill + resume, lerobot-eval load."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from online_fixtures import EPISODE_LENGTH, TINY_FLOWMPC, make_env_dataset, make_fm_checkpoint
+
+from lerobot_flowmpc.online.replay import ReplayBuffer, replay_from_dataset
+
+ENV_ARGS = ["--env.type=maniskill", "--env.obs_mode=state", f"--env.episode_length={EPISODE_LENGTH}",
+            "--env.sim_backend=cpu", "--env.render=false"]
+SUBPROCESS_ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("online")
+    ds = make_env_dataset(root / "ds", n_episodes=2)
+    fm = make_fm_checkpoint(root / "fm", ds)
+    return {"root": root, "ds": ds, "fm": fm}
+
+
+def test_replay_samples_like_lerobot_dataset(tiny):
+    """Same frames, same pad masks as LeRobotDataset(delta_timestamps) for every index."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    src = tiny["ds"]
+    keys = ["observation.state", "action", "next.reward", "next.done", "next.success"]
+    obs_d, act_d, rew_d = [-1, 0, 1], [0, 1], [0, 1]
+    fps = src.meta.fps
+    ds = LeRobotDataset(src.repo_id, root=src.root, delta_timestamps={
+        "observation.state": [d / fps for d in obs_d], "action": [d / fps for d in act_d],
+        "next.reward": [d / fps for d in rew_d]})
+    replay = replay_from_dataset(src, keys)
+    assert len(replay) == len(ds) == 2 * EPISODE_LENGTH and replay.n_expert_frames == len(ds)
+    idx = np.arange(len(ds))
+    got = replay.gather(idx, obs_d, act_d, rew_d)
+    for i in idx:
+        item = ds[int(i)]
+        for key in ("observation.state", "action"):
+            assert torch.equal(got[key][i], item[key])
+            assert torch.equal(got[f"{key}_is_pad"][i], item[f"{key}_is_pad"])
+        assert torch.equal(got["next.reward"][i], item["next.reward"].reshape(-1))
+        assert torch.equal(got["next.reward_is_pad"][i], item["next.reward_is_pad"])
+        assert bool(got["next.done"][i]) == bool(item["next.done"])
+    # expert/online mixing: exactly round(fraction * B) samples from the expert frames
+    online = {k: replay.column(k)[:EPISODE_LENGTH] for k in keys}
+    replay.add_episode(online)
+    ix = replay._sample_indices(64, torch.Generator().manual_seed(0), expert_fraction=0.25)
+    assert (ix < replay.n_expert_frames).sum() == 16 and (ix >= replay.n_expert_frames).sum() == 48
+    with pytest.raises(ValueError, match="before online"):
+        replay.add_episode(online, expert=True)
+    # save/load round trip is exact
+    replay.save(tiny["root"] / "rb")
+    back = ReplayBuffer.load(tiny["root"] / "rb")
+    assert back.episode_bounds == replay.episode_bounds and back.n_expert_frames == replay.n_expert_frames
+    for k in keys:
+        assert np.array_equal(back.column(k), replay.column(k))
+
+
+def _train_cmd(tiny, out, *extra):
+    return [sys.executable, "-m", "lerobot_flowmpc.online.train_online",
+            f"--dataset.repo_id={tiny['ds'].repo_id}", f"--dataset.root={tiny['ds'].root}",
+            *TINY_FLOWMPC, f"--policy.fm_policy_path={tiny['fm']}", *ENV_ARGS,
+            "--batch_size=8", f"--save_freq={EPISODE_LENGTH}", "--eval_freq=-1", f"--output_dir={out}", *extra]
+
+
+def _online_state(ckpt: Path) -> dict:
+    return json.loads((ckpt / "training_state" / "online_state.json").read_text())
+
+
+def _replay_meta(ckpt: Path) -> dict:
+    return json.loads((ckpt / "training_state" / "replay.json").read_text())
+
+
+def test_online_kill_resume_and_lerobot_eval(tiny):
+    out = tiny["root"] / "run"
+    last = out / "checkpoints" / "last"
+    # 1) A long run, killed (SIGKILL) as soon as its first checkpoint exists.
+    proc = subprocess.Popen(_train_cmd(tiny, out, "--online_steps=100000"), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=SUBPROCESS_ENV, start_new_session=True)
+    deadline = time.time() + 150
+    while not last.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    first_out = proc.communicate()[0]
+    assert last.exists(), first_out[-3000:]
+    state = _online_state(last)
+    meta = _replay_meta(last)
+    killed_at = last.resolve()
+    n_expert = 2 * EPISODE_LENGTH
+    assert state["env_steps"] >= EPISODE_LENGTH and state["env_steps"] % EPISODE_LENGTH == 0
+    # the replay holds the expert transitions plus exactly the collected ones
+    assert meta["n_expert_frames"] == n_expert and meta["n_frames"] == n_expert + state["env_steps"]
+    assert state["updates"] == state["env_steps"]  # utd_ratio 1
+    losses = [float(line.split("| loss ")[1].split()[0]) for line in first_out.splitlines() if "| loss " in line]
+    assert losses and all(np.isfinite(losses))
+
+    # 2) Resume for one more episode: counters and replay continue from the checkpoint.
+    target = state["env_steps"] + EPISODE_LENGTH
+    res = subprocess.run(_train_cmd(tiny, out, "--resume=true", f"--online_steps={target}", "--save_rollouts=true"),
+                         capture_output=True, text=True, timeout=200, env=SUBPROCESS_ENV)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
+    assert (f"Resumed from {killed_at}: {state['env_steps']} env steps" in res.stdout)
+    assert f"replay {meta['n_frames']} frames ({n_expert} expert + {state['env_steps']} online)" in res.stdout
+    new_last = out / "checkpoints" / "last"
+    assert new_last.resolve().name == f"{target:06d}"
+    assert _online_state(new_last)["env_steps"] == target
+    assert _online_state(new_last)["updates"] == state["updates"] + EPISODE_LENGTH
+    assert _replay_meta(new_last)["n_frames"] == meta["n_frames"] + EPISODE_LENGTH
+    # online rollouts written as a LeRobotDataset
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    rollouts = LeRobotDataset(f"{tiny['ds'].repo_id}_online", root=out / "online_rollouts")
+    assert rollouts.num_frames == target and rollouts.num_episodes == target // EPISODE_LENGTH
+
+    # 3) The checkpoint loads and runs in lerobot-eval.
+    ev = subprocess.run([sys.executable, "-m", "lerobot.scripts.lerobot_eval",
+                         f"--policy.path={new_last / 'pretrained_model'}", *ENV_ARGS, "--eval.n_episodes=1",
+                         "--eval.batch_size=1", f"--output_dir={tiny['root'] / 'le_eval'}"],
+                        capture_output=True, text=True, timeout=200, env=SUBPROCESS_ENV)
+    assert ev.returncode == 0, ev.stderr[-3000:]
+    info = json.loads((tiny["root"] / "le_eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+
+
+def test_bad_inputs(tiny, tmp_path):
+    import draccus
+
+    from lerobot_flowmpc.online.train_online import OnlineTrainConfig, train_online
+
+    args = [a for a in _train_cmd(tiny, tmp_path / "none", "--resume=true")[3:] if not a.startswith("--policy.")]
+    cfg = draccus.parse(OnlineTrainConfig, args=args)
+    with pytest.raises(SystemExit, match="does not exist: start without --resume"):
+        train_online(cfg)
+    with pytest.raises(draccus.utils.ParsingError) as err:  # draccus wraps the config's ValueError
+        draccus.parse(OnlineTrainConfig, args=[*args, "--expert_fraction=1.5"])
+    assert "expert_fraction must be in [0, 1] or null, got 1.5" in str(err.value.__cause__)
+    assert not (tmp_path / "none").exists()  # nothing written on bad input
