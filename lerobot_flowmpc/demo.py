@@ -1,0 +1,221 @@
+"""The whole FlowMPC pipeline in one command (``python -m lerobot_flowmpc.demo``, ``make demo``).
+
+Stages (each prints its progress; heavy ones run LeRobot's own CLIs as subprocesses):
+
+1. scripted privileged expert -> LeRobotDataset (``lerobot_flowmpc.datasets.collect``);
+2. Flow Matching policy: ``lerobot-train --policy.type=flow_matching``;
+3. FlowMPC world model, offline: ``lerobot-train --policy.type=flowmpc --policy.fm_policy_path=<FM>``;
+4. short online phase: ``flowmpc-train-online`` (replay preloaded with the demonstrations);
+5. evaluation of FM alone and FlowMPC on the same env seeds (``flowmpc-eval``): anytime and end success
+   with 95% Wilson intervals -> ``results.md``, ``results.json``, ``comparison.png`` in the output folder.
+
+The default size targets about 20 minutes on a 2-core CPU with ``obs_mode=state`` (observation.state is
+ManiSkill's flat state, which includes the cube pose; ``--obs_mode=rgb`` uses the camera and proprioception
+as in the paper, at several times the cost). ``--toy`` runs every stage at a tiny size (pipeline check; its
+numbers mean nothing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+CKPT = Path("checkpoints") / "last" / "pretrained_model"
+
+
+@dataclass(frozen=True)
+class DemoSize:
+    """Sizes of every stage."""
+
+    episodes: int  # scripted demonstrations
+    episode_length: int  # env steps per episode (PickCube: 50)
+    fm_steps: int  # FM gradient steps
+    fm_batch: int  # FM batch size
+    fm_down_dims: tuple[int, ...]  # FM U-Net widths
+    fm_horizon: int  # FM action chunk length
+    fm_n_action_steps: int  # executed actions per chunk
+    fm_inference_steps: int  # Euler steps per chunk
+    fm_lr: float  # FM learning rate
+    wm_steps: int  # offline world-model steps
+    wm_batch: int  # world-model batch size
+    wm_hidden: int  # world-model MLP width
+    num_q: int  # Q ensemble size
+    num_samples: int  # K, MPPI samples
+    num_fm_samples: int  # K_pi, FM proposals
+    iterations: int  # MPPI iterations
+    num_elites: int  # MPPI elites
+    online_steps: int  # online env transitions
+    online_batch: int  # online batch size
+    eval_episodes: int  # episodes per evaluated policy
+    eval_batch: int  # parallel eval envs
+
+
+FULL = DemoSize(
+    episodes=60, episode_length=50, fm_steps=3000, fm_batch=64, fm_down_dims=(32, 64, 128), fm_horizon=16,
+    fm_n_action_steps=8, fm_inference_steps=10, fm_lr=3e-4, wm_steps=2000, wm_batch=256, wm_hidden=256,
+    num_q=5, num_samples=128, num_fm_samples=24, iterations=3, num_elites=16, online_steps=500,
+    online_batch=256, eval_episodes=100, eval_batch=10,
+)
+TOY = DemoSize(
+    episodes=2, episode_length=6, fm_steps=2, fm_batch=4, fm_down_dims=(16, 32), fm_horizon=4,
+    fm_n_action_steps=2, fm_inference_steps=2, fm_lr=1e-3, wm_steps=2, wm_batch=4, wm_hidden=32,
+    num_q=2, num_samples=16, num_fm_samples=4, iterations=1, num_elites=4, online_steps=6,
+    online_batch=4, eval_episodes=2, eval_batch=2,
+)
+
+
+def _banner(i: int, n: int, title: str, t_start: float) -> None:
+    print(f"\n=== [{i}/{n}] {title}  (elapsed {time.perf_counter() - t_start:.0f}s) ===", flush=True)
+
+
+def _run(cmd: list[str], log_path: Path, quiet: bool) -> None:
+    """Run a CLI stage, echoing its output (or only its tail when quiet) and keeping a log file."""
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    print("$ " + " ".join(cmd[1:] if cmd[0] == sys.executable else cmd), flush=True)
+    tail: list[str] = []
+    with open(log_path, "w") as log, subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, bufsize=1
+    ) as proc:
+        for line in proc.stdout:
+            log.write(line)
+            tail = (tail + [line])[-30:]
+            if not quiet:
+                print(line, end="", flush=True)
+        proc.wait()
+    if proc.returncode != 0:
+        sys.stdout.write("".join(tail))
+        raise SystemExit(f"stage failed (exit {proc.returncode}): {' '.join(cmd[1:4])} ... see {log_path}")
+
+
+def _env_args(obs_mode: str, size: DemoSize) -> list[str]:
+    return ["--env.type=maniskill", f"--env.obs_mode={obs_mode}", f"--env.episode_length={size.episode_length}",
+            "--env.sim_backend=cpu", "--env.render=false"]
+
+
+def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: int = 0, quiet: bool = False) -> dict:
+    """Run all stages into ``output_dir`` (must be new); returns the evaluation results."""
+    import lerobot_flowmpc  # noqa: F401
+    from lerobot_flowmpc.datasets.collect import collect_demos
+    from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
+    from lerobot_flowmpc.eval import evaluate
+
+    output_dir = Path(output_dir)
+    if output_dir.exists() and any(output_dir.iterdir()):
+        raise SystemExit(f"output folder {output_dir} exists and is not empty: pass a new --output_dir")
+    output_dir.mkdir(parents=True, exist_ok=True)
+    logs = output_dir / "logs"
+    logs.mkdir()
+    t0 = time.perf_counter()
+    stage_s: dict[str, float] = {}
+    n = 5
+    py = sys.executable
+    data_root, repo_id = output_dir / "data", "local/flowmpc_demo_pickcube"
+
+    _banner(1, n, f"scripted expert -> LeRobotDataset ({size.episodes} episodes, obs_mode={obs_mode})", t0)
+    t = time.perf_counter()
+    env_cfg = ManiSkillEnvConfig(obs_mode=obs_mode, episode_length=size.episode_length, sim_backend="cpu",
+                                 camera_width=64, camera_height=64)
+    res = collect_demos(env_cfg, data_root, size.episodes, repo_id=repo_id, seed=seed, use_videos=True)
+    print(f"{res.num_episodes} episodes, {res.num_frames} frames, expert end-success {res.success_rate:.0%}, "
+          f"{res.seconds:.0f}s", flush=True)
+    stage_s["collect"] = time.perf_counter() - t
+    data_args = [f"--dataset.repo_id={repo_id}", f"--dataset.root={data_root}"]
+    cam = [] if obs_mode == "state" else ["--env.camera_width=64", "--env.camera_height=64"]
+
+    _banner(2, n, f"Flow Matching policy: lerobot-train ({size.fm_steps} steps)", t0)
+    t = time.perf_counter()
+    fm_dir = output_dir / "fm"
+    dims = ",".join(map(str, size.fm_down_dims))
+    fm_policy = [
+        "--policy.type=flow_matching", "--policy.device=cpu", "--policy.push_to_hub=false",
+        f"--policy.horizon={size.fm_horizon}", f"--policy.n_action_steps={size.fm_n_action_steps}",
+        f"--policy.down_dims=[{dims}]", f"--policy.num_inference_steps={size.fm_inference_steps}",
+        f"--policy.optimizer_lr={size.fm_lr}", f"--policy.scheduler_warmup_steps={min(100, size.fm_steps)}",
+    ]
+    if obs_mode == "rgb":
+        fm_policy += ["--policy.vision_backbone=small_conv", "--policy.crop_shape=[56,56]"]
+    _run([py, "-m", "lerobot.scripts.lerobot_train", *fm_policy, *data_args, f"--steps={size.fm_steps}",
+          f"--batch_size={size.fm_batch}", "--num_workers=0", f"--save_freq={size.fm_steps}",
+          f"--log_freq={max(1, size.fm_steps // 20)}", "--wandb.enable=false", f"--seed={seed}",
+          f"--output_dir={fm_dir}"], logs / "fm_train.log", quiet)
+    stage_s["fm_train"] = time.perf_counter() - t
+
+    _banner(3, n, f"FlowMPC world model, offline: lerobot-train ({size.wm_steps} steps)", t0)
+    t = time.perf_counter()
+    wm_dir = output_dir / "flowmpc_offline"
+    planner = [
+        f"--policy.num_samples={size.num_samples}", f"--policy.num_fm_samples={size.num_fm_samples}",
+        f"--policy.iterations={size.iterations}", f"--policy.num_elites={size.num_elites}",
+    ]
+    _run([py, "-m", "lerobot.scripts.lerobot_train", "--policy.type=flowmpc", f"--policy.fm_policy_path={fm_dir / CKPT}",
+          "--policy.world_model=state", "--policy.horizon=1", f"--policy.hidden_dim={size.wm_hidden}",
+          f"--policy.num_q={size.num_q}", *planner, "--policy.device=cpu", "--policy.push_to_hub=false",
+          f"--policy.scheduler_decay_steps={size.wm_steps}", *data_args, f"--steps={size.wm_steps}",
+          f"--batch_size={size.wm_batch}", "--num_workers=0", f"--save_freq={size.wm_steps}",
+          f"--log_freq={max(1, size.wm_steps // 20)}", "--wandb.enable=false", f"--seed={seed}",
+          f"--output_dir={wm_dir}"], logs / "flowmpc_offline_train.log", quiet)
+    stage_s["flowmpc_offline_train"] = time.perf_counter() - t
+
+    _banner(4, n, f"FlowMPC online phase: flowmpc-train-online ({size.online_steps} env steps)", t0)
+    t = time.perf_counter()
+    online_dir = output_dir / "flowmpc_online"
+    _run([py, "-m", "lerobot_flowmpc.online.train_online", f"--policy.path={wm_dir / CKPT}", *data_args,
+          *_env_args(obs_mode, size), *cam, f"--online_steps={size.online_steps}",
+          f"--batch_size={size.online_batch}", f"--save_freq={size.online_steps}", "--eval_freq=-1",
+          f"--seed={seed + 10_000}", f"--output_dir={online_dir}"], logs / "flowmpc_online.log", quiet)
+    stage_s["flowmpc_online"] = time.perf_counter() - t
+
+    _banner(5, n, f"evaluation: FM vs FlowMPC on the same {size.eval_episodes} seeds", t0)
+    t = time.perf_counter()
+    eval_dir = output_dir / "eval"
+    out = evaluate.main([
+        *_env_args(obs_mode, size), *cam, f"--policy.path={fm_dir / CKPT}", "--label=FM",
+        f"--policy.path={online_dir / CKPT}", "--label=FlowMPC", f"--n_episodes={size.eval_episodes}",
+        f"--batch_size={size.eval_batch}", "--seed=100000", f"--output_dir={eval_dir}",
+    ])
+    stage_s["eval"] = time.perf_counter() - t
+    for name in ("results.md", "results.json", "comparison.png"):
+        shutil.copy2(eval_dir / name, output_dir / name)
+    total = time.perf_counter() - t0
+    summary = {"size": asdict(size), "obs_mode": obs_mode, "seed": seed, "stage_seconds": stage_s,
+               "total_seconds": total, "cpu_count": os.cpu_count(),
+               "results": {k: {m: v[m] for m in ("anytime", "end", "n_episodes")} for k, v in out["results"].items()}}
+    (output_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(f"\nDone in {total / 60:.1f} min. Stage times: "
+          + ", ".join(f"{k} {v:.0f}s" for k, v in stage_s.items()))
+    print(f"Results (end / anytime success, 95% Wilson CIs) in {output_dir}/results.md, plot comparison.png:\n")
+    print((output_dir / "results.md").read_text())
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m lerobot_flowmpc.demo", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--output_dir", type=Path, default=None, help="new folder for everything (default outputs/demo/<time>)")
+    p.add_argument("--toy", action="store_true", help="tiny sizes: checks the pipeline in a few minutes")
+    p.add_argument("--obs_mode", choices=("state", "rgb"), default="state", help="env/dataset observations")
+    p.add_argument("--episodes", type=int, default=None, help="override the number of demonstrations")
+    p.add_argument("--eval_episodes", type=int, default=None, help="override the episodes per evaluated policy")
+    p.add_argument("--seed", type=int, default=0, help="seed of demonstrations and training")
+    p.add_argument("--quiet", action="store_true", help="do not echo the training CLIs' output (logs/ keeps it)")
+    args = p.parse_args(argv)
+    size = TOY if args.toy else FULL
+    for name in ("episodes", "eval_episodes"):
+        value = getattr(args, name)
+        if value is not None:
+            if value < 1:
+                raise SystemExit(f"--{name} must be >= 1, got {value}")
+            size = replace(size, **{name: value})
+    output_dir = args.output_dir or Path("outputs/demo") / time.strftime("%Y-%m-%d_%H-%M-%S")
+    run_demo(output_dir, size, obs_mode=args.obs_mode, seed=args.seed, quiet=args.quiet)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,31 @@
+"""The main job's pipeline end to end at toy size: every stage runs for real, outputs are complete."""
+
+import json
+
+from lerobot_flowmpc.demo import TOY, run_demo
+from lerobot_flowmpc.eval.metrics import wilson_interval
+
+
+def test_demo_toy_pipeline(tmp_path, capsys):
+    out = tmp_path / "demo"
+    result = run_demo(out, TOY, quiet=True)
+    printed = capsys.readouterr().out
+    for stage in range(1, 6):
+        assert f"=== [{stage}/5]" in printed  # progress through every stage
+    for name in ("results.md", "results.json", "comparison.png", "summary.json"):
+        assert (out / name).is_file()
+    for ckpt in ("fm", "flowmpc_offline", "flowmpc_online"):
+        assert (out / ckpt / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
+    res = json.loads((out / "results.json").read_text())["results"]
+    assert list(res) == ["FM", "FlowMPC"]
+    fm_seeds = [e["seed"] for e in res["FM"]["episodes"]]
+    assert fm_seeds == [e["seed"] for e in res["FlowMPC"]["episodes"]]  # same seeds for both
+    assert len(fm_seeds) == TOY.eval_episodes
+    for agg in res.values():
+        k = agg["end"]["successes"]
+        assert (agg["end"]["ci_low"], agg["end"]["ci_high"]) == wilson_interval(k, TOY.eval_episodes)
+    table = (out / "results.md").read_text()
+    assert "| FM | 2 |" in table and "| FlowMPC | 2 |" in table and table in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["stage_seconds"]) == {"collect", "fm_train", "flowmpc_offline_train", "flowmpc_online", "eval"}
+    assert result["results"]["FM"]["n_episodes"] == TOY.eval_episodes
