@@ -82,7 +82,7 @@ def _replay_meta(ckpt: Path) -> dict:
     return json.loads((ckpt / "training_state" / "replay.json").read_text())
 
 
-def test_online_kill_resume_and_lerobot_eval(tiny):
+def test_online_kill_resume_and_lerobot_eval(tiny, monkeypatch):
     out = tiny["root"] / "run"
     last = out / "checkpoints" / "last"
     # 1) A long run, killed (SIGKILL) as soon as its first checkpoint exists.
@@ -123,14 +123,27 @@ def test_online_kill_resume_and_lerobot_eval(tiny):
     rollouts = LeRobotDataset(f"{tiny['ds'].repo_id}_online", root=out / "online_rollouts")
     assert rollouts.num_frames == target and rollouts.num_episodes == target // EPISODE_LENGTH
 
-    # 3) The checkpoint loads and runs in lerobot-eval.
-    ev = subprocess.run([sys.executable, "-m", "lerobot.scripts.lerobot_eval",
-                         f"--policy.path={new_last / 'pretrained_model'}", *ENV_ARGS, "--eval.n_episodes=1",
-                         "--eval.batch_size=1", f"--output_dir={tiny['root'] / 'le_eval'}"],
-                        capture_output=True, text=True, timeout=200, env=SUBPROCESS_ENV)
-    assert ev.returncode == 0, ev.stderr[-3000:]
+    # 3) The checkpoint loads and runs in lerobot-eval (its own entry point, in this process to save a start-up).
+    from lerobot.scripts import lerobot_eval
+
+    argv = ["lerobot-eval", f"--policy.path={new_last / 'pretrained_model'}", *ENV_ARGS, "--eval.n_episodes=1",
+            "--eval.batch_size=1", f"--output_dir={tiny['root'] / 'le_eval'}"]
+    monkeypatch.setattr(sys, "argv", argv)
+    lerobot_eval.eval_main()
+    monkeypatch.undo()
     info = json.loads((tiny["root"] / "le_eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
+
+    # 4) flowmpc-eval compares the planner modes of this one checkpoint on the same seeds.
+    from lerobot_flowmpc.eval import evaluate
+
+    modes = evaluate.main([*ENV_ARGS, f"--policy.path={new_last / 'pretrained_model'}", "--label=online",
+                           "--modes=flowmpc,mppi,fm_only", "--n_episodes=1", "--seed=3",
+                           f"--output_dir={tiny['root'] / 'modes'}"])
+    assert list(modes["results"]) == ["online:flowmpc", "online:mppi", "online:fm_only"]
+    assert [r["overrides"] for r in modes["results"].values()] == [["--mode=flowmpc"], ["--mode=mppi"],
+                                                                    ["--mode=fm_only"]]
+    assert all(r["seeds"] == [3] for r in modes["results"].values())
 
 
 def test_bad_inputs(tiny, tmp_path):
