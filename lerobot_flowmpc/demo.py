@@ -5,7 +5,8 @@ Stages (each prints its progress; heavy ones run LeRobot's own CLIs as subproces
 1. scripted privileged expert -> LeRobotDataset (``lerobot_flowmpc.datasets.collect``);
 2. Flow Matching policy: ``lerobot-train --policy.type=flow_matching``;
 3. FlowMPC world model, offline: ``lerobot-train --policy.type=flowmpc --policy.fm_policy_path=<FM>``;
-4. short online phase: ``flowmpc-train-online`` (replay preloaded with the demonstrations);
+4. short online phase: ``flowmpc-train-online`` (replay preloaded with the demonstrations; a block of
+   updates on that replay first, then collection with the planner interleaved with updates);
 5. evaluation of FM alone and FlowMPC on the same env seeds (``flowmpc-eval``): anytime and end success
    with 95% Wilson intervals -> ``results.md``, ``results.json``, ``comparison.png`` in the output folder.
 
@@ -51,6 +52,8 @@ class DemoSize:
     num_fm_samples: int  # K_pi, FM proposals
     iterations: int  # MPPI iterations
     num_elites: int  # MPPI elites
+    num_workers: int  # lerobot-train dataloader workers (dataset decoding dominates on CPU)
+    online_warmup: int  # world-model updates on the preloaded replay before collecting
     online_steps: int  # online env transitions
     online_batch: int  # online batch size
     eval_episodes: int  # episodes per evaluated policy
@@ -58,15 +61,17 @@ class DemoSize:
 
 
 FULL = DemoSize(
-    episodes=60, episode_length=50, fm_steps=3000, fm_batch=64, fm_down_dims=(32, 64, 128), fm_horizon=16,
-    fm_n_action_steps=8, fm_inference_steps=10, fm_lr=3e-4, wm_steps=2000, wm_batch=256, wm_hidden=256,
-    num_q=5, num_samples=128, num_fm_samples=24, iterations=3, num_elites=16, online_steps=500,
+    episodes=50, episode_length=50, fm_steps=1200, fm_batch=64, fm_down_dims=(32, 64, 128), fm_horizon=16,
+    fm_n_action_steps=8, fm_inference_steps=10, fm_lr=3e-4, wm_steps=600, wm_batch=64, wm_hidden=256,
+    num_q=5, num_samples=128, num_fm_samples=24, iterations=3, num_elites=16, num_workers=1,
+    online_warmup=1000, online_steps=500,
     online_batch=256, eval_episodes=100, eval_batch=10,
 )
 TOY = DemoSize(
     episodes=2, episode_length=6, fm_steps=2, fm_batch=4, fm_down_dims=(16, 32), fm_horizon=4,
     fm_n_action_steps=2, fm_inference_steps=2, fm_lr=1e-3, wm_steps=2, wm_batch=4, wm_hidden=32,
-    num_q=2, num_samples=16, num_fm_samples=4, iterations=1, num_elites=4, online_steps=6,
+    num_q=2, num_samples=16, num_fm_samples=4, iterations=1, num_elites=4, num_workers=0,
+    online_warmup=2, online_steps=6,
     online_batch=4, eval_episodes=2, eval_batch=2,
 )
 
@@ -142,7 +147,7 @@ def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: in
     if obs_mode == "rgb":
         fm_policy += ["--policy.vision_backbone=small_conv", "--policy.crop_shape=[56,56]"]
     _run([py, "-m", "lerobot.scripts.lerobot_train", *fm_policy, *data_args, f"--steps={size.fm_steps}",
-          f"--batch_size={size.fm_batch}", "--num_workers=0", f"--save_freq={size.fm_steps}",
+          f"--batch_size={size.fm_batch}", f"--num_workers={size.num_workers}", f"--save_freq={size.fm_steps}",
           f"--log_freq={max(1, size.fm_steps // 20)}", "--wandb.enable=false", f"--seed={seed}",
           f"--output_dir={fm_dir}"], logs / "fm_train.log", quiet)
     stage_s["fm_train"] = time.perf_counter() - t
@@ -158,7 +163,7 @@ def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: in
           "--policy.world_model=state", "--policy.horizon=1", f"--policy.hidden_dim={size.wm_hidden}",
           f"--policy.num_q={size.num_q}", *planner, "--policy.device=cpu", "--policy.push_to_hub=false",
           f"--policy.scheduler_decay_steps={size.wm_steps}", *data_args, f"--steps={size.wm_steps}",
-          f"--batch_size={size.wm_batch}", "--num_workers=0", f"--save_freq={size.wm_steps}",
+          f"--batch_size={size.wm_batch}", f"--num_workers={size.num_workers}", f"--save_freq={size.wm_steps}",
           f"--log_freq={max(1, size.wm_steps // 20)}", "--wandb.enable=false", f"--seed={seed}",
           f"--output_dir={wm_dir}"], logs / "flowmpc_offline_train.log", quiet)
     stage_s["flowmpc_offline_train"] = time.perf_counter() - t
@@ -168,7 +173,7 @@ def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: in
     online_dir = output_dir / "flowmpc_online"
     _run([py, "-m", "lerobot_flowmpc.online.train_online", f"--policy.path={wm_dir / CKPT}", *data_args,
           *_env_args(obs_mode, size), *cam, f"--online_steps={size.online_steps}",
-          f"--batch_size={size.online_batch}", f"--save_freq={size.online_steps}", "--eval_freq=-1",
+          f"--warmup_updates={size.online_warmup}", f"--batch_size={size.online_batch}", f"--save_freq={size.online_steps}", "--eval_freq=-1",
           f"--seed={seed + 10_000}", f"--output_dir={online_dir}"], logs / "flowmpc_online.log", quiet)
     stage_s["flowmpc_online"] = time.perf_counter() - t
 

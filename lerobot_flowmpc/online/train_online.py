@@ -95,6 +95,8 @@ class OnlineTrainConfig:
     batch_size: int = 256
     # Share of each batch drawn from the expert frames (rest: online frames); null: uniform over all.
     expert_fraction: float | None = 0.5
+    # Follow the policy's LR schedule over this run's updates (false: constant optimizer LR, as TD-MPC2 online).
+    use_lr_schedule: bool = False
     # Let the planner explore during collection (policy.explore, e.g. FlowMPC's sampling noise).
     explore: bool = True
     # Std of extra Gaussian noise added to executed actions (env units, clipped to [-1, 1]); 0 disables.
@@ -336,7 +338,9 @@ def train_online(cfg: OnlineTrainConfig) -> dict:
     total_updates = int(math.ceil(cfg.utd_ratio * cfg.online_steps)) + cfg.warmup_updates
     optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
     sched_preset = policy.config.get_scheduler_preset()
-    scheduler = sched_preset.build(optimizer, max(1, total_updates)) if sched_preset is not None else None
+    scheduler = None
+    if cfg.use_lr_schedule and sched_preset is not None:
+        scheduler = sched_preset.build(optimizer, max(1, total_updates))
     grad_clip = float(getattr(policy.config.get_optimizer_preset(), "grad_clip_norm", 0.0) or 0.0)
     generators = {
         "sample": torch.Generator().manual_seed(cfg.seed),
