@@ -25,7 +25,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 CKPT = Path("checkpoints") / "last" / "pretrained_model"
@@ -200,6 +200,26 @@ def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: in
     return out
 
 
+def apply_overrides(size: DemoSize, overrides: list[str]) -> DemoSize:
+    """``["fm_steps=300", "fm_down_dims=32,64"]`` -> a DemoSize with those fields replaced."""
+    types = {f.name: f.type for f in fields(DemoSize)}
+    changes = {}
+    for item in overrides:
+        name, sep, value = item.partition("=")
+        if not sep or name not in types:
+            raise SystemExit(f"bad --set {item!r}: use FIELD=VALUE with FIELD one of {sorted(types)}")
+        try:
+            if "tuple" in str(types[name]):
+                changes[name] = tuple(int(v) for v in value.strip("()[]").split(","))
+            else:
+                changes[name] = (float if types[name] in (float, "float") else int)(value)
+        except ValueError:
+            raise SystemExit(f"bad --set {item!r}: {value!r} is not a valid {types[name]}") from None
+        if not isinstance(changes[name], tuple) and changes[name] < 0:
+            raise SystemExit(f"bad --set {item!r}: sizes must be >= 0")
+    return replace(size, **changes)
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m lerobot_flowmpc.demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -208,6 +228,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--obs_mode", choices=("state", "rgb"), default="state", help="env/dataset observations")
     p.add_argument("--episodes", type=int, default=None, help="override the number of demonstrations")
     p.add_argument("--eval_episodes", type=int, default=None, help="override the episodes per evaluated policy")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override any size field, e.g. --set fm_steps=300 --set fm_batch=32 (see DemoSize)")
     p.add_argument("--seed", type=int, default=0, help="seed of demonstrations and training")
     p.add_argument("--quiet", action="store_true", help="do not echo the training CLIs' output (logs/ keeps it)")
     args = p.parse_args(argv)
@@ -218,6 +240,7 @@ def main(argv: list[str] | None = None) -> None:
             if value < 1:
                 raise SystemExit(f"--{name} must be >= 1, got {value}")
             size = replace(size, **{name: value})
+    size = apply_overrides(size, args.overrides)
     output_dir = args.output_dir or Path("outputs/demo") / time.strftime("%Y-%m-%d_%H-%M-%S")
     run_demo(output_dir, size, obs_mode=args.obs_mode, seed=args.seed, quiet=args.quiet)
 
