@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -76,6 +77,13 @@ TOY = DemoSize(
 )
 
 
+def _cpu_seconds() -> float:
+    """CPU time of this process plus its finished subprocesses (load-independent stage cost)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def _banner(i: int, n: int, title: str, t_start: float) -> None:
     print(f"\n=== [{i}/{n}] {title}  (elapsed {time.perf_counter() - t_start:.0f}s) ===", flush=True)
 
@@ -119,6 +127,14 @@ def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: in
     logs.mkdir()
     t0 = time.perf_counter()
     stage_s: dict[str, float] = {}
+    stage_cpu: dict[str, float] = {}
+    cpu_mark = [_cpu_seconds()]
+
+    def stage_done(name: str, t_stage: float) -> None:
+        stage_s[name] = time.perf_counter() - t_stage
+        now = _cpu_seconds()
+        stage_cpu[name], cpu_mark[0] = now - cpu_mark[0], now
+        print(f"[{name}] {stage_s[name]:.0f}s wall, {stage_cpu[name]:.0f} CPU-s", flush=True)
     n = 5
     py = sys.executable
     data_root, repo_id = output_dir / "data", "local/flowmpc_demo_pickcube"
@@ -130,7 +146,7 @@ def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: in
     res = collect_demos(env_cfg, data_root, size.episodes, repo_id=repo_id, seed=seed, use_videos=True)
     print(f"{res.num_episodes} episodes, {res.num_frames} frames, expert end-success {res.success_rate:.0%}, "
           f"{res.seconds:.0f}s", flush=True)
-    stage_s["collect"] = time.perf_counter() - t
+    stage_done("collect", t)
     data_args = [f"--dataset.repo_id={repo_id}", f"--dataset.root={data_root}"]
     cam = [] if obs_mode == "state" else ["--env.camera_width=64", "--env.camera_height=64"]
 
@@ -150,7 +166,7 @@ def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: in
           f"--batch_size={size.fm_batch}", f"--num_workers={size.num_workers}", f"--save_freq={size.fm_steps}",
           f"--log_freq={max(1, size.fm_steps // 20)}", "--wandb.enable=false", f"--seed={seed}",
           f"--output_dir={fm_dir}"], logs / "fm_train.log", quiet)
-    stage_s["fm_train"] = time.perf_counter() - t
+    stage_done("fm_train", t)
 
     _banner(3, n, f"FlowMPC world model, offline: lerobot-train ({size.wm_steps} steps)", t0)
     t = time.perf_counter()
@@ -166,7 +182,7 @@ def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: in
           f"--batch_size={size.wm_batch}", f"--num_workers={size.num_workers}", f"--save_freq={size.wm_steps}",
           f"--log_freq={max(1, size.wm_steps // 20)}", "--wandb.enable=false", f"--seed={seed}",
           f"--output_dir={wm_dir}"], logs / "flowmpc_offline_train.log", quiet)
-    stage_s["flowmpc_offline_train"] = time.perf_counter() - t
+    stage_done("flowmpc_offline_train", t)
 
     _banner(4, n, f"FlowMPC online phase: flowmpc-train-online ({size.online_steps} env steps)", t0)
     t = time.perf_counter()
@@ -175,7 +191,7 @@ def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: in
           *_env_args(obs_mode, size), *cam, f"--online_steps={size.online_steps}",
           f"--warmup_updates={size.online_warmup}", f"--batch_size={size.online_batch}", f"--save_freq={size.online_steps}", "--eval_freq=-1",
           f"--seed={seed + 10_000}", f"--output_dir={online_dir}"], logs / "flowmpc_online.log", quiet)
-    stage_s["flowmpc_online"] = time.perf_counter() - t
+    stage_done("flowmpc_online", t)
 
     _banner(5, n, f"evaluation: FM vs FlowMPC on the same {size.eval_episodes} seeds", t0)
     t = time.perf_counter()
@@ -185,15 +201,15 @@ def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: in
         f"--policy.path={online_dir / CKPT}", "--label=FlowMPC", f"--n_episodes={size.eval_episodes}",
         f"--batch_size={size.eval_batch}", "--seed=100000", f"--output_dir={eval_dir}",
     ])
-    stage_s["eval"] = time.perf_counter() - t
+    stage_done("eval", t)
     for name in ("results.md", "results.json", "comparison.png"):
         shutil.copy2(eval_dir / name, output_dir / name)
     total = time.perf_counter() - t0
-    summary = {"size": asdict(size), "obs_mode": obs_mode, "seed": seed, "stage_seconds": stage_s,
+    summary = {"size": asdict(size), "obs_mode": obs_mode, "seed": seed, "stage_seconds": stage_s, "stage_cpu_seconds": stage_cpu,
                "total_seconds": total, "cpu_count": os.cpu_count(),
                "results": {k: {m: v[m] for m in ("anytime", "end", "n_episodes")} for k, v in out["results"].items()}}
     (output_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(f"\nDone in {total / 60:.1f} min. Stage times: "
+    print(f"\nDone in {total / 60:.1f} min ({sum(stage_cpu.values()) / 60:.1f} CPU-min). Stage times: "
           + ", ".join(f"{k} {v:.0f}s" for k, v in stage_s.items()))
     print(f"Results (end / anytime success, 95% Wilson CIs) in {output_dir}/results.md, plot comparison.png:\n")
     print((output_dir / "results.md").read_text())
