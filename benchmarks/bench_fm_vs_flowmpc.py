@@ -27,7 +27,7 @@ def main() -> None:
     args = p.parse_args()
     size = apply_overrides(BENCH, args.overrides)
     if size.eval_episodes < 200:
-        raise SystemExit(f"the benchmark evaluates at least 200 episodes per policy, got {size.eval_episodes}")
+        raise SystemExit(f"the benchmark needs >= 200 eval episodes per policy, got {size.eval_episodes}")
     run_demo(args.output_dir, size, obs_mode=args.obs_mode, seed=args.seed, quiet=True)
 
 

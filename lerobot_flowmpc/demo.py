@@ -108,11 +108,13 @@ def _run(cmd: list[str], log_path: Path, quiet: bool) -> None:
 
 
 def _env_args(obs_mode: str, size: DemoSize) -> list[str]:
-    return ["--env.type=maniskill", f"--env.obs_mode={obs_mode}", f"--env.episode_length={size.episode_length}",
-            "--env.sim_backend=cpu", "--env.render=false"]
+    return ["--env.type=maniskill", f"--env.obs_mode={obs_mode}",
+            f"--env.episode_length={size.episode_length}", "--env.sim_backend=cpu", "--env.render=false"]
 
 
-def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: int = 0, quiet: bool = False) -> dict:
+def run_demo(
+    output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: int = 0, quiet: bool = False
+) -> dict:
     """Run all stages into ``output_dir`` (must be new); returns the evaluation results."""
     import lerobot_flowmpc  # noqa: F401
     from lerobot_flowmpc.datasets.collect import collect_demos
@@ -163,7 +165,8 @@ def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: in
     if obs_mode == "rgb":
         fm_policy += ["--policy.vision_backbone=small_conv", "--policy.crop_shape=[56,56]"]
     _run([py, "-m", "lerobot.scripts.lerobot_train", *fm_policy, *data_args, f"--steps={size.fm_steps}",
-          f"--batch_size={size.fm_batch}", f"--num_workers={size.num_workers}", f"--save_freq={size.fm_steps}",
+          f"--batch_size={size.fm_batch}", f"--num_workers={size.num_workers}",
+          f"--save_freq={size.fm_steps}",
           f"--log_freq={max(1, size.fm_steps // 20)}", "--wandb.enable=false", f"--seed={seed}",
           f"--output_dir={fm_dir}"], logs / "fm_train.log", quiet)
     stage_done("fm_train", t)
@@ -175,11 +178,13 @@ def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: in
         f"--policy.num_samples={size.num_samples}", f"--policy.num_fm_samples={size.num_fm_samples}",
         f"--policy.iterations={size.iterations}", f"--policy.num_elites={size.num_elites}",
     ]
-    _run([py, "-m", "lerobot.scripts.lerobot_train", "--policy.type=flowmpc", f"--policy.fm_policy_path={fm_dir / CKPT}",
+    _run([py, "-m", "lerobot.scripts.lerobot_train", "--policy.type=flowmpc",
+          f"--policy.fm_policy_path={fm_dir / CKPT}",
           "--policy.world_model=state", "--policy.horizon=1", f"--policy.hidden_dim={size.wm_hidden}",
           f"--policy.num_q={size.num_q}", *planner, "--policy.device=cpu", "--policy.push_to_hub=false",
           f"--policy.scheduler_decay_steps={size.wm_steps}", *data_args, f"--steps={size.wm_steps}",
-          f"--batch_size={size.wm_batch}", f"--num_workers={size.num_workers}", f"--save_freq={size.wm_steps}",
+          f"--batch_size={size.wm_batch}", f"--num_workers={size.num_workers}",
+          f"--save_freq={size.wm_steps}",
           f"--log_freq={max(1, size.wm_steps // 20)}", "--wandb.enable=false", f"--seed={seed}",
           f"--output_dir={wm_dir}"], logs / "flowmpc_offline_train.log", quiet)
     stage_done("flowmpc_offline_train", t)
@@ -189,7 +194,8 @@ def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: in
     online_dir = output_dir / "flowmpc_online"
     _run([py, "-m", "lerobot_flowmpc.online.train_online", f"--policy.path={wm_dir / CKPT}", *data_args,
           *_env_args(obs_mode, size), *cam, f"--online_steps={size.online_steps}",
-          f"--warmup_updates={size.online_warmup}", f"--batch_size={size.online_batch}", f"--save_freq={size.online_steps}", "--eval_freq=-1",
+          f"--warmup_updates={size.online_warmup}", f"--batch_size={size.online_batch}",
+          f"--save_freq={size.online_steps}", "--eval_freq=-1",
           f"--seed={seed + 10_000}", f"--output_dir={online_dir}"], logs / "flowmpc_online.log", quiet)
     stage_done("flowmpc_online", t)
 
@@ -205,13 +211,16 @@ def run_demo(output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: in
     for name in ("results.md", "results.json", "comparison.png"):
         shutil.copy2(eval_dir / name, output_dir / name)
     total = time.perf_counter() - t0
-    summary = {"size": asdict(size), "obs_mode": obs_mode, "seed": seed, "stage_seconds": stage_s, "stage_cpu_seconds": stage_cpu,
+    summary = {"size": asdict(size), "obs_mode": obs_mode, "seed": seed, "stage_seconds": stage_s,
+               "stage_cpu_seconds": stage_cpu,
                "total_seconds": total, "cpu_count": os.cpu_count(),
-               "results": {k: {m: v[m] for m in ("anytime", "end", "n_episodes")} for k, v in out["results"].items()}}
+               "results": {k: {m: v[m] for m in ("anytime", "end", "n_episodes")}
+                           for k, v in out["results"].items()}}
     (output_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"\nDone in {total / 60:.1f} min ({sum(stage_cpu.values()) / 60:.1f} CPU-min). Stage times: "
           + ", ".join(f"{k} {v:.0f}s" for k, v in stage_s.items()))
-    print(f"Results (end / anytime success, 95% Wilson CIs) in {output_dir}/results.md, plot comparison.png:\n")
+    print(f"Results (end / anytime success, 95% Wilson CIs) in {output_dir}/results.md, "
+          "plot comparison.png:\n")
     print((output_dir / "results.md").read_text())
     return out
 
@@ -239,15 +248,17 @@ def apply_overrides(size: DemoSize, overrides: list[str]) -> DemoSize:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m lerobot_flowmpc.demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--output_dir", type=Path, default=None, help="new folder for everything (default outputs/demo/<time>)")
+    p.add_argument("--output_dir", type=Path, default=None,
+                   help="new folder for everything (default outputs/demo/<time>)")
     p.add_argument("--toy", action="store_true", help="tiny sizes: checks the pipeline in a few minutes")
     p.add_argument("--obs_mode", choices=("state", "rgb"), default="state", help="env/dataset observations")
     p.add_argument("--episodes", type=int, default=None, help="override the number of demonstrations")
-    p.add_argument("--eval_episodes", type=int, default=None, help="override the episodes per evaluated policy")
+    p.add_argument("--eval_episodes", type=int, default=None, help="override the episodes per policy")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="override any size field, e.g. --set fm_steps=300 --set fm_batch=32 (see DemoSize)")
     p.add_argument("--seed", type=int, default=0, help="seed of demonstrations and training")
-    p.add_argument("--quiet", action="store_true", help="do not echo the training CLIs' output (logs/ keeps it)")
+    p.add_argument("--quiet", action="store_true",
+                   help="do not echo the training CLIs' output (logs/ keeps it)")
     args = p.parse_args(argv)
     size = TOY if args.toy else FULL
     for name in ("episodes", "eval_episodes"):

@@ -27,5 +27,6 @@ def test_demo_toy_pipeline(tmp_path, capsys):
     table = (out / "results.md").read_text()
     assert "| FM | 2 |" in table and "| FlowMPC | 2 |" in table and table in printed
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["stage_seconds"]) == {"collect", "fm_train", "flowmpc_offline_train", "flowmpc_online", "eval"}
+    stages = {"collect", "fm_train", "flowmpc_offline_train", "flowmpc_online", "eval"}
+    assert set(summary["stage_seconds"]) == stages == set(summary["stage_cpu_seconds"])
     assert result["results"]["FM"]["n_episodes"] == TOY.eval_episodes

@@ -144,7 +144,8 @@ def test_real_evaluation_of_two_checkpoints_and_curves(tmp_path):
         f"--policy.path={a}", "--label=A", f"--policy.path={b}", "--label=B",
         f"--train_dir={train}", "--n_episodes=3", "--batch_size=2", "--seed=7", f"--output_dir={out}",
     ]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert sorted(p.name for p in out.iterdir()) == [
         "comparison.png", "curves.json", "curves.png", "results.json", "results.md"

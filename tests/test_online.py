@@ -71,7 +71,8 @@ def _train_cmd(tiny, out, *extra):
     return [sys.executable, "-m", "lerobot_flowmpc.online.train_online",
             f"--dataset.repo_id={tiny['ds'].repo_id}", f"--dataset.root={tiny['ds'].root}",
             *TINY_FLOWMPC, f"--policy.fm_policy_path={tiny['fm']}", *ENV_ARGS,
-            "--batch_size=8", f"--save_freq={EPISODE_LENGTH}", "--eval_freq=-1", f"--output_dir={out}", *extra]
+            "--batch_size=8", f"--save_freq={EPISODE_LENGTH}", "--eval_freq=-1", f"--output_dir={out}",
+            *extra]
 
 
 def _online_state(ckpt: Path) -> dict:
@@ -102,13 +103,14 @@ def test_online_kill_resume_and_lerobot_eval(tiny, monkeypatch):
     # the replay holds the expert transitions plus exactly the collected ones
     assert meta["n_expert_frames"] == n_expert and meta["n_frames"] == n_expert + state["env_steps"]
     assert state["updates"] == state["env_steps"]  # utd_ratio 1
-    losses = [float(line.split("| loss ")[1].split()[0]) for line in first_out.splitlines() if "| loss " in line]
+    rows = [line for line in first_out.splitlines() if "| loss " in line]
+    losses = [float(line.split("| loss ")[1].split()[0]) for line in rows]
     assert losses and all(np.isfinite(losses))
 
     # 2) Resume for one more episode: counters and replay continue from the checkpoint.
     target = state["env_steps"] + EPISODE_LENGTH
-    res = subprocess.run(_train_cmd(tiny, out, "--resume=true", f"--online_steps={target}", "--save_rollouts=true"),
-                         capture_output=True, text=True, timeout=200, env=SUBPROCESS_ENV)
+    cmd = _train_cmd(tiny, out, "--resume=true", f"--online_steps={target}", "--save_rollouts=true")
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=200, env=SUBPROCESS_ENV)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
     assert (f"Resumed from {killed_at}: {state['env_steps']} env steps" in res.stdout)
     assert f"replay {meta['n_frames']} frames ({n_expert} expert + {state['env_steps']} online)" in res.stdout
@@ -123,11 +125,11 @@ def test_online_kill_resume_and_lerobot_eval(tiny, monkeypatch):
     rollouts = LeRobotDataset(f"{tiny['ds'].repo_id}_online", root=out / "online_rollouts")
     assert rollouts.num_frames == target and rollouts.num_episodes == target // EPISODE_LENGTH
 
-    # 3) The checkpoint loads and runs in lerobot-eval (its own entry point, in this process to save a start-up).
+    # 3) The checkpoint loads and runs in lerobot-eval (its entry point, in-process to save a start-up).
     from lerobot.scripts import lerobot_eval
 
-    argv = ["lerobot-eval", f"--policy.path={new_last / 'pretrained_model'}", *ENV_ARGS, "--eval.n_episodes=1",
-            "--eval.batch_size=1", f"--output_dir={tiny['root'] / 'le_eval'}"]
+    argv = ["lerobot-eval", f"--policy.path={new_last / 'pretrained_model'}", *ENV_ARGS,
+            "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={tiny['root'] / 'le_eval'}"]
     monkeypatch.setattr(sys, "argv", argv)
     lerobot_eval.eval_main()
     monkeypatch.undo()
@@ -151,7 +153,8 @@ def test_bad_inputs(tiny, tmp_path):
 
     from lerobot_flowmpc.online.train_online import OnlineTrainConfig, train_online
 
-    args = [a for a in _train_cmd(tiny, tmp_path / "none", "--resume=true")[3:] if not a.startswith("--policy.")]
+    cmd = _train_cmd(tiny, tmp_path / "none", "--resume=true")[3:]
+    args = [a for a in cmd if not a.startswith("--policy.")]
     cfg = draccus.parse(OnlineTrainConfig, args=args)
     with pytest.raises(SystemExit, match="does not exist: start without --resume"):
         train_online(cfg)

@@ -157,7 +157,9 @@ def evaluate_variants(
             policy, pre, post, env_pre, env_post = load_policy(variant, env_cfg, device)
             episodes: list[EpisodeResult] = []
             for vec_env in vec_envs:
-                episodes += evaluate_policy(policy, pre, post, env_pre, env_post, vec_env, n_episodes, start_seed)
+                episodes += evaluate_policy(
+                    policy, pre, post, env_pre, env_post, vec_env, n_episodes, start_seed
+                )
             agg = aggregate(episodes)
             agg["path"] = variant.path
             agg["overrides"] = list(variant.overrides)
@@ -321,10 +323,14 @@ def _default_label(path: str) -> str:
     return Path(path).name or path
 
 
-def build_variants(paths: list[str], labels: list[str], modes: list[str], overrides: list[str]) -> list[Variant]:
+def build_variants(
+    paths: list[str], labels: list[str], modes: list[str], overrides: list[str]
+) -> list[Variant]:
     """One variant per checkpoint, or per (flowmpc checkpoint, planner mode) when ``modes`` is given."""
     if labels and len(labels) != len(paths):
-        raise SystemExit(f"got {len(labels)} --label for {len(paths)} --policy.path: give one per path or none")
+        raise SystemExit(
+            f"got {len(labels)} --label for {len(paths)} --policy.path: give one per path or none"
+        )
     bad = [m for m in modes if m not in PLANNER_MODES]
     if bad:
         raise SystemExit(f"unknown planner mode(s) {bad}: choose from {PLANNER_MODES}")
@@ -372,7 +378,8 @@ def main(argv: list[str] | None = None) -> dict:
         name = Path(train_dir).name
         ckpt_variants = [Variant(f"{name}@{step}", str(p), list(policy_overrides)) for step, p in ckpts]
         res = evaluate_variants(ckpt_variants, desc=f"checkpoints of {name}", **common)
-        curves[name] = [{"step": step, **res[v.label]} for (step, _), v in zip(ckpts, ckpt_variants, strict=True)]
+        pairs = zip(ckpts, ckpt_variants, strict=True)
+        curves[name] = [{"step": step, **res[v.label]} for (step, _), v in pairs]
     meta = {
         "env": _encode(env_cfg),
         "n_episodes": args.n_episodes,

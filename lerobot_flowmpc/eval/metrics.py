@@ -55,7 +55,9 @@ def wilson_interval(successes: int, n: int, confidence: float = CONFIDENCE) -> t
     return low, high
 
 
-def episodes_from_rollout(rollout_data: dict, seeds: Sequence[int | None] | None = None) -> list[EpisodeResult]:
+def episodes_from_rollout(
+    rollout_data: dict, seeds: Sequence[int | None] | None = None
+) -> list[EpisodeResult]:
     """Per-episode results from the dict returned by ``lerobot.scripts.lerobot_eval.rollout``.
 
     ``rollout_data["success"]`` and ``["done"]`` are (B, T) per-step tensors (``done`` cumulative); steps

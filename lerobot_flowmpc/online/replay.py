@@ -77,7 +77,9 @@ class ReplayBuffer:
             starts[s:e], ends[s:e] = s, e
         return starts, ends
 
-    def delta_indices_for(self, key: str, obs: list[int] | None, act: list[int] | None, rew: list[int] | None):
+    @staticmethod
+    def delta_indices_for(key: str, obs: list[int] | None, act: list[int] | None, rew: list[int] | None):
+        """The delta indices LeRobot gives ``key`` (observation / action / reward deltas; else none)."""
         if key.startswith(OBS_PREFIX):
             return obs
         if key == ACTION:
@@ -165,7 +167,9 @@ class ReplayBuffer:
         buf.n_expert_frames = int(meta["n_expert_frames"])
         buf.n_expert_episodes = int(meta["n_expert_episodes"])
         if len(buf) != meta["n_frames"]:
-            raise ValueError(f"replay in {directory} is inconsistent: {len(buf)} frames vs {meta['n_frames']}")
+            raise ValueError(
+                f"replay in {directory} is inconsistent: {len(buf)} frames vs {meta['n_frames']}"
+            )
         return buf
 
 

@@ -95,7 +95,7 @@ class OnlineTrainConfig:
     batch_size: int = 256
     # Share of each batch drawn from the expert frames (rest: online frames); null: uniform over all.
     expert_fraction: float | None = 0.5
-    # Follow the policy's LR schedule over this run's updates (false: constant optimizer LR, as TD-MPC2 online).
+    # Follow the policy's LR schedule over this run's updates (false: constant optimizer LR, as TD-MPC2).
     use_lr_schedule: bool = False
     # Let the planner explore during collection (policy.explore, e.g. FlowMPC's sampling noise).
     explore: bool = True
@@ -134,7 +134,8 @@ class OnlineTrainConfig:
         if not self.job_name:
             self.job_name = f"online_{self.policy.type if self.policy else 'policy'}"
         if self.output_dir is None:
-            self.output_dir = Path("outputs/train_online") / time.strftime(f"%Y-%m-%d/%H-%M-%S_{self.job_name}")
+            stamp = time.strftime(f"%Y-%m-%d/%H-%M-%S_{self.job_name}")
+            self.output_dir = Path("outputs/train_online") / stamp
 
     @classmethod
     def __get_path_fields__(cls) -> list[str]:
@@ -167,7 +168,8 @@ def _replay_keys(policy_cfg: PreTrainedConfig, ds_features: dict) -> list[str]:
 
 
 def _check_env_matches(policy_cfg: PreTrainedConfig, env_cfg: EnvConfig) -> None:
-    env_keys = {env_cfg.features_map[k]: ft for k, ft in env_cfg.features.items() if k in env_cfg.features_map}
+    fmap = env_cfg.features_map
+    env_keys = {fmap[k]: ft for k, ft in env_cfg.features.items() if k in fmap}
     for key, ft in policy_cfg.input_features.items():
         if key not in env_keys:
             raise SystemExit(
@@ -296,6 +298,11 @@ def write_rollouts_dataset(cfg: OnlineTrainConfig, replay: ReplayBuffer, ds_meta
 
 
 # ---- main loop ------------------------------------------------------------------------------------
+def _crossed(now: int, prev: int, freq: int) -> bool:
+    """Whether a multiple of ``freq`` lies in (prev, now]."""
+    return freq > 0 and now // freq > prev // freq
+
+
 def _fmt_row(values: dict) -> str:
     return " | ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in values.items())
 
@@ -332,7 +339,9 @@ def train_online(cfg: OnlineTrainConfig) -> dict:
             preprocessor_overrides={"device_processor": {"device": device}},
         )
     else:
-        preprocessor, postprocessor = make_pre_post_processors(policy_cfg=cfg.policy, dataset_stats=dataset.meta.stats)
+        preprocessor, postprocessor = make_pre_post_processors(
+            policy_cfg=cfg.policy, dataset_stats=dataset.meta.stats
+        )
     env_pre, env_post = make_env_pre_post_processors(env_cfg=cfg.env, policy_cfg=cfg.policy)
 
     total_updates = int(math.ceil(cfg.utd_ratio * cfg.online_steps)) + cfg.warmup_updates
@@ -353,7 +362,9 @@ def train_online(cfg: OnlineTrainConfig) -> dict:
         upd, optimizer, scheduler = load_training_state(last_ckpt, optimizer, scheduler)
         counters = json.loads((state_dir / ONLINE_STATE).read_text())
         if counters["updates"] != upd:
-            raise SystemExit(f"checkpoint {last_ckpt.resolve()} is inconsistent: {upd} vs {counters['updates']} updates")
+            raise SystemExit(
+                f"checkpoint {last_ckpt.resolve()} is inconsistent: {upd} vs {counters['updates']} updates"
+            )
         replay = ReplayBuffer.load(state_dir)
         for k, s in load_file(str(state_dir / GENERATOR_STATE)).items():
             generators[k].set_state(s)
@@ -392,7 +403,9 @@ def train_online(cfg: OnlineTrainConfig) -> dict:
         policy.train()
         sums: dict[str, float] = {}
         for _ in range(n):
-            batch = replay.sample(cfg.batch_size, generators["sample"], expert_fraction=cfg.expert_fraction, **deltas)
+            batch = replay.sample(
+                cfg.batch_size, generators["sample"], expert_fraction=cfg.expert_fraction, **deltas
+            )
             batch = preprocessor(batch)
             loss, info = policy.forward(batch)
             if not torch.isfinite(loss):
@@ -422,7 +435,9 @@ def train_online(cfg: OnlineTrainConfig) -> dict:
         if explore is not None:
             policy.explore = False
         policy.eval()
-        eps = evaluate_policy(policy, preprocessor, postprocessor, env_pre, env_post, ev, cfg.eval_n_episodes, cfg.eval_seed)
+        eps = evaluate_policy(
+            policy, preprocessor, postprocessor, env_pre, env_post, ev, cfg.eval_n_episodes, cfg.eval_seed
+        )
         if explore is not None:
             policy.explore = explore
         agg = aggregate(eps)
@@ -432,8 +447,9 @@ def train_online(cfg: OnlineTrainConfig) -> dict:
                 "eval_avg_return": agg["avg_sum_reward"], "eval_episodes": agg["n_episodes"]}
 
     def checkpoint() -> None:
-        path = save_online_checkpoint(cfg, counters, policy, preprocessor, postprocessor, optimizer, scheduler,
-                                      replay, generators)
+        path = save_online_checkpoint(
+            cfg, counters, policy, preprocessor, postprocessor, optimizer, scheduler, replay, generators
+        )
         tqdm.write(f"checkpoint {path} (replay {len(replay)} frames: {replay.n_expert_frames} expert + "
                    f"{replay.n_online_frames} online)")
 
@@ -467,8 +483,8 @@ def train_online(cfg: OnlineTrainConfig) -> dict:
             row = {
                 "env_steps": counters["env_steps"], "updates": counters["updates"],
                 "return": float(np.mean([ep[REWARD].sum() for ep in new_eps])),
-                "success_once": float(np.mean([data["success"][b].any().item() for b in range(len(new_eps))])),
-                "success_end": float(np.mean([bool(ep[SUCCESS][-1]) if SUCCESS in ep else False for ep in new_eps])),
+                "success_once": float(np.mean([bool(data["success"][b].any()) for b in range(len(new_eps))])),
+                "success_end": float(np.mean([SUCCESS in ep and bool(ep[SUCCESS][-1]) for ep in new_eps])),
                 **metrics,
                 "lr": float(optimizer.param_groups[0]["lr"]),
                 "replay": len(replay), "collect_s": collect_s, "update_s": time.perf_counter() - t1,
@@ -477,16 +493,15 @@ def train_online(cfg: OnlineTrainConfig) -> dict:
             if wandb_logger is not None:
                 wandb_logger.log_dict(row, counters["updates"], mode="train")
             bar.update(min(n_new, cfg.online_steps - bar.n))
-            crossed = lambda freq: freq > 0 and counters["env_steps"] // freq > prev_steps // freq  # noqa: E731
             done = counters["env_steps"] >= cfg.online_steps
-            if crossed(cfg.eval_freq) or (done and cfg.eval_freq >= 0):
+            if _crossed(counters["env_steps"], prev_steps, cfg.eval_freq) or (done and cfg.eval_freq >= 0):
                 last_eval = evaluate()
                 tqdm.write(_fmt_row({"eval @ env_steps": counters["env_steps"], **{
                     k: v for k, v in last_eval.items() if not isinstance(v, list)}}))
                 if wandb_logger is not None:
                     wandb_logger.log_dict({k: v for k, v in last_eval.items() if not isinstance(v, list)},
                                           counters["updates"], mode="eval")
-            if crossed(cfg.save_freq) or done:
+            if _crossed(counters["env_steps"], prev_steps, cfg.save_freq) or done:
                 checkpoint()
         bar.close()
         if not (output_dir / CHECKPOINTS_DIR / f"{counters['env_steps']:06d}").exists():
@@ -498,8 +513,8 @@ def train_online(cfg: OnlineTrainConfig) -> dict:
         close_envs(envs)
         if eval_envs is not None:
             close_envs(eval_envs)
-    return {"counters": dict(counters), "replay_frames": len(replay), "n_expert_frames": replay.n_expert_frames,
-            "metrics": metrics, "eval": last_eval,
+    return {"counters": dict(counters), "replay_frames": len(replay),
+            "n_expert_frames": replay.n_expert_frames, "metrics": metrics, "eval": last_eval,
             "last_checkpoint": str((output_dir / CHECKPOINTS_DIR / LAST_CHECKPOINT_LINK).resolve())}
 
 
