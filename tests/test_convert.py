@@ -61,7 +61,7 @@ def traj_files(tmp_path_factory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("traj")
     return {
         "state": _record(d, "state", "state", "sparse", episodes=3, steps=30, scripted=True),
-        "rgb_state": _record(d, "rgb_state", "rgb+state", "sparse", episodes=2, steps=25, scripted=True),
+        "rgb_state": _record(d, "rgb_state", "rgb+state", "sparse", episodes=2, steps=8, scripted=True),
         "rgb": _record(d, "rgb", "rgb", "normalized_dense", episodes=2, steps=5, scripted=False),
     }
 

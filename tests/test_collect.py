@@ -1,0 +1,140 @@
+"""Scripted-expert collection into a LeRobotDataset: layout, columns, episode boundaries, and values equal to
+what the env produced (the dataset's actions are replayed in a fresh env from the same seeds; CPU physics is
+deterministic, so every observation must match exactly)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+from lerobot_flowmpc.datasets import check_env_matches, read_env_metadata
+from lerobot_flowmpc.datasets.collect import collect_demos, make_expert
+from lerobot_flowmpc.datasets.common import ENV_META_FILE
+from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
+from lerobot_flowmpc.envs.maniskill import ManiSkillLeRobotEnv
+
+CAM = 32
+
+
+def _rows(ds: LeRobotDataset, key: str) -> np.ndarray:
+    return np.stack([np.asarray(v) for v in ds.hf_dataset[key]])
+
+
+def _replay(cfg: ManiSkillEnvConfig, ds: LeRobotDataset, seed: int) -> None:
+    """Replay each episode's actions from reset(seed + e) and compare every stored frame to the env's output."""
+    env = ManiSkillLeRobotEnv(dataclasses.replace(cfg, privileged_state=True, render=False, sim_backend="cpu"))
+    ep_index = _rows(ds, "episode_index")
+    try:
+        for e in range(ds.meta.total_episodes):
+            rows = np.flatnonzero(ep_index == e)
+            obs, _ = env.reset(seed=seed + e)
+            for i in rows:
+                item = ds[int(i)]
+                np.testing.assert_array_equal(item["observation.state"].numpy(), obs["agent_pos"])
+                if cfg.privileged_state:
+                    np.testing.assert_array_equal(item["observation.environment_state"].numpy(),
+                                                  obs["environment_state"])
+                for cam in cfg.cameras:
+                    img = item[f"observation.images.{cam}"]  # (3, H, W) float in [0, 1], PNG storage: lossless
+                    got = torch.round(img * 255).to(torch.uint8).permute(1, 2, 0).numpy()
+                    np.testing.assert_array_equal(got, obs["pixels"][cam])
+                obs, reward, _, truncated, info = env.step(item["action"].numpy())
+                assert item["next.reward"].item() == np.float32(reward)
+                assert item["next.success"].item() == info["is_success"]
+                assert item["next.done"].item() == truncated
+    finally:
+        env.close()
+
+
+def _check_layout(ds: LeRobotDataset, cfg: ManiSkillEnvConfig, n_eps: int) -> None:
+    T = cfg.episode_length
+    assert ds.meta.total_episodes == n_eps and ds.meta.total_frames == n_eps * T and len(ds) == n_eps * T
+    assert ds.fps == cfg.fps == 20
+    np.testing.assert_array_equal(_rows(ds, "episode_index"), np.repeat(np.arange(n_eps), T))
+    np.testing.assert_array_equal(_rows(ds, "frame_index"), np.tile(np.arange(T), n_eps))
+    np.testing.assert_array_equal(_rows(ds, "index"), np.arange(n_eps * T))
+    done = _rows(ds, "next.done").reshape(n_eps, T)
+    assert done[:, -1].all() and not done[:, :-1].any()  # every episode ends exactly at its last frame
+    success = _rows(ds, "next.success")
+    reward = _rows(ds, "next.reward")
+    assert reward.dtype == np.float32 and success.dtype == np.bool_ and done.dtype == np.bool_
+    np.testing.assert_array_equal(reward, success.astype(np.float32))  # binary reward = ManiSkill sparse
+    item = ds[0]
+    assert item["observation.state"].shape == (cfg.agent_pos_dim,) and item["observation.state"].dtype == torch.float32
+    assert item["action"].shape == (cfg.action_dim,) and item["action"].dtype == torch.float32
+    assert item["task"] == cfg.task_description
+    for cam in cfg.cameras:
+        assert item[f"observation.images.{cam}"].shape == (3, cfg.camera_height, cfg.camera_width)
+    assert ("observation.environment_state" in ds.features) == cfg.privileged_state
+
+
+def test_collect_state_scripted(tmp_path):
+    cfg = ManiSkillEnvConfig(obs_mode="state", episode_length=30, sim_backend="cpu", render=False)
+    res = collect_demos(cfg, tmp_path / "ds", 3, seed=7, progress=False)
+    assert (res.num_episodes, res.num_frames, res.attempts) == (3, 90, 3)
+    ds = LeRobotDataset("local/state", root=res.root)
+    _check_layout(ds, cfg, 3)
+    assert _rows(ds, "next.success").any()  # the scripted expert succeeds within 30 steps
+    assert ds.features["observation.state"]["shape"] == (42,)
+    _replay(cfg, ds, seed=7)
+    meta = read_env_metadata(ds.meta)
+    assert meta["env_id"] == "PickCube-v1" and meta["obs_mode"] == "state" and meta["camera_size"] is None
+    check_env_matches(ds.meta, cfg)
+    with pytest.raises(ValueError, match=r"obs_mode: dataset 'state' vs env 'rgb'"):
+        check_env_matches(ds.meta, dataclasses.replace(cfg, obs_mode="rgb"))
+    with pytest.raises(ValueError, match="control_mode.*reward_mode"):
+        check_env_matches(ds.meta, dataclasses.replace(cfg, control_mode="pd_ee_delta_pose", reward_mode="dense"))
+    with pytest.raises(ValueError, match="privileged_state"):
+        check_env_matches(ds.meta, dataclasses.replace(cfg, privileged_state=True))
+
+
+def test_collect_rgb_images_exact(tmp_path):
+    cfg = ManiSkillEnvConfig(obs_mode="rgb", episode_length=6, camera_width=CAM, camera_height=CAM,
+                             privileged_state=True, sim_backend="cpu", render=False)
+    res = collect_demos(cfg, tmp_path / "ds", 3, seed=3, use_videos=False, progress=False)
+    ds = LeRobotDataset("local/rgb", root=res.root)
+    _check_layout(ds, cfg, 3)
+    assert ds.meta.image_keys == ["observation.images.base_camera"] and not ds.meta.video_keys
+    assert ds.features["observation.state"]["shape"] == (29,)
+    _replay(cfg, ds, seed=3)
+    meta = read_env_metadata(ds)
+    assert meta["camera_size"] == [CAM, CAM] and meta["privileged_state"] is True
+    check_env_matches(ds, cfg)
+    check_env_matches(ds, dataclasses.replace(cfg, privileged_state=False))  # extra privileged data is fine
+    with pytest.raises(ValueError, match="camera_size"):
+        check_env_matches(ds, dataclasses.replace(cfg, camera_width=64))
+
+
+def test_collect_video_default(tmp_path):
+    cfg = ManiSkillEnvConfig(obs_mode="rgb", episode_length=4, camera_width=CAM, camera_height=CAM,
+                             sim_backend="cpu", render=False)
+    res = collect_demos(cfg, tmp_path / "ds", 1, progress=False)
+    ds = LeRobotDataset("local/rgb_video", root=res.root)
+    assert ds.meta.video_keys == ["observation.images.base_camera"]
+    frames = torch.stack([ds[i]["observation.images.base_camera"] for i in range(len(ds))])
+    assert frames.shape == (4, 3, CAM, CAM)
+    # The robot moves between frames, so decoded frames must differ (the exact pixels are checked with images).
+    assert (frames[0] - frames[-1]).abs().mean() > 0
+
+
+def test_collect_errors_leave_nothing(tmp_path):
+    cfg = ManiSkillEnvConfig(obs_mode="state", episode_length=5, sim_backend="cpu", render=False)
+    # 5 steps are too few for the scripted expert to succeed: filtering runs out of attempts
+    with pytest.raises(RuntimeError, match=r"Only 0/2 successful episodes in 2 attempts"):
+        collect_demos(cfg, tmp_path / "ds", 2, keep_only_successful=True, max_attempts=2, progress=False)
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "ds").mkdir()
+    (tmp_path / "ds" / "keep.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="already exists"):
+        collect_demos(cfg, tmp_path / "ds", 1, progress=False)
+    assert [p.name for p in (tmp_path / "ds").iterdir()] == ["keep.txt"]
+    with pytest.raises(ValueError, match="needs --expert_path"):
+        make_expert("sac", cfg)
+    with pytest.raises(ValueError, match="Unknown expert"):
+        make_expert("human", cfg)
+    with pytest.raises(ValueError, match="has no " + ENV_META_FILE):
+        check_env_matches(tmp_path / "ds", cfg)
