@@ -25,8 +25,10 @@ def _rows(ds: LeRobotDataset, key: str) -> np.ndarray:
 
 
 def _replay(cfg: ManiSkillEnvConfig, ds: LeRobotDataset, seed: int) -> None:
-    """Replay each episode's actions from reset(seed + e) and compare every stored frame to the env's output."""
-    env = ManiSkillLeRobotEnv(dataclasses.replace(cfg, privileged_state=True, render=False, sim_backend="cpu"))
+    """Replay each episode's actions from reset(seed + e) ; compare each frame to the env's output."""
+    env = ManiSkillLeRobotEnv(
+        dataclasses.replace(cfg, privileged_state=True, render=False, sim_backend="cpu")
+    )
     ep_index = _rows(ds, "episode_index")
     try:
         for e in range(ds.meta.total_episodes):
@@ -36,10 +38,13 @@ def _replay(cfg: ManiSkillEnvConfig, ds: LeRobotDataset, seed: int) -> None:
                 item = ds[int(i)]
                 np.testing.assert_array_equal(item["observation.state"].numpy(), obs["agent_pos"])
                 if cfg.privileged_state:
-                    np.testing.assert_array_equal(item["observation.environment_state"].numpy(),
-                                                  obs["environment_state"])
+                    np.testing.assert_array_equal(
+                        item["observation.environment_state"].numpy(), obs["environment_state"]
+                    )
                 for cam in cfg.cameras:
-                    img = item[f"observation.images.{cam}"]  # (3, H, W) float in [0, 1], PNG storage: lossless
+                    img = item[
+                        f"observation.images.{cam}"
+                    ]  # (3, H, W) float in [0, 1], PNG storage: lossless
                     got = torch.round(img * 255).to(torch.uint8).permute(1, 2, 0).numpy()
                     np.testing.assert_array_equal(got, obs["pixels"][cam])
                 obs, reward, _, truncated, info = env.step(item["action"].numpy())
@@ -64,7 +69,10 @@ def _check_layout(ds: LeRobotDataset, cfg: ManiSkillEnvConfig, n_eps: int) -> No
     assert reward.dtype == np.float32 and success.dtype == np.bool_ and done.dtype == np.bool_
     np.testing.assert_array_equal(reward, success.astype(np.float32))  # binary reward = ManiSkill sparse
     item = ds[0]
-    assert item["observation.state"].shape == (cfg.agent_pos_dim,) and item["observation.state"].dtype == torch.float32
+    assert (
+        item["observation.state"].shape == (cfg.agent_pos_dim,)
+        and item["observation.state"].dtype == torch.float32
+    )
     assert item["action"].shape == (cfg.action_dim,) and item["action"].dtype == torch.float32
     assert item["task"] == cfg.task_description
     for cam in cfg.cameras:
@@ -87,14 +95,23 @@ def test_collect_state_scripted(tmp_path):
     with pytest.raises(ValueError, match=r"obs_mode: dataset 'state' vs env 'rgb'"):
         check_env_matches(ds.meta, dataclasses.replace(cfg, obs_mode="rgb"))
     with pytest.raises(ValueError, match="control_mode.*reward_mode"):
-        check_env_matches(ds.meta, dataclasses.replace(cfg, control_mode="pd_ee_delta_pose", reward_mode="dense"))
+        check_env_matches(
+            ds.meta, dataclasses.replace(cfg, control_mode="pd_ee_delta_pose", reward_mode="dense")
+        )
     with pytest.raises(ValueError, match="privileged_state"):
         check_env_matches(ds.meta, dataclasses.replace(cfg, privileged_state=True))
 
 
 def test_collect_rgb_images_exact(tmp_path):
-    cfg = ManiSkillEnvConfig(obs_mode="rgb", episode_length=6, camera_width=CAM, camera_height=CAM,
-                             privileged_state=True, sim_backend="cpu", render=False)
+    cfg = ManiSkillEnvConfig(
+        obs_mode="rgb",
+        episode_length=6,
+        camera_width=CAM,
+        camera_height=CAM,
+        privileged_state=True,
+        sim_backend="cpu",
+        render=False,
+    )
     res = collect_demos(cfg, tmp_path / "ds", 3, seed=3, use_videos=False, progress=False)
     ds = LeRobotDataset("local/rgb", root=res.root)
     _check_layout(ds, cfg, 3)
@@ -110,14 +127,15 @@ def test_collect_rgb_images_exact(tmp_path):
 
 
 def test_collect_video_default(tmp_path):
-    cfg = ManiSkillEnvConfig(obs_mode="rgb", episode_length=4, camera_width=CAM, camera_height=CAM,
-                             sim_backend="cpu", render=False)
+    cfg = ManiSkillEnvConfig(
+        obs_mode="rgb", episode_length=4, camera_width=CAM, camera_height=CAM, sim_backend="cpu", render=False
+    )
     res = collect_demos(cfg, tmp_path / "ds", 1, progress=False)
     ds = LeRobotDataset("local/rgb_video", root=res.root)
     assert ds.meta.video_keys == ["observation.images.base_camera"]
     frames = torch.stack([ds[i]["observation.images.base_camera"] for i in range(len(ds))])
     assert frames.shape == (4, 3, CAM, CAM)
-    # The robot moves between frames, so decoded frames must differ (the exact pixels are checked with images).
+    # The robot moves, so decoded frames must differ (exact pixels are checked with image storage).
     assert (frames[0] - frames[-1]).abs().mean() > 0
 
 

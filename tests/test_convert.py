@@ -29,14 +29,22 @@ CAM = 32
 TASK = "PickCube-v1"
 
 
-def _record(out_dir: Path, name: str, obs_mode: str, reward_mode: str, episodes: int, steps: int,
-            scripted: bool) -> Path:
+def _record(
+    out_dir: Path, name: str, obs_mode: str, reward_mode: str, episodes: int, steps: int, scripted: bool
+) -> Path:
     import mani_skill.envs  # noqa: F401
     from mani_skill.utils.wrappers.record import RecordEpisode
 
-    env = gym.make(TASK, obs_mode=obs_mode, control_mode="pd_ee_delta_pos", reward_mode=reward_mode,
-                   sensor_configs=dict(width=CAM, height=CAM), sim_backend="physx_cpu", render_backend="cpu",
-                   max_episode_steps=steps)
+    env = gym.make(
+        TASK,
+        obs_mode=obs_mode,
+        control_mode="pd_ee_delta_pos",
+        reward_mode=reward_mode,
+        sensor_configs=dict(width=CAM, height=CAM),
+        sim_backend="physx_cpu",
+        render_backend="cpu",
+        max_episode_steps=steps,
+    )
     env = RecordEpisode(env, output_dir=str(out_dir), trajectory_name=name, save_video=False)
     expert = ScriptedPickExpert(TASK)
     rng = np.random.default_rng(0)
@@ -159,14 +167,17 @@ def test_convert_rgb_dict_file_video_and_derived_reward(traj_files, tmp_path):
         for e, name in enumerate(names):
             rows, obs = by_ep[e], f[name]["obs"]
             proprio = np.concatenate(
-                [obs[k][:-1].reshape(len(rows), -1).astype(np.float32) for k in PROPRIO_KEYS], axis=1)
+                [obs[k][:-1].reshape(len(rows), -1).astype(np.float32) for k in PROPRIO_KEYS], axis=1
+            )
             np.testing.assert_array_equal(_col(ds, "observation.state", rows), proprio)
             rgb = obs["sensor_data/base_camera/rgb"][:-1].astype(np.float32)
             for t, i in enumerate(rows):
                 got = ds[i]["observation.images.base_camera"].permute(1, 2, 0).numpy() * 255
                 # lossy AV1 video: loose check (measured mean error about 4-5 levels on 32x32 frames)
                 assert np.abs(got - rgb[t]).mean() < 12
-        assert not np.array_equal(f[names[0]]["rewards"][:], _col(ds, "next.reward", by_ep[0]))  # not the dense
+        assert not np.array_equal(
+            f[names[0]]["rewards"][:], _col(ds, "next.reward", by_ep[0])
+        )  # not the dense
     assert ds.meta.video_keys == ["observation.images.base_camera"]
     assert read_env_metadata(ds)["reward_mode"] == "sparse"
 

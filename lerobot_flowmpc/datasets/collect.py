@@ -61,7 +61,7 @@ class CollectResult:
 
 
 def make_expert(kind: str, env_cfg: ManiSkillEnvConfig, expert_path: str | Path | None = None) -> Expert:
-    """"scripted": the scripted pick expert; "sac": a SAC checkpoint at `expert_path` (checked against the env)."""
+    """`scripted`: the scripted pick expert; `sac`: the SAC checkpoint at `expert_path` (env-checked)."""
     if kind == "scripted":
         if expert_path is not None:
             raise ValueError("--expert_path is only used with --expert=sac; drop it for the scripted expert.")
@@ -70,7 +70,9 @@ def make_expert(kind: str, env_cfg: ManiSkillEnvConfig, expert_path: str | Path 
         return ScriptedPickExpert(task=env_cfg.task, control_mode=env_cfg.control_mode)
     if kind == "sac":
         if expert_path is None:
-            raise ValueError("--expert=sac needs --expert_path=<SAC checkpoint dir from train_sac_expert.py>.")
+            raise ValueError(
+                "--expert=sac needs --expert_path=<SAC checkpoint dir from train_sac_expert.py>."
+            )
         try:
             from lerobot_flowmpc.experts.sac import SACExpert
         except ImportError as err:
@@ -83,12 +85,13 @@ def make_expert(kind: str, env_cfg: ManiSkillEnvConfig, expert_path: str | Path 
 
 
 def _expert_env_cfg(env_cfg: ManiSkillEnvConfig) -> ManiSkillEnvConfig:
-    """The env the rollout runs in: `env_cfg` with privileged state on (the expert's input), CPU, no render."""
+    """The env the rollout runs in: `env_cfg` with privileged state on (the expert's input), CPU, no render"""
     return dataclasses.replace(env_cfg, privileged_state=True, render=False, sim_backend="cpu")
 
 
-def rollout_episode(env: Any, expert: Expert, seed: int, store_env_state: bool, cameras: tuple[str, ...],
-                    task: str) -> tuple[list[dict[str, Any]], bool, bool]:
+def rollout_episode(
+    env: Any, expert: Expert, seed: int, store_env_state: bool, cameras: tuple[str, ...], task: str
+) -> tuple[list[dict[str, Any]], bool, bool]:
     """One episode -> (frames ready for add_frame, success_at_end, success_once)."""
     obs, _ = env.reset(seed=seed)
     expert.reset()
@@ -129,7 +132,8 @@ def collect_demos(
     use_videos: bool = True,
     progress: bool = True,
 ) -> CollectResult:
-    """Record `num_episodes` expert episodes of `env_cfg` into a new LeRobotDataset at `root` (must not exist).
+    """Record `num_episodes` expert episodes of `env_cfg` into a new LeRobotDataset at `root`
+    (which must not exist).
 
     keep_only_successful: discard failed episodes and go on until `num_episodes` are kept (at most
     `max_attempts` rollouts, default 3 * num_episodes); success is judged `at_end` (success_at_end) or
@@ -138,9 +142,14 @@ def collect_demos(
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}.")
     if success_criterion not in SUCCESS_CRITERIA:
-        raise ValueError(f"success_criterion must be one of {list(SUCCESS_CRITERIA)}, got {success_criterion!r}.")
-    max_attempts = max_attempts if max_attempts is not None else (3 * num_episodes if keep_only_successful
-                                                                  else num_episodes)
+        raise ValueError(
+            f"success_criterion must be one of {list(SUCCESS_CRITERIA)}, got {success_criterion!r}."
+        )
+    max_attempts = (
+        max_attempts
+        if max_attempts is not None
+        else (3 * num_episodes if keep_only_successful else num_episodes)
+    )
     if max_attempts < num_episodes:
         raise ValueError(f"max_attempts ({max_attempts}) must be >= num_episodes ({num_episodes}).")
     root = Path(root)
@@ -166,15 +175,22 @@ def collect_demos(
                 encoder_queue_maxsize=env_cfg.episode_length + 1,
             )
             try:
-                bar = tqdm(total=num_episodes, desc=f"collect {env_cfg.task}", unit="ep", disable=not progress)
+                bar = tqdm(
+                    total=num_episodes, desc=f"collect {env_cfg.task}", unit="ep", disable=not progress
+                )
                 while kept < num_episodes:
                     if attempts >= max_attempts:
                         raise RuntimeError(
                             f"Only {kept}/{num_episodes} successful episodes in {attempts} attempts "
-                            f"(success rate {successes / attempts:.0%}); raise --max_attempts or check the expert."
+                            f"(success rate {successes / attempts:.0%}); raise --max_attempts or check the "
+                            "expert."
                         )
                     frames, at_end, once = rollout_episode(
-                        env, policy, seed + attempts, env_cfg.privileged_state, env_cfg.cameras,
+                        env,
+                        policy,
+                        seed + attempts,
+                        env_cfg.privileged_state,
+                        env_cfg.cameras,
                         env_cfg.task_description,
                     )
                     attempts += 1
@@ -194,14 +210,20 @@ def collect_demos(
                 abandon_dataset(ds)
                 raise
             write_env_metadata(
-                tmp, env_metadata(env_cfg, source="collect", expert=expert, seed=seed,
-                                  keep_only_successful=keep_only_successful,
-                                  success_criterion=success_criterion, attempts=attempts)
+                tmp,
+                env_metadata(
+                    env_cfg,
+                    source="collect",
+                    expert=expert,
+                    seed=seed,
+                    keep_only_successful=keep_only_successful,
+                    success_criterion=success_criterion,
+                    attempts=attempts,
+                ),
             )
     finally:
         env.close()
     return CollectResult(root, kept, frames_written, attempts, successes / attempts, time.perf_counter() - t0)
-
 
 
 def push_dataset(repo_id: str, root: str | Path, private: bool = False) -> None:

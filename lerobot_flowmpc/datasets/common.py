@@ -108,33 +108,40 @@ def check_env_matches(dataset_meta: Any, env_cfg: Any) -> None:
     problems = []
     for key in MATCH_KEYS:
         if recorded.get(key) != wanted[key]:
-            problems.append(f"{key}: dataset {recorded.get(key)!r} vs env {wanted[key]!r} "
-                            f"(--env.{flag.get(key, key)})")
+            problems.append(
+                f"{key}: dataset {recorded.get(key)!r} vs env {wanted[key]!r} (--env.{flag.get(key, key)})"
+            )
     if wanted["privileged_state"] and not recorded.get("privileged_state", False):
         problems.append("privileged_state: env wants observation.environment_state, the dataset has none")
     if problems:
         raise ValueError(
-            "Env does not match the dataset it is used with: " + "; ".join(problems)
+            "Env does not match the dataset it is used with: "
+            + "; ".join(problems)
             + ". Fix: set the env options to the dataset's values or use a dataset recorded in this env."
         )
 
 
 @contextlib.contextmanager
 def atomic_output_dir(final: str | Path) -> Iterator[Path]:
-    """Yield a not-yet-existing temp path next to `final`; on success rename it to `final`, on error delete it.
+    """Yield a not-yet-existing temp path next to `final`; rename it to `final` on success,
+    delete it on error.
 
     Raises `FileExistsError` up front when `final` exists (never overwrites or merges).
     """
     final = Path(final)
     if final.exists():
-        raise FileExistsError(f"Output folder {final} already exists; pick another --root or remove it first.")
+        raise FileExistsError(
+            f"Output folder {final} already exists; pick another --root or remove it first."
+        )
     final.parent.mkdir(parents=True, exist_ok=True)
     holder = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
     tmp = holder / final.name  # LeRobot creates the dataset root itself (it must not exist yet)
     try:
         yield tmp
         if final.exists():
-            raise FileExistsError(f"Output folder {final} appeared while writing; kept the new data out of it.")
+            raise FileExistsError(
+                f"Output folder {final} appeared while writing; kept the new data out of it."
+            )
         tmp.rename(final)
     finally:
         shutil.rmtree(holder, ignore_errors=True)

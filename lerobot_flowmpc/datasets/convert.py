@@ -1,6 +1,6 @@
-"""ManiSkill trajectory files (`.h5` + `.json` from `RecordEpisode`, `replay_trajectory`, RL or motion-planning
-demos) -> LeRobotDataset v3, written through LeRobot's own API (`create` / `add_frame` / `save_episode` /
-`finalize`), in the layout `collect.py` writes.
+"""ManiSkill trajectory files (`.h5` + `.json` from `RecordEpisode`, `replay_trajectory`, RL or
+motion-planning demos) -> LeRobotDataset v3, written through LeRobot's own API (`create` / `add_frame` /
+`save_episode` / `finalize`), in the layout `collect.py` writes.
 
 Alignment: a ManiSkill trajectory of T transitions has T+1 observations and T actions / rewards / flags.
 LeRobot frame t (t = 0..T-1) holds observation t, action t and the outcome of that action:
@@ -86,7 +86,9 @@ def load_trajectory_json(h5_path: Path) -> dict[str, Any]:
     try:
         data = json.loads(json_path.read_text())
     except json.JSONDecodeError as err:
-        raise ConversionError(f"{json_path} is not valid JSON ({err}); the file is truncated or corrupt.") from err
+        raise ConversionError(
+            f"{json_path} is not valid JSON ({err}); the file is truncated or corrupt."
+        ) from err
     for key in ("env_info", "episodes"):
         if key not in data or data[key] is None:
             raise ConversionError(f"{json_path} has no '{key}'; it is not a ManiSkill trajectory json.")
@@ -98,8 +100,11 @@ def _file_obs_mode(meta: dict[str, Any]) -> str | None:
 
 
 def env_config_from_trajectory(
-    meta: dict[str, Any], obs_mode: str | None = None, privileged_state: bool = False,
-    reward_mode: str = "sparse", camera_size: tuple[int, int] | None = None,
+    meta: dict[str, Any],
+    obs_mode: str | None = None,
+    privileged_state: bool = False,
+    reward_mode: str = "sparse",
+    camera_size: tuple[int, int] | None = None,
 ) -> ManiSkillEnvConfig:
     """A `ManiSkillEnvConfig` matching the file's env (task, control mode, camera size, episode length).
 
@@ -122,7 +127,8 @@ def env_config_from_trajectory(
     if control_mode not in CONTROL_MODE_ACTION_DIM:
         raise ConversionError(
             f"Unknown control mode {control_mode!r} in the trajectory json; supported: "
-            f"{list(CONTROL_MODE_ACTION_DIM)} (replay it into one with mani_skill.trajectory.replay_trajectory "
+            f"{list(CONTROL_MODE_ACTION_DIM)} (replay it into one with "
+            "mani_skill.trajectory.replay_trajectory "
             "--target-control-mode)."
         )
     file_mode = _file_obs_mode(meta) or ""
@@ -132,7 +138,8 @@ def env_config_from_trajectory(
     if obs_mode == "rgb" and not has_cams:
         raise ConversionError(
             f"Cameras were asked for (obs_mode='rgb') but the file was recorded with obs_mode={file_mode!r} "
-            "(no camera images); use --obs_mode=state or replay it with images (replay_trajectory --obs-mode rgb)."
+            "(no camera images); use --obs_mode=state or replay it with images "
+            "(replay_trajectory --obs-mode rgb)."
         )
     sensor = (env_info.get("env_kwargs") or {}).get("sensor_configs") or {}
     kwargs: dict[str, Any] = dict(
@@ -172,7 +179,8 @@ class _Trajectory:
         actions = _require(g, "actions", name, "the file is truncated or not a ManiSkill trajectory.")
         if not isinstance(actions, h5py.Dataset) or actions.ndim != 2 or actions.shape[1] != cfg.action_dim:
             raise ConversionError(
-                f"{name}/actions has shape {getattr(actions, 'shape', None)}, expected (T, {cfg.action_dim}) for "
+                f"{name}/actions has shape {getattr(actions, 'shape', None)}, expected (T, {cfg.action_dim}) "
+                f"for "
                 f"control_mode={cfg.control_mode!r}; the json and h5 disagree."
             )
         T = actions.shape[0]
@@ -183,7 +191,9 @@ class _Trajectory:
             lengths["rewards"] = _require(g, "rewards", name, "record with record_reward=True").shape[0]
         if "fail" in g:
             lengths["fail"] = g["fail"].shape[0]
-        obs = _require(g, "obs", name, "record the trajectory with observations (RecordEpisode obs_mode != none).")
+        obs = _require(
+            g, "obs", name, "record the trajectory with observations (RecordEpisode obs_mode != none)."
+        )
         for path in self._obs_paths(obs):
             lengths[f"obs/{path}"] = obs[path].shape[0] - 1 if path else obs.shape[0] - 1
         bad = {k: v for k, v in lengths.items() if v != T}
@@ -206,26 +216,36 @@ class _Trajectory:
         cfg, name = self.cfg, self.name
         paths = [f"sensor_data/{cam}/rgb" for cam in cfg.cameras]
         if paths and isinstance(obs, h5py.Dataset):
-            raise ConversionError(f"{name}/obs is a state-only vector but cameras were asked for; use --obs_mode=state.")
+            raise ConversionError(
+                f"{name}/obs is a state-only vector but cameras were asked for; use --obs_mode=state."
+            )
         for p in paths:
             _require(obs, p, name, "the file has no camera images for it; use --obs_mode=state.")
         if isinstance(obs, h5py.Dataset):  # obs_mode="state": flat privileged vector (T+1, D)
             if obs.ndim != 2 or obs.shape[1] != cfg.state_dim:
                 raise ConversionError(
-                    f"{name}/obs has shape {obs.shape}, expected (T+1, {cfg.state_dim}) (flat state of {cfg.task})."
+                    f"{name}/obs has shape {obs.shape}, expected (T+1, {cfg.state_dim}) "
+                    f"(flat state of {cfg.task})."
                 )
             return paths + [""]
         if "state" in obs and isinstance(obs["state"], h5py.Dataset):  # obs_mode="rgb+state"
             if obs["state"].shape[1:] != (cfg.state_dim,):
-                raise ConversionError(f"{name}/obs/state has shape {obs['state'].shape}, expected (T+1, {cfg.state_dim}).")
+                raise ConversionError(
+                    f"{name}/obs/state has shape {obs['state'].shape}, expected (T+1, {cfg.state_dim})."
+                )
             return paths + ["state"]
         # dict observations: agent/* and extra/* entries of the privileged layout
         needed = [k for k, _ in STATE_KEYS[cfg.task]] if self._needs_full_state() else list(PROPRIO_KEYS)
         missing = [k for k in needed if k not in obs]
         if missing:
-            what = "privileged state (--privileged_state / --obs_mode=state)" if self._needs_full_state() else "state"
+            what = (
+                "privileged state (--privileged_state / --obs_mode=state)"
+                if self._needs_full_state()
+                else "state"
+            )
             raise ConversionError(
-                f"{name}/obs lacks {missing}, needed for the {what}; record with obs_mode 'state', 'rgb+state' or "
+                f"{name}/obs lacks {missing}, needed for the {what}; record with obs_mode 'state', "
+                "'rgb+state' or "
                 "'rgb+state_dict', or convert without the privileged state."
             )
         return paths + [k for k, _ in STATE_KEYS[cfg.task] if k in obs]
@@ -240,7 +260,7 @@ class _Trajectory:
             state = obs[:]  # (T+1, D_priv)
         elif "state" in obs and isinstance(obs["state"], h5py.Dataset):
             state = obs["state"][:]  # (T+1, D_priv)
-        else:  # assemble the flat vector by name; entries the file lacks stay NaN (never used, see _obs_paths)
+        else:  # assemble the flat vector by name; entries the file lacks stay NaN (unused)
             cols = []
             n = obs["agent/qpos"].shape[0]
             for key, width in STATE_KEYS[cfg.task]:
@@ -320,13 +340,16 @@ def convert_maniskill(
     reward_from_file = file_reward_mode == reward_mode
     if not reward_from_file and reward_mode != "sparse":
         raise ConversionError(
-            f"reward_mode={reward_mode!r} needs a file recorded with it (this one used {file_reward_mode!r}); "
+            f"reward_mode={reward_mode!r} needs a file recorded with it "
+            f"(this one used {file_reward_mode!r}); "
             "use reward_mode='sparse' (derived from success flags) or re-record."
         )
     try:
         f = h5py.File(h5_path, "r")
     except OSError as err:
-        raise ConversionError(f"Cannot open {h5_path} as HDF5 ({err}); the file is truncated or corrupt.") from err
+        raise ConversionError(
+            f"Cannot open {h5_path} as HDF5 ({err}); the file is truncated or corrupt."
+        ) from err
     with f:
         episodes = meta["episodes"][:max_episodes] if max_episodes is not None else meta["episodes"]
         trajs = []
@@ -342,13 +365,16 @@ def convert_maniskill(
                 T = traj.validate()
                 if T != ep.get("elapsed_steps", T):
                     raise ConversionError(
-                        f"{name} has {T} steps but the json says {ep['elapsed_steps']}; the file is truncated."
+                        f"{name} has {T} steps but the json says {ep['elapsed_steps']}; "
+                        "the file is truncated."
                     )
                 if only_successful and not bool(traj.g["success"][-1]):
                     continue
                 trajs.append((traj, T))
         except (OSError, KeyError) as err:
-            raise ConversionError(f"Reading {h5_path} failed ({err}); the file is truncated or corrupt.") from err
+            raise ConversionError(
+                f"Reading {h5_path} failed ({err}); the file is truncated or corrupt."
+            ) from err
         if not trajs:
             raise ConversionError(f"No episode of {h5_path} to convert (only_successful={only_successful}).")
         max_len = max(T for _, T in trajs)
@@ -374,7 +400,8 @@ def convert_maniskill(
                             num_frames += 1
                     except (OSError, KeyError) as err:
                         raise ConversionError(
-                            f"Reading {traj.name} of {h5_path} failed ({err}); the file is truncated or corrupt."
+                            f"Reading {traj.name} of {h5_path} failed ({err}); "
+                            "the file is truncated or corrupt."
                         ) from err
                     ds.save_episode()
                     bar.set_postfix(frames=num_frames)
@@ -383,12 +410,17 @@ def convert_maniskill(
                 abandon_dataset(ds)
                 raise
             write_env_metadata(
-                tmp, env_metadata(cfg, source="convert", source_file=h5_path.name,
-                                  source_obs_mode=_file_obs_mode(meta), source_reward_mode=file_reward_mode,
-                                  source_type=meta.get("source_type"))
+                tmp,
+                env_metadata(
+                    cfg,
+                    source="convert",
+                    source_file=h5_path.name,
+                    source_obs_mode=_file_obs_mode(meta),
+                    source_reward_mode=file_reward_mode,
+                    source_type=meta.get("source_type"),
+                ),
             )
     return ConvertResult(root, len(trajs), num_frames, cfg, time.perf_counter() - t0)
-
 
 
 __all__ = ["ConversionError", "ConvertResult", "convert_maniskill", "env_config_from_trajectory"]
