@@ -1,0 +1,1 @@
+"""Privileged-state experts that generate demonstrations (scripted controller, SAC)."""

@@ -1,0 +1,299 @@
+"""Tests for the SAC expert: math pieces with exact answers, a short training run, resume, load, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from lerobot_flowmpc.experts import sac
+from lerobot_flowmpc.experts.sac import (
+    CriticEnsemble,
+    EnsembleLinear,
+    ReplayBuffer,
+    RunningMeanStd,
+    SACAgent,
+    SACConfig,
+    SACExpert,
+    TanhGaussianActor,
+    train,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+OBS_DIM, ACT_DIM = 42, 4  # PickCube-v1 obs_mode="state", pd_ee_delta_pos
+
+
+def tiny_config(out: Path, **overrides) -> SACConfig:
+    """A run of a few hundred env steps with small networks (fast on 2 CPU cores)."""
+    kw = dict(env_id="PickCube-v1", control_mode="pd_ee_delta_pos", num_envs=2, total_steps=200,
+              learning_starts=100, batch_size=32, hidden_dims=(32, 32), utd=0.5, buffer_size=10_000,
+              eval_every=0, eval_episodes=2, checkpoint_every=100, output_dir=str(out), progress=False,
+              device="cpu", seed=3)
+    kw.update(overrides)
+    return SACConfig(**kw)
+
+
+# ------------------------------------------------------------------------------------------------ math
+
+
+def test_tanh_gaussian_log_prob_matches_torch_distributions():
+    torch.manual_seed(0)
+    low, high = np.array([-1.0, -2.0, 0.0]), np.array([1.0, 2.0, 4.0])
+    actor = TanhGaussianActor(5, 3, (16,), -5.0, 2.0, low, high)
+    obs = torch.randn(64, 5)
+    g = torch.Generator().manual_seed(1)
+    action, logp = actor.sample(obs, g)
+    mean, log_std = actor._dist_params(obs)
+    # Reference in float64: same noise, Normal log-density of u minus log|da/du| = log(scale * (1 - tanh^2 u)).
+    eps = torch.randn(mean.shape, generator=torch.Generator().manual_seed(1))
+    u = (mean + log_std.exp() * eps).double()
+    normal = torch.distributions.Normal(mean.double(), log_std.exp().double())
+    ref = (normal.log_prob(u) - torch.log(actor.action_scale.double() * (1 - torch.tanh(u) ** 2))).sum(-1)
+    torch.testing.assert_close(logp.double(), ref, atol=1e-4, rtol=1e-5)
+    torch.testing.assert_close(action, (torch.tanh(u) * actor.action_scale + actor.action_bias).float())
+    assert torch.all(action >= torch.as_tensor(low, dtype=torch.float32))
+    assert torch.all(action <= torch.as_tensor(high, dtype=torch.float32))
+    # Deterministic action is the squashed mean, exactly.
+    torch.testing.assert_close(actor.deterministic(obs), torch.tanh(mean) * actor.action_scale + actor.action_bias,
+                               atol=0, rtol=0)
+
+
+def test_log_std_squashing_stays_in_bounds():
+    actor = TanhGaussianActor(3, 2, (8,), -5.0, 2.0, -np.ones(2), np.ones(2))
+    with torch.no_grad():
+        actor.net[-1].bias.fill_(1e4)  # huge pre-activations
+    _, log_std = actor._dist_params(torch.zeros(1, 3))
+    assert torch.all(log_std <= 2.0) and torch.all(log_std >= -5.0)
+
+
+def test_ensemble_linear_and_critic_equal_per_member_loop():
+    torch.manual_seed(0)
+    layer = EnsembleLinear(3, 7, 5)
+    x = torch.randn(3, 11, 7)
+    loop = torch.stack([x[i] @ layer.weight[i] + layer.bias[i] for i in range(3)])
+    torch.testing.assert_close(layer(x), loop, atol=1e-6, rtol=1e-6)
+
+    critic = CriticEnsemble(6, 2, (16, 16), num_q=4, layer_norm=True)
+    obs, act = torch.randn(9, 6), torch.randn(9, 2)
+    q = critic(obs, act)
+    assert q.shape == (4, 9)
+    # Member i computed alone (its own weights, LayerNorm affine) equals row i of the batched result.
+    for i in range(4):
+        h = torch.cat([obs, act], -1)
+        for mod in critic.net:
+            if isinstance(mod, EnsembleLinear):
+                h = h @ mod.weight[i] + mod.bias[i]
+            elif isinstance(mod, sac.EnsembleLayerNorm):
+                h = torch.nn.functional.layer_norm(h, (mod.dim,), mod.weight[i, 0], mod.bias[i, 0])
+            else:
+                h = mod(h)
+        torch.testing.assert_close(q[i], h.squeeze(-1), atol=1e-5, rtol=1e-5)
+
+
+def test_running_mean_std_matches_numpy():
+    rms = RunningMeanStd(3, enabled=True)
+    rng = np.random.default_rng(0)
+    chunks = [rng.normal(2.0, 3.0, size=(n, 3)) for n in (5, 17, 40)]
+    for c in chunks:
+        rms.update(torch.as_tensor(c, dtype=torch.float32))
+    allx = np.concatenate(chunks)
+    np.testing.assert_allclose(rms.mean.numpy(), allx.mean(0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(rms.var.numpy(), allx.var(0), rtol=1e-3)
+    off = RunningMeanStd(3, enabled=False)
+    x = torch.randn(4, 3)
+    assert torch.equal(off(x), x)
+
+
+def test_replay_buffer_wraps_and_round_trips():
+    buf = ReplayBuffer(5, 2, 1, torch.device("cpu"))
+    for start in (0, 3, 6):  # 9 transitions into capacity 5: keeps 4..8
+        n = 3
+        v = torch.arange(start, start + n, dtype=torch.float32)
+        buf.add(obs=v[:, None].repeat(1, 2), next_obs=v[:, None].repeat(1, 2) + 1, action=v[:, None],
+                reward=v, stop_bootstrap=torch.zeros(n))
+    assert buf.size == 5
+    st = buf.state_tensors()
+    assert st["replay.reward"].tolist() == [4.0, 5.0, 6.0, 7.0, 8.0]  # oldest first
+    other = ReplayBuffer(5, 2, 1, torch.device("cpu"))
+    other.load_state_tensors(st)
+    assert other.size == 5 and other.pos == 0
+    assert sorted(other.data["reward"].tolist()) == [4.0, 5.0, 6.0, 7.0, 8.0]
+    g = torch.Generator().manual_seed(0)
+    batch = other.sample(64, g)
+    assert torch.equal(batch["next_obs"], batch["obs"] + 1)  # rows stay aligned
+
+
+def test_target_ema_and_update_counts():
+    cfg = SACConfig(hidden_dims=(16,), num_q=2, tau=0.25, target_update_every=1, batch_size=8)
+    agent = SACAgent(cfg, 3, 2, -np.ones(2), np.ones(2))
+    before_t = [p.clone() for p in agent.critic_target.parameters()]
+    g = torch.Generator().manual_seed(0)
+    batch = {"obs": torch.randn(8, 3), "next_obs": torch.randn(8, 3), "action": torch.rand(8, 2) * 2 - 1,
+             "reward": torch.rand(8), "stop_bootstrap": torch.zeros(8)}
+    info = agent.update(batch, g)
+    after = list(agent.critic.parameters())
+    for p_t, old_t, p in zip(agent.critic_target.parameters(), before_t, after, strict=True):
+        torch.testing.assert_close(p_t, 0.75 * old_t + 0.25 * p, atol=1e-6, rtol=1e-6)
+    assert agent.num_updates == 1 and {"critic_loss", "actor_loss", "alpha"} <= info.keys()
+    assert math.isclose(info["alpha"], 0.2, rel_tol=1e-6)  # the alpha used is the pre-update value
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="sim_backend"):
+        SACConfig(sim_backend="tpu")
+    with pytest.raises(ValueError, match="gamma"):
+        SACConfig(gamma=1.0)
+    with pytest.raises(ValueError, match="num_envs must be >= 1, got 0"):
+        SACConfig(num_envs=0)
+    with pytest.raises(ValueError, match="log_std_min"):
+        SACConfig(log_std_min=3.0)
+
+
+# ------------------------------------------------------------------------------------------------ runs
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sac") / "run"
+    result = train(tiny_config(out))
+    assert result["env_steps"] == 200
+    return out
+
+
+def test_smoke_run_writes_checkpoint(trained_run: Path):
+    last = trained_run / "checkpoints" / "last"
+    for name in (sac.MODEL_FILE, sac.TRAIN_STATE_FILE, sac.META_FILE):
+        assert (last / name).is_file()
+    meta = json.loads((last / sac.META_FILE).read_text())
+    assert meta["counters"]["env_steps"] == 200
+    # Updates start at step 100 (learning_starts) and each 2-env iteration then adds utd * 2 = 1 update:
+    # iterations that end at steps 100, 102, ..., 200 -> 51 updates.
+    assert meta["counters"]["num_updates"] == 51
+    assert meta["env"]["obs_dim"] == OBS_DIM and meta["env"]["action_dim"] == ACT_DIM
+    ts = load_file(str(last / sac.TRAIN_STATE_FILE))
+    assert ts["replay.obs"].shape == (200, OBS_DIM)
+    records = [json.loads(line) for line in (trained_run / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in records if r["type"] == "eval"]
+    assert evals and evals[-1]["env_steps"] == 200 and evals[-1]["episodes"] == 2
+    assert 0.0 <= evals[-1]["success_once"] <= 1.0
+    assert (trained_run / "checkpoints" / f"{200:09d}" / sac.MODEL_FILE).is_file()
+
+
+def test_expert_load_shapes_bounds_determinism(trained_run: Path):
+    expert = SACExpert.load(trained_run)
+    expert.reset()
+    assert (expert.env_id, expert.control_mode, expert.obs_dim, expert.action_dim) == (
+        "PickCube-v1", "pd_ee_delta_pos", OBS_DIM, ACT_DIM)
+    states = np.random.default_rng(0).normal(size=(7, OBS_DIM)).astype(np.float32) * 3
+    a1, a2 = expert.act(states), expert.act(states)
+    assert a1.shape == (7, ACT_DIM) and a1.dtype == np.float32
+    assert np.all(a1 >= -1.0) and np.all(a1 <= 1.0)
+    np.testing.assert_array_equal(a1, a2)  # deterministic mean action
+    loop = np.concatenate([expert.act(states[i:i + 1]) for i in range(7)])
+    np.testing.assert_allclose(a1, loop, atol=1e-6)  # vectorised == loop
+    # Loaded weights equal the saved tensors exactly.
+    saved = load_file(str(trained_run / "checkpoints" / "last" / sac.MODEL_FILE))
+    for k, v in expert.agent.state_dict().items():
+        assert torch.equal(v, saved[f"agent.{k}"]), k
+
+
+def test_expert_acts_on_real_maniskill_state(trained_run: Path):
+    expert = SACExpert.load(trained_run / "checkpoints" / "last")
+    env = sac.make_maniskill_env("PickCube-v1", "pd_ee_delta_pos", "normalized_dense", "cpu", 1)
+    try:
+        obs, _ = env.reset(seed=0)
+        action = expert.act(obs.numpy())
+        assert action.shape == (1, ACT_DIM)
+        env.step(torch.as_tensor(action))  # accepted by the env's action space
+    finally:
+        env.close()
+
+
+def test_resume_continues_counters_and_buffer(trained_run: Path, tmp_path: Path):
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    result = train(tiny_config(run, total_steps=300, resume=True))
+    meta = json.loads((run / "checkpoints" / "last" / sac.META_FILE).read_text())
+    assert result["env_steps"] == meta["counters"]["env_steps"] == 300
+    assert meta["counters"]["num_updates"] == 51 + 50  # one update per iteration after step 200
+    ts = load_file(str(run / "checkpoints" / "last" / sac.TRAIN_STATE_FILE))
+    assert ts["replay.obs"].shape == (300, OBS_DIM)  # buffer restored, then extended
+    old = load_file(str(trained_run / "checkpoints" / "last" / sac.TRAIN_STATE_FILE))
+    assert torch.equal(ts["replay.obs"][:200], old["replay.obs"])
+
+
+# ------------------------------------------------------------------------------------------------ bad input
+
+
+def test_missing_checkpoint_errors(tmp_path: Path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        SACExpert.load(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="has no sac.json"):
+        SACExpert.load(tmp_path / "empty")
+    with pytest.raises(FileNotFoundError, match="--resume given but"):
+        train(tiny_config(tmp_path / "fresh", resume=True))
+
+
+def test_wrong_env_and_wrong_shapes(trained_run: Path, tmp_path: Path):
+    expert = SACExpert.load(trained_run)
+    with pytest.raises(ValueError, match=r"shape \(N, 42\)"):
+        expert.act(np.zeros((3, 10), dtype=np.float32))
+    with pytest.raises(ValueError, match=r"shape \(N, 42\)"):
+        expert.act(np.zeros(OBS_DIM, dtype=np.float32))
+    with pytest.raises(ValueError, match="trained on PickCube-v1"):
+        expert.check_env("PushCube-v1", "pd_ee_delta_pos")
+    expert.check_env("PickCube-v1", "pd_ee_delta_pos")
+    with pytest.raises(ValueError, match="unknown ManiSkill env id 'NoSuchTask-v9'"):
+        train(tiny_config(tmp_path / "bad", env_id="NoSuchTask-v9"))
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match="control_mode='no_such_mode'"):
+        train(tiny_config(tmp_path / "bad2", control_mode="no_such_mode"))
+
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    before = (run / "checkpoints" / "last" / sac.MODEL_FILE).read_bytes()
+    with pytest.raises(ValueError, match="env_id: checkpoint 'PickCube-v1' vs requested 'PushCube-v1'"):
+        train(tiny_config(run, env_id="PushCube-v1", resume=True, total_steps=300))
+    with pytest.raises(FileExistsError, match="pass --resume=true"):
+        train(tiny_config(run))
+    assert (run / "checkpoints" / "last" / sac.MODEL_FILE).read_bytes() == before  # nothing overwritten
+
+
+def test_failed_checkpoint_write_keeps_previous(trained_run: Path, tmp_path: Path, monkeypatch):
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    last = run / "checkpoints" / "last"
+    before = (last / sac.MODEL_FILE).read_bytes()
+    expert = SACExpert.load(run)
+
+    def boom(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(sac, "save_file", boom)
+    with pytest.raises(OSError, match="disk full"):
+        sac.save_checkpoint(last, expert.agent, expert.env_info, {"env_steps": 1}, None, None)
+    assert (last / sac.MODEL_FILE).read_bytes() == before
+    assert sorted(p.name for p in last.parent.iterdir()) == sorted(
+        p.name for p in (trained_run / "checkpoints").iterdir())  # no temp folder left
+
+
+def test_cli_reports_bad_input_as_one_line(tmp_path: Path):
+    sys.path.insert(0, str(REPO / "datasets_scripts"))
+    try:
+        import train_sac_expert
+    finally:
+        sys.path.pop(0)
+    with pytest.raises(SystemExit, match="^train_sac_expert: --resume given but"):
+        train_sac_expert.main([f"--output_dir={tmp_path / 'x'}", "--resume"])
+    with pytest.raises(SystemExit, match="^train_sac_expert: gamma must be in"):
+        train_sac_expert.main(["--gamma=1.5"])
+    args = train_sac_expert.build_parser().parse_args(["--hidden_dims=64,32", "--obs_norm=false", "--utd=2"])
+    assert args.hidden_dims == (64, 32) and args.obs_norm is False and args.utd == 2.0
