@@ -1,1 +1,1 @@
-"""Privileged-state experts that generate demonstrations (scripted controller, SAC)."""
+"""Privileged experts (demonstrators) acting on ManiSkill's flat state."""
