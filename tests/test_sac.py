@@ -216,6 +216,30 @@ def test_expert_acts_on_real_maniskill_state(trained_run: Path):
         env.close()
 
 
+def test_expert_runs_inside_lerobot_maniskill_env_with_privileged_state(trained_run: Path):
+    """`environment_state` of the rgb `maniskill` env is exactly the flat state the expert was trained on."""
+    from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
+    from lerobot_flowmpc.envs.maniskill import ManiSkillLeRobotEnv
+
+    expert = SACExpert.load(trained_run)
+    cfg = ManiSkillEnvConfig(task="PickCube-v1", obs_mode="rgb", privileged_state=True, render=False,
+                             camera_width=64, camera_height=64)
+    lr_env = ManiSkillLeRobotEnv(cfg)
+    ms_env = sac.make_maniskill_env("PickCube-v1", "pd_ee_delta_pos", "normalized_dense", "cpu", 1)
+    try:
+        obs, _ = lr_env.reset(seed=11)
+        state, _ = ms_env.reset(seed=11)
+        np.testing.assert_array_equal(obs["environment_state"], state.numpy()[0])
+        for _ in range(3):
+            action = expert.act(obs["environment_state"][None])  # (1, D_priv) -> (1, A)
+            obs, *_ = lr_env.step(action[0])
+            state, *_ = ms_env.step(torch.as_tensor(action))
+            np.testing.assert_allclose(obs["environment_state"], state.numpy()[0], atol=1e-6)
+    finally:
+        lr_env.close()
+        ms_env.close()
+
+
 def test_resume_continues_counters_and_buffer(trained_run: Path, tmp_path: Path):
     run = tmp_path / "run"
     shutil.copytree(trained_run, run)
@@ -297,3 +321,17 @@ def test_cli_reports_bad_input_as_one_line(tmp_path: Path):
         train_sac_expert.main(["--gamma=1.5"])
     args = train_sac_expert.build_parser().parse_args(["--hidden_dims=64,32", "--obs_norm=false", "--utd=2"])
     assert args.hidden_dims == (64, 32) and args.obs_norm is False and args.utd == 2.0
+
+
+def test_wilson_interval_known_values():
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    try:
+        from bench_sac_expert import wilson_interval
+    finally:
+        sys.path.pop(0)
+    lo, hi = wilson_interval(50, 100)
+    assert (round(lo, 4), round(hi, 4)) == (0.4038, 0.5962)
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and round(hi, 4) == 0.2775
+    lo, hi = wilson_interval(10, 10)
+    assert round(lo, 4) == 0.7225 and math.isclose(hi, 1.0)
