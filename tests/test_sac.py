@@ -189,6 +189,7 @@ def test_smoke_run_writes_checkpoint(trained_run: Path):
 def test_expert_load_shapes_bounds_determinism(trained_run: Path):
     expert = SACExpert.load(trained_run)
     expert.reset()
+    expert.reset(env_ids=[0, 2])
     assert (expert.env_id, expert.control_mode, expert.obs_dim, expert.action_dim) == (
         "PickCube-v1", "pd_ee_delta_pos", OBS_DIM, ACT_DIM)
     states = np.random.default_rng(0).normal(size=(7, OBS_DIM)).astype(np.float32) * 3

@@ -41,7 +41,13 @@ IDENTITY_FIELDS = (
 
 @dataclass
 class SACConfig:
-    """Everything a SAC training run needs; defaults follow ManiSkill's tuned state-based SAC baseline."""
+    """Everything a SAC training run needs.
+
+    Defaults follow ManiSkill 3's state-based SAC baseline (examples/baselines/sac: gamma 0.8, tau 0.005,
+    learning rates 3e-4, 3x256 MLPs with LayerNorm critics, log-std in [-5, 2], target update every 2
+    gradient steps, always bootstrap at time limits) except the batch (256 instead of 4096, sized for a CPU)
+    and the initial temperature (0.2 instead of 1.0, so short CPU runs are not spent shrinking alpha).
+    """
 
     # ManiSkill task id (registered by `mani_skill.envs`).
     env_id: str = "PickCube-v1"
@@ -886,8 +892,9 @@ class SACExpert:
             raise ValueError(f"SAC expert was trained on {self.env_id} with control_mode={self.control_mode}, "
                              f"not {env_id} with control_mode={control_mode}; use a matching env or checkpoint")
 
-    def reset(self) -> None:
-        """No per-episode state (the policy is Markov in the privileged state)."""
+    def reset(self, env_ids: np.ndarray | list[int] | None = None) -> None:
+        """No per-episode state (the policy is Markov in the privileged state); `env_ids` is accepted for
+        interface parity with the scripted expert."""
 
     def act(self, environment_state: np.ndarray) -> np.ndarray:
         """environment_state (N, D_priv) ManiSkill flat state -> actions (N, A) float32 within bounds."""
