@@ -156,3 +156,59 @@ def test_collect_errors_leave_nothing(tmp_path):
         make_expert("human", cfg)
     with pytest.raises(ValueError, match="has no " + ENV_META_FILE):
         check_env_matches(tmp_path / "ds", cfg)
+
+
+def test_collect_with_sac_checkpoint_cli(tmp_path, capsys):
+    """A short SAC run's checkpoint drives collect_demos.py (--expert=sac), checked against the env."""
+    from datasets_scripts.collect_demos import main
+    from lerobot_flowmpc.experts.sac import SACConfig, SACExpert, train
+
+    run = tmp_path / "sac"
+    train(
+        SACConfig(
+            env_id="PickCube-v1",
+            control_mode="pd_ee_delta_pos",
+            num_envs=2,
+            total_steps=40,
+            learning_starts=20,
+            batch_size=16,
+            hidden_dims=(32, 32),
+            utd=0.5,
+            buffer_size=1000,
+            eval_every=0,
+            eval_episodes=1,
+            checkpoint_every=40,
+            output_dir=str(run),
+            progress=False,
+            device="cpu",
+            seed=0,
+        )
+    )
+    root = tmp_path / "ds"
+    args = [
+        "--expert",
+        "sac",
+        "--expert_path",
+        str(run),
+        "--obs_mode",
+        "state",
+        "--episodes",
+        "2",
+        "--episode_length",
+        "5",
+        "--privileged_state",
+        "--root",
+        str(root),
+    ]
+    assert main(args) == 0
+    assert "wrote 2 episodes / 10 frames" in capsys.readouterr().out
+    ds = LeRobotDataset("local/sac", root=root)
+    expert = SACExpert.load(run)
+    states = _rows(ds, "observation.environment_state")  # (10, 42)
+    # the stored actions are the expert's (queried one state at a time, as during collection)
+    np.testing.assert_array_equal(_rows(ds, "action"), np.concatenate([expert.act(s[None]) for s in states]))
+    assert read_env_metadata(ds)["expert"] == "sac"
+    # a checkpoint trained with another control mode is refused before anything is written
+    with pytest.raises(SystemExit, match="control_mode=pd_ee_delta_pos"):
+        main(args[:-1] + [str(tmp_path / "ds2")] + ["--control_mode", "pd_ee_delta_pose"])
+    assert not (tmp_path / "ds2").exists()
