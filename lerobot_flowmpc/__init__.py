@@ -6,6 +6,7 @@ Importing this package registers, with LeRobot's config registries:
 - the ``flowmpc`` policy (``--policy.type=flowmpc``).
 """
 
+from lerobot_flowmpc.datasets import check_env_matches
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 
-__all__ = ["ManiSkillEnvConfig"]
+__all__ = ["ManiSkillEnvConfig", "check_env_matches"]
