@@ -756,7 +756,8 @@ def train(cfg: SACConfig) -> dict[str, Any]:
                "success_once": float(res["success_once"].mean()),
                "success_at_end": float(res["success_at_end"].mean()),
                "return": float(res["return"].mean()), "eval_seconds": time.perf_counter() - t0,
-               "train_seconds": counters["train_seconds"]}
+               "train_seconds": counters["train_seconds"],
+               "process_cpu_seconds": time.process_time()}  # CPU time of this invocation (shared machines)
         _log(metrics_path, rec)
         return rec
 
