@@ -217,13 +217,17 @@ class FlowMPCPolicy(PreTrainedPolicy):
         state = frame[OBS_STATE][:, 0]
         x = state if z_viz is None else torch.cat([state, z_viz[:, 0].to(state.dtype)], -1)  # (B, Dx)
 
+        if self._prev_mean is not None and self._prev_mean.shape[0] != x.shape[0]:
+            self._prev_mean = None  # the number of envs changed: no warm start
         gen = self._get_generator()
         proposals = None
         k_pi = self.config.effective_num_fm_samples
         if k_pi > 0:
             hist = {k: torch.cat([f[k] for f, _ in self._history], 1) for k in frame}  # (B, n_obs, ...)
             hist_z = None if z_viz is None else torch.cat([z for _, z in self._history], 1)  # (B, n_obs, viz)
-            proposals = self.fm.sample_action_chunks(hist, k_pi, generator=gen, z_viz=hist_z)  # (B, K_pi, Hf, A)
+            proposals = self.fm.sample_action_chunks(
+                hist, k_pi, generator=gen, z_viz=hist_z
+            )  # (B, K_pi, Hf, A)
         action, self._prev_mean = plan(
             self.world_model, x, proposals, self._prev_mean, self.config.planner_config(), gen, self.explore
         )
