@@ -345,6 +345,8 @@ def build_variants(
         if modes and ptype == "flowmpc":
             variants += [Variant(f"{label}:{m}", path, [*overrides, f"--mode={m}"]) for m in modes]
         else:
+            if modes:
+                print(f"note: {label} is a {ptype} checkpoint, not flowmpc: evaluated once, without --modes")
             variants.append(Variant(label, path, list(overrides)))
     return variants
 
