@@ -150,7 +150,7 @@ class OnlineTrainConfig:
         return draccus.encode(self)
 
 
-# ---- small helpers ---------------------------------------------------------------------------------
+# ---- utilities -------------------------------------------------------------------------------------
 def _atomic_symlink(target_name: str, link: Path) -> None:
     tmp = link.parent / f".{link.name}.tmp-{os.getpid()}"
     if tmp.is_symlink() or tmp.exists():
