@@ -6,8 +6,9 @@ Importing this package registers, with LeRobot's config registries:
 - the ``flowmpc`` policy (``--policy.type=flowmpc``).
 """
 
+from lerobot_flowmpc.datasets import check_env_matches
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
 
-__all__ = ["FlowMPCConfig", "FlowMatchingConfig", "ManiSkillEnvConfig"]
+__all__ = ["FlowMPCConfig", "FlowMatchingConfig", "ManiSkillEnvConfig", "check_env_matches"]
