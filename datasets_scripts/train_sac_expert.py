@@ -1,11 +1,12 @@
 """Train a SAC expert on ManiSkill's privileged state (dense reward), resumable.
 
-Example (CPU sim, about 30 minutes on a 2-core machine):
-    python datasets_scripts/train_sac_expert.py --env_id=PickCube-v1 --total_steps=60000 \
-        --output_dir=outputs/sac_pickcube
-Continue the same run for longer:
-    python datasets_scripts/train_sac_expert.py --output_dir=outputs/sac_pickcube --total_steps=120000 --resume
-GPU sim (many envs in one process):
+CPU recipe used for PickCube-v1 (stops itself after 29 minutes; run it again with --resume to continue):
+    python datasets_scripts/train_sac_expert.py --env_id=PickCube-v1 --control_mode=pd_ee_delta_pos \
+        --num_envs=2 --total_steps=500000 --time_limit_s=1740 --hidden_dims=256,256 --batch_size=128 \
+        --utd=1.0 --learning_starts=2000 --buffer_size=500000 --eval_every=5000 --eval_episodes=10 \
+        --checkpoint_every=5000 --seed=0 --output_dir=outputs/sac_pickcube
+    (add --resume to continue the same run; evaluate with benchmarks/bench_sac_expert.py)
+GPU sim (many envs in one physx_cuda process):
     python datasets_scripts/train_sac_expert.py --sim_backend=gpu --num_envs=32 --device=cuda ...
 Every field of `SACConfig` is a flag (`--help` lists them with their defaults).
 """
