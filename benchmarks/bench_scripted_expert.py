@@ -15,15 +15,8 @@ from tqdm import trange
 
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.envs.maniskill import make_vector_env
+from lerobot_flowmpc.eval.metrics import wilson_interval as wilson
 from lerobot_flowmpc.experts.scripted import ScriptedPickExpert
-
-
-def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95% Wilson score interval of a binomial proportion k / n."""
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def run(task: str, control_mode: str, episodes: int, n_envs: int, start_seed: int) -> dict:

@@ -325,11 +325,8 @@ def test_cli_reports_bad_input_as_one_line(tmp_path: Path):
 
 
 def test_wilson_interval_known_values():
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    try:
-        from bench_sac_expert import wilson_interval
-    finally:
-        sys.path.pop(0)
+    from lerobot_flowmpc.eval.metrics import wilson_interval  # the one the benchmarks print
+
     lo, hi = wilson_interval(50, 100)
     assert (round(lo, 4), round(hi, 4)) == (0.4038, 0.5962)
     lo, hi = wilson_interval(0, 10)
