@@ -2,16 +2,24 @@
 
 Records a PickCube-v1 trajectory file once with ManiSkill's `RecordEpisode` (obs_mode "rgb", the layout
 ManiSkill's converter reads; random actions, reward_mode "sparse") and cuts copies with the first k episodes.
-Each converter then runs as its own subprocess on each copy; wall time (process start to exit, imports
-included) gives frames/s, `os.wait4` gives the child's peak RSS.
+Each converter then runs as its own `nice`d subprocess on each copy, all converters back to back and the
+whole round repeated (`--repeats`), so they see the same machine load; the table shows the median round.
+Wall time (process start to exit, imports included) gives frames/s; `os.wait4` gives the child's CPU time
+and peak RSS.
 
-- ours (video): `datasets_scripts/convert_maniskill.py` (AV1 video via LeRobot's streaming encoder; writes
-  state, action, next.reward, next.done, next.success, stats, env metadata).
-- ours (image): the same with `--image` (PNG frames).
+What each writes (compare like with like):
+- ours h264: `datasets_scripts/convert_maniskill.py` defaults: H.264 (x264 "veryfast", CRF 23) streamed to
+  LeRobot's encoder thread; writes state, action, next.reward, next.done, next.success, full LeRobot stats
+  (quantiles over every frame), env metadata. The codec closest in speed to ManiSkill's mp4v among those
+  LeRobot accepts (mp4v / MPEG-4 part 2 is not one of them).
+- ours av1: the same with `--vcodec libsvtav1` (LeRobot's default codec, preset 12, CRF 30).
+- ours image: the same with `--image` (PNG frames embedded in the parquet files, lossless).
 - maniskill: `python -m mani_skill.trajectory.convert_to_lerobot --fps 20 --image-size WxH` (camera size, so
-  it does not upscale to its 640x480 default; writes qpos as state and actions only, mp4v video).
+  it does not upscale to its 640x480 default): qpos as state and actions only, OpenCV mp4v video, one video
+  file per episode, stats without quantiles; it loads every episode into memory first.
 
-Usage: python benchmarks/bench_convert.py [--episodes 5,20] [--camera 128] [--workdir outputs/bench_convert]
+Usage: python benchmarks/bench_convert.py [--episodes 5,20] [--repeats 2] [--camera 128]
+       [--workdir outputs/bench_convert]
 """
 
 from __future__ import annotations
@@ -78,22 +86,48 @@ def first_k(src: Path, k: int, dst: Path) -> Path:
     return dst
 
 
-def run(cmd: list[str], env: dict[str, str], log: Path) -> tuple[float, float, int]:
-    """Run `cmd` (stdout+stderr to `log`); -> (wall seconds, peak RSS MiB of that child, exit code)."""
+def run(cmd: list[str], env: dict[str, str], log: Path) -> tuple[float, float, float, int]:
+    """Run `cmd` niced (stdout+stderr to `log`); -> (wall s, CPU s, peak RSS MiB of that child, exit code)."""
     with open(log, "w") as out:
         t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
+        proc = subprocess.Popen(
+            cmd, env=env, stdout=out, stderr=subprocess.STDOUT, cwd=REPO, preexec_fn=lambda: os.nice(10)
+        )
         _, status, usage = os.wait4(proc.pid, 0)
         wall = time.perf_counter() - t0
     code = os.waitstatus_to_exitcode(status)
     if code != 0:
         print(f"FAILED ({code}): {' '.join(cmd)}\n{log.read_text()[-2000:]}", file=sys.stderr)
-    return wall, usage.ru_maxrss / 1024, code  # Linux ru_maxrss is KiB
+    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024, code  # ru_maxrss is KiB
+
+
+def converters(h5: Path, camera: int) -> dict[str, list[str]]:
+    """Command line of each converter ("{out}" = output folder)."""
+    ours = [sys.executable, "datasets_scripts/convert_maniskill.py", str(h5), "--root", "{out}"]
+    return {
+        "ours h264": ours,
+        "ours av1": ours + ["--vcodec", "libsvtav1"],
+        "ours image": ours + ["--image"],
+        "maniskill": [
+            sys.executable,
+            "-m",
+            "mani_skill.trajectory.convert_to_lerobot",
+            "--traj-path",
+            str(h5),
+            "--output-dir",
+            "{out}",
+            "--fps",
+            "20",
+            "--image-size",
+            f"{camera}x{camera}",
+        ],
+    }
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", default="5,20", help="comma-separated episode counts to convert")
+    p.add_argument("--repeats", type=int, default=2, help="rounds of all converters back to back (median)")
     p.add_argument("--steps", type=int, default=50, help="steps per episode")
     p.add_argument("--camera", type=int, default=128, help="square camera size in pixels")
     p.add_argument("--workdir", default="outputs/bench_convert", help="scratch folder (kept: the recording)")
@@ -102,99 +136,73 @@ def main() -> int:
     if args.record_to:
         record(Path(args.record_to), int(args.episodes), args.camera, args.steps)
         return 0
+    if args.repeats < 1:
+        raise SystemExit(f"error: --repeats={args.repeats} must be >= 1")
     counts = sorted({int(c) for c in args.episodes.split(",")})
     work = (REPO / args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
     src = work / f"pickcube_rgb_{args.camera}_{max(counts)}x{args.steps}.h5"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     env.setdefault("OMP_NUM_THREADS", "1")
-    if (
-        not src.exists()
-    ):  # in a child, so this process stays small (a child's peak RSS starts at its parent's)
+    # Recording runs in a child, so this process stays small (a child's peak RSS starts at its parent's).
+    if not src.exists():
         subprocess.run(
-            [
-                sys.executable,
-                __file__,
-                "--record_to",
-                str(src),
-                "--episodes",
-                str(max(counts)),
-                "--steps",
-                str(args.steps),
-                "--camera",
-                str(args.camera),
-            ],
+            [sys.executable, __file__, "--record_to", str(src), "--episodes", str(max(counts))]
+            + ["--steps", str(args.steps), "--camera", str(args.camera)],
             env=env,
             check=True,
             cwd=REPO,
         )
 
-    startup = {}
+    out = work / "out"
+    startup: dict[str, float] = {}  # interpreter start + imports: each CLI with --help
+    for name, cmd in converters(src, args.camera).items():
+        key = name.split()[0]
+        if key not in startup:
+            startup[key] = run(cmd[:3] + ["--help"], env, work / "last.log")[0]
     rows = []
     for k in counts:
         h5 = first_k(src, k, work / f"first_{k}.h5")
         frames = k * args.steps
-        out = work / "out"
-        converters = {
-            "ours (video)": [
-                sys.executable,
-                "datasets_scripts/convert_maniskill.py",
-                str(h5),
-                "--root",
-                "{out}",
-            ],
-            "ours (image)": [
-                sys.executable,
-                "datasets_scripts/convert_maniskill.py",
-                str(h5),
-                "--root",
-                "{out}",
-                "--image",
-            ],
-            "maniskill": [
-                sys.executable,
-                "-m",
-                "mani_skill.trajectory.convert_to_lerobot",
-                "--traj-path",
-                str(h5),
-                "--output-dir",
-                "{out}",
-                "--fps",
-                "20",
-                "--image-size",
-                f"{args.camera}x{args.camera}",
-            ],
-        }
-        for name, cmd in converters.items():
-            if name not in startup:  # interpreter start + imports: the same CLI with --help
-                startup[name] = run(cmd[:3] + ["--help"], env, work / "last.log")[0]
-            shutil.rmtree(out, ignore_errors=True)
-            wall, rss, rc = run([c.replace("{out}", str(out)) for c in cmd], env, work / "last.log")
-            size = (
-                sum(f.stat().st_size for f in out.rglob("*") if f.is_file()) / 2**20 if out.exists() else 0.0
-            )
-            fps = frames / wall if rc == 0 else float("nan")
-            conv = wall - startup[name]  # n/a when start-up noise swamps the conversion itself
-            fps_conv = frames / conv if rc == 0 and conv > 0.2 * wall else float("nan")
-            rows.append((k, frames, name, wall, fps, fps_conv, rss, size, rc))
+        runs: dict[str, list[tuple[float, float, float, float, int]]] = {}
+        for _ in range(args.repeats):
+            for name, cmd in converters(h5, args.camera).items():
+                shutil.rmtree(out, ignore_errors=True)
+                wall, cpu, rss, rc = run([c.replace("{out}", str(out)) for c in cmd], env, work / "last.log")
+                files = [f for f in out.rglob("*") if f.is_file()] if rc == 0 else []
+                size = sum(f.stat().st_size for f in files) / 2**20
+                runs.setdefault(name, []).append((wall, cpu, rss, size, rc))
         shutil.rmtree(out, ignore_errors=True)
+        for name, rs in runs.items():
+            wall, cpu, rss, size, rc = sorted(rs)[len(rs) // 2]  # median wall (upper median)
+            rc = max(r[4] for r in rs)
+            fps = frames / wall if rc == 0 else float("nan")
+            conv = wall - startup[name.split()[0]]  # n/a when start-up noise swamps the conversion itself
+            fps_conv = frames / conv if rc == 0 and conv > 0.2 * wall else float("nan")
+            walls = "/".join(f"{r[0]:.1f}" for r in rs)
+            rows.append((k, frames, name, wall, walls, cpu, fps, fps_conv, max(r[2] for r in rs), size, rc))
 
     print(
         f"\nPickCube-v1, obs_mode rgb, {args.camera}x{args.camera} camera, {args.steps} steps/episode, "
-        f"{os.cpu_count()} CPUs. frames/s: whole CLI run; 'excl. start': minus the CLI's --help time "
-        f"(interpreter + imports: " + ", ".join(f"{n} {t:.1f} s" for n, t in startup.items()) + ")\n"
+        f"{os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f} at the end), {args.repeats} rounds, "
+        "median round shown. frames/s: whole CLI run; 'excl. start': minus the CLI's --help time "
+        "(interpreter + imports: "
+        + ", ".join(f"{n} {t:.1f} s" for n, t in startup.items())
+        + "); xMS: ratio to maniskill (speed: >1 = faster; RSS: <1 = smaller)\n"
     )
-    print(
-        f"{'episodes':>8} {'frames':>6}  {'converter':<13} {'wall s':>7} {'frames/s':>8} {'excl. start':>11} "
-        f"{'peak RSS MiB':>12} {'out MiB':>7} {'speed/MS':>8} {'speed/MS excl.':>14} {'RSS/MS':>6}"
+    head = (
+        f"{'episodes':>8} {'frames':>6}  {'converter':<10} {'wall s':>6} {'(rounds)':>11} {'CPU s':>6} "
+        f"{'frames/s':>8} {'excl.start':>10} {'peak RSS MiB':>12} {'out MiB':>7} {'speed xMS':>9} "
+        f"{'excl. xMS':>9} {'RSS xMS':>7}"
     )
+    print(head)
     for k in counts:
         ms = next(r for r in rows if r[0] == k and r[2] == "maniskill")
         for r in (r for r in rows if r[0] == k):
             print(
-                f"{r[0]:>8} {r[1]:>6}  {r[2]:<13} {r[3]:>7.1f} {r[4]:>8.1f} {r[5]:>11.1f} {r[6]:>12.0f} "
-                f"{r[7]:>7.2f} {r[4] / ms[4]:>7.2f}x {r[5] / ms[5]:>13.2f}x {r[6] / ms[6]:>5.2f}x"
-                + ("" if r[8] == 0 else "  FAILED")
+                f"{r[0]:>8} {r[1]:>6}  {r[2]:<10} {r[3]:>6.1f} {r[4]:>11} {r[5]:>6.1f} {r[6]:>8.1f} "
+                f"{r[7]:>10.1f} {r[8]:>12.0f} {r[9]:>7.2f} {r[6] / ms[6]:>8.2f}x {r[7] / ms[7]:>8.2f}x "
+                f"{r[8] / ms[8]:>6.2f}x" + ("" if r[10] == 0 else "  FAILED")
             )
     return 0
 

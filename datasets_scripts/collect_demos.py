@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from lerobot_flowmpc.datasets.common import add_writer_args, quiet_writer_logs, writer_options_from_args
 from lerobot_flowmpc.datasets.collect import EXPERTS, SUCCESS_CRITERIA, collect_demos, push_dataset
 from lerobot_flowmpc.envs.configuration_maniskill import (
     CONTROL_MODE_ACTION_DIM,
@@ -53,12 +54,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--image", action="store_true", help="store camera frames as PNG images instead of video")
     p.add_argument("--push_to_hub", action="store_true", help="upload the dataset to the Hub as --repo_id")
     p.add_argument("--private", action="store_true", help="with --push_to_hub: create a private repo")
+    add_writer_args(p)
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
+        writer = writer_options_from_args(args)
+        quiet_writer_logs()
         env_cfg = ManiSkillEnvConfig(
             task=args.task,
             obs_mode=args.obs_mode,
@@ -82,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
             success_criterion=args.success_criterion,
             max_attempts=args.max_attempts,
             use_videos=not args.image,
+            writer=writer,
         )
     except (ValueError, FileExistsError, RuntimeError) as err:
         raise SystemExit(f"error: {err}") from None

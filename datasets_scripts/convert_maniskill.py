@@ -12,7 +12,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from lerobot_flowmpc.datasets.convert import ConversionError, convert_maniskill
+from lerobot_flowmpc.datasets.common import add_writer_args, quiet_writer_logs, writer_options_from_args
+from lerobot_flowmpc.datasets.convert import convert_maniskill
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -42,12 +43,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--max_episodes", type=int, default=None, help="convert only the first N episodes")
     p.add_argument("--push_to_hub", action="store_true", help="upload the dataset to the Hub as --repo_id")
     p.add_argument("--private", action="store_true", help="with --push_to_hub: create a private repo")
+    add_writer_args(p)
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
+        writer = writer_options_from_args(args)
+        quiet_writer_logs()
         res = convert_maniskill(
             args.traj_path,
             args.root,
@@ -58,8 +62,9 @@ def main(argv: list[str] | None = None) -> int:
             use_videos=not args.image,
             only_successful=args.only_successful,
             max_episodes=args.max_episodes,
+            writer=writer,
         )
-    except (ConversionError, FileExistsError) as err:
+    except (ValueError, FileExistsError) as err:
         raise SystemExit(f"error: {err}") from None
     print(
         f"wrote {res.num_episodes} episodes / {res.num_frames} frames to {res.root} "

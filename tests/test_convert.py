@@ -20,6 +20,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_flowmpc.datasets import check_env_matches, read_env_metadata
 from lerobot_flowmpc.datasets import convert as convert_mod
+from lerobot_flowmpc.datasets.common import WriterOptions
 from lerobot_flowmpc.datasets.convert import ConversionError, convert_maniskill
 from lerobot_flowmpc.envs.configuration_maniskill import PROPRIO_KEYS, ManiSkillEnvConfig
 from lerobot_flowmpc.envs.maniskill import state_layout
@@ -156,9 +157,14 @@ def test_convert_rgb_state_file_images_exact(traj_files, tmp_path):
         check_env_matches(ds.meta, ManiSkillEnvConfig())  # 128x128 env vs a 32x32 dataset
 
 
-def test_convert_rgb_dict_file_video_and_derived_reward(traj_files, tmp_path):
+@pytest.mark.parametrize(
+    ("vcodec", "streaming", "stream_codec"),
+    [("h264", True, "h264"), ("libsvtav1", True, "av1"), ("h264", False, "h264")],
+)
+def test_convert_rgb_dict_file_video_and_derived_reward(traj_files, tmp_path, vcodec, streaming, stream_codec):
     h5 = traj_files["rgb"]  # obs/agent + obs/extra dicts, dense reward in the file
-    res = convert_maniskill(h5, tmp_path / "ds", progress=False)  # default: video, binary reward
+    writer = WriterOptions(vcodec=vcodec, streaming=streaming)
+    res = convert_maniskill(h5, tmp_path / "ds", progress=False, writer=writer)  # video, binary reward
     ds = LeRobotDataset("local/rgb", root=res.root)
     meta = json.loads(h5.with_suffix(".json").read_text())
     with h5py.File(h5) as f:
@@ -173,13 +179,37 @@ def test_convert_rgb_dict_file_video_and_derived_reward(traj_files, tmp_path):
             rgb = obs["sensor_data/base_camera/rgb"][:-1].astype(np.float32)
             for t, i in enumerate(rows):
                 got = ds[i]["observation.images.base_camera"].permute(1, 2, 0).numpy() * 255
-                # lossy AV1 video: loose check (measured mean error about 4-5 levels on 32x32 frames)
+                # lossy video: loose check (measured mean error about 4-5 levels on 32x32 frames)
                 assert np.abs(got - rgb[t]).mean() < 12
         assert not np.array_equal(
             f[names[0]]["rewards"][:], _col(ds, "next.reward", by_ep[0])
         )  # not the dense
     assert ds.meta.video_keys == ["observation.images.base_camera"]
+    assert ds.meta.features["observation.images.base_camera"]["info"]["video.codec"] == stream_codec
     assert read_env_metadata(ds)["reward_mode"] == "sparse"
+
+
+def test_writer_options_errors_and_cli_flags():
+    with pytest.raises(ValueError, match="vcodec='mpeg4'"):
+        WriterOptions(vcodec="mpeg4")
+    with pytest.raises(ValueError, match="encoder_threads=0"):
+        WriterOptions(encoder_threads=0)
+    with pytest.raises(ValueError, match="gop=0"):
+        WriterOptions(gop=0)
+    from datasets_scripts.convert_maniskill import parse_args
+
+    from lerobot_flowmpc.datasets.common import writer_options_from_args
+
+    args = parse_args(["x.h5", "--root", "out", "--vcodec", "libsvtav1", "--preset", "8", "--crf", "35"])
+    opts = writer_options_from_args(args)
+    assert opts == WriterOptions(vcodec="libsvtav1", preset=8, crf=35)
+    enc = opts.rgb_encoder()
+    assert (enc.vcodec, enc.preset, enc.crf, enc.g) == ("libsvtav1", 8, 35, 2)
+    args = parse_args(["x.h5", "--root", "out", "--encoder_threads", "0", "--no_streaming_encoding"])
+    opts = writer_options_from_args(args)
+    assert opts.encoder_threads is None and not opts.streaming
+    enc = opts.rgb_encoder()  # defaults: fast x264
+    assert (enc.vcodec, enc.preset, enc.crf) == ("h264", "veryfast", 23)
 
 
 def _copy_traj(src: Path, dst_dir: Path, name: str = "bad") -> Path:

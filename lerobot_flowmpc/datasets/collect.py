@@ -27,10 +27,11 @@ from lerobot_flowmpc.datasets.common import (
     DONE,
     REWARD,
     SUCCESS,
+    WriterOptions,
     abandon_dataset,
     atomic_output_dir,
+    create_dataset,
     env_metadata,
-    lerobot_features,
     write_env_metadata,
 )
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
@@ -131,13 +132,15 @@ def collect_demos(
     max_attempts: int | None = None,
     use_videos: bool = True,
     progress: bool = True,
+    writer: WriterOptions | None = None,
 ) -> CollectResult:
     """Record `num_episodes` expert episodes of `env_cfg` into a new LeRobotDataset at `root`
     (which must not exist).
 
     keep_only_successful: discard failed episodes and go on until `num_episodes` are kept (at most
     `max_attempts` rollouts, default 3 * num_episodes); success is judged `at_end` (success_at_end) or
-    `once` (success at any step).
+    `once` (success at any step). `writer`: codec / quality / thread options of LeRobot's writer
+    (default `WriterOptions()`: h264, streamed).
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}.")
@@ -163,17 +166,7 @@ def collect_demos(
     kept = frames_written = attempts = successes = 0
     try:
         with atomic_output_dir(root) as tmp:
-            ds = LeRobotDataset.create(
-                repo_id=repo_id,
-                fps=env_cfg.fps,
-                features=lerobot_features(env_cfg, use_videos),
-                root=tmp,
-                robot_type="panda",
-                use_videos=use_videos,
-                # Episodes are added in one burst; a queue holding a whole episode never drops a frame.
-                streaming_encoding=use_videos and bool(env_cfg.cameras),
-                encoder_queue_maxsize=env_cfg.episode_length + 1,
-            )
+            ds = create_dataset(tmp, repo_id, env_cfg, use_videos, env_cfg.episode_length, writer)
             try:
                 bar = tqdm(
                     total=num_episodes, desc=f"collect {env_cfg.task}", unit="ep", disable=not progress

@@ -8,11 +8,15 @@
   env a dataset was recorded in (for training / evaluation to call).
 - `atomic_output_dir`: write a dataset into a temporary sibling folder and rename it at the end, so a
   failed run leaves nothing behind and never touches an existing folder.
+- `WriterOptions` / `create_dataset` / `add_writer_args`: how LeRobot writes camera frames (codec, quality,
+  encoder threads, PNG writer threads), shared by collection and conversion and exposed on both CLIs.
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
+import dataclasses
 import json
 import logging
 import shutil
@@ -21,6 +25,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 logger = logging.getLogger(__name__)
@@ -71,6 +76,138 @@ def lerobot_features(env_cfg: Any, use_videos: bool = True) -> dict[str, dict]:
     features[DONE] = {"dtype": "bool", "shape": (1,), "names": None}
     features[SUCCESS] = {"dtype": "bool", "shape": (1,), "names": None}
     return features
+
+
+VCODECS: tuple[str, ...] = ("h264", "libsvtav1", "hevc")
+# Speed presets used when none is given: x264/x265 "veryfast"; SVT-AV1 LeRobot's default (12, its fastest).
+DEFAULT_PRESETS: dict[str, str | int] = {"h264": "veryfast", "hevc": "veryfast", "libsvtav1": 12}
+# Quality used when none is given: x264/x265's own default CRF; LeRobot's default CRF for SVT-AV1.
+DEFAULT_CRF: dict[str, int] = {"h264": 23, "hevc": 28, "libsvtav1": 30}
+
+
+@dataclasses.dataclass(frozen=True)
+class WriterOptions:
+    """How `LeRobotDataset.create` writes camera frames (every field maps to one of its arguments)."""
+
+    vcodec: str = "h264"  # video codec: h264 (fast to encode), libsvtav1 (LeRobot's default, smaller), hevc
+    crf: int | None = None  # quality, lower = better and bigger; None: DEFAULT_CRF of the codec
+    preset: str | int | None = None  # encoder speed preset; None: DEFAULT_PRESETS of the codec
+    gop: int = 2  # keyframe interval in frames (LeRobot's default: cheap random access in training)
+    encoder_threads: int | None = 1  # threads per camera encoder (small frames: 1 is fastest); None: codec
+    image_writer_threads: int = 4  # threads writing PNG frames (image mode, or video staging); 0: synchronous
+    # Video: True streams frames to LeRobot's encoder thread as they are added (stats over every frame, no PNG
+    # round trip; faster here); False stages PNG frames, encoded at save_episode (stats over sampled frames).
+    streaming: bool = True
+
+    def __post_init__(self) -> None:
+        if self.vcodec not in VCODECS:
+            raise ValueError(f"vcodec={self.vcodec!r} is not supported; pick one of {list(VCODECS)}.")
+        if self.gop < 1:
+            raise ValueError(f"gop={self.gop} must be >= 1 (frames between keyframes).")
+        if self.encoder_threads is not None and self.encoder_threads < 1:
+            raise ValueError(f"encoder_threads={self.encoder_threads} must be >= 1 (or None: codec decides).")
+        if self.image_writer_threads < 0:
+            raise ValueError(f"image_writer_threads={self.image_writer_threads} must be >= 0.")
+
+    def rgb_encoder(self) -> Any:
+        """LeRobot's `RGBEncoderConfig` for these options (it checks the codec and options with PyAV)."""
+        from lerobot.configs.video import RGBEncoderConfig
+
+        preset = self.preset if self.preset is not None else DEFAULT_PRESETS[self.vcodec]
+        crf = self.crf if self.crf is not None else DEFAULT_CRF[self.vcodec]
+        return RGBEncoderConfig(vcodec=self.vcodec, crf=crf, preset=preset, g=self.gop)
+
+
+def add_writer_args(p: argparse.ArgumentParser) -> None:
+    """Add the `WriterOptions` flags (--vcodec, --crf, --preset, --gop, --encoder_threads,
+    --no_streaming_encoding, --image_writer_threads) to a CLI parser."""
+    d = WriterOptions()
+    g = p.add_argument_group("dataset writer (LeRobotDataset.create)")
+    g.add_argument("--vcodec", choices=VCODECS, default=d.vcodec, help="video codec (default: %(default)s)")
+    g.add_argument(
+        "--crf", type=int, default=None, help=f"video quality, lower = better (per codec: {DEFAULT_CRF})"
+    )
+    g.add_argument(
+        "--preset",
+        default=None,
+        help=f"encoder speed preset, x264 name or SVT-AV1 0-13 (default per codec: {DEFAULT_PRESETS})",
+    )
+    g.add_argument("--gop", type=int, default=d.gop, help="frames between keyframes (default: %(default)s)")
+    g.add_argument(
+        "--encoder_threads",
+        type=int,
+        default=d.encoder_threads,
+        help="threads per camera encoder; 0 lets the codec decide (default: %(default)s)",
+    )
+    g.add_argument(
+        "--no_streaming_encoding",
+        action="store_true",
+        help="stage video frames as PNGs and encode at the end of each episode instead of streaming them",
+    )
+    g.add_argument(
+        "--image_writer_threads",
+        type=int,
+        default=d.image_writer_threads,
+        help="threads writing PNG frames with --image (default: %(default)s)",
+    )
+
+
+def writer_options_from_args(args: argparse.Namespace) -> WriterOptions:
+    """`WriterOptions` from the flags of `add_writer_args` (raises ValueError naming a bad value)."""
+    preset: str | int | None = args.preset
+    if isinstance(preset, str) and preset.lstrip("-").isdigit():
+        preset = int(preset)  # SVT-AV1 presets are numbers
+    return WriterOptions(
+        vcodec=args.vcodec,
+        crf=args.crf,
+        preset=preset,
+        gop=args.gop,
+        encoder_threads=args.encoder_threads or None,
+        image_writer_threads=args.image_writer_threads,
+        streaming=not args.no_streaming_encoding,
+    )
+
+
+def quiet_writer_logs() -> None:
+    """For CLIs: hide the per-episode progress bars of `datasets` (LeRobot maps every saved episode) and the
+    encoder's informational libav lines, which otherwise flood the terminal."""
+    import av
+    import datasets
+
+    datasets.disable_progress_bars()
+    av.logging.set_level(av.logging.ERROR)
+
+
+def create_dataset(
+    root: str | Path,
+    repo_id: str,
+    env_cfg: Any,
+    use_videos: bool,
+    max_episode_frames: int,
+    writer: WriterOptions | None = None,
+) -> LeRobotDataset:
+    """A new write-mode LeRobotDataset at `root` with the features of `env_cfg`.
+
+    With `writer.streaming`, video frames go to LeRobot's per-camera encoder threads as they are added; the
+    queue holds a whole episode (`max_episode_frames`), so adding an episode in one burst never drops a
+    frame. Otherwise frames are staged as PNGs by `writer.image_writer_threads` threads and encoded (video)
+    or embedded (image mode) at `save_episode`.
+    """
+    writer = writer or WriterOptions()
+    streaming = writer.streaming and use_videos and bool(env_cfg.cameras)
+    return LeRobotDataset.create(
+        repo_id=repo_id,
+        fps=env_cfg.fps,
+        features=lerobot_features(env_cfg, use_videos),
+        root=root,
+        robot_type="panda",
+        use_videos=use_videos,
+        streaming_encoding=streaming,
+        encoder_queue_maxsize=max_episode_frames + 1,
+        rgb_encoder=writer.rgb_encoder() if use_videos and env_cfg.cameras else None,
+        encoder_threads=writer.encoder_threads,
+        image_writer_threads=0 if streaming or not env_cfg.cameras else writer.image_writer_threads,
+    )
 
 
 def write_env_metadata(root: str | Path, meta: dict[str, Any]) -> None:

@@ -36,17 +36,17 @@ from typing import Any
 import h5py
 import numpy as np
 import torch
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from tqdm import tqdm
 
 from lerobot_flowmpc.datasets.common import (
     DONE,
     REWARD,
     SUCCESS,
+    WriterOptions,
     abandon_dataset,
     atomic_output_dir,
+    create_dataset,
     env_metadata,
-    lerobot_features,
     write_env_metadata,
 )
 from lerobot_flowmpc.envs.configuration_maniskill import (
@@ -254,26 +254,27 @@ class _Trajectory:
         return self.cfg.privileged_state or self.cfg.obs_mode == "state"
 
     def ms_observation(self) -> dict[str, Any] | torch.Tensor:
-        """The episode's T+1 observations in the env's internal form (what `map_observation` takes)."""
+        """The episode's first T observations in the env's internal form (what `map_observation` takes); the
+        last one (after the final action) is dropped, so it is not even read. One slice per h5 array."""
         obs, cfg = self.g["obs"], self.cfg
+        T = self.g["actions"].shape[0]
         if isinstance(obs, h5py.Dataset):
-            state = obs[:]  # (T+1, D_priv)
+            state = obs[:T]  # (T, D_priv)
         elif "state" in obs and isinstance(obs["state"], h5py.Dataset):
-            state = obs["state"][:]  # (T+1, D_priv)
+            state = obs["state"][:T]  # (T, D_priv)
         else:  # assemble the flat vector by name; entries the file lacks stay NaN (unused)
             cols = []
-            n = obs["agent/qpos"].shape[0]
             for key, width in STATE_KEYS[cfg.task]:
                 if key in obs:
-                    cols.append(np.asarray(obs[key][:], dtype=np.float32).reshape(n, width))  # (T+1, width)
+                    cols.append(np.asarray(obs[key][:T], dtype=np.float32).reshape(T, width))  # (T, width)
                 else:
-                    cols.append(np.full((n, width), np.nan, dtype=np.float32))
-            state = np.concatenate(cols, axis=1)  # (T+1, D_priv)
+                    cols.append(np.full((T, width), np.nan, dtype=np.float32))
+            state = np.concatenate(cols, axis=1)  # (T, D_priv)
         state_t = torch.from_numpy(np.ascontiguousarray(state, dtype=np.float32))
         if cfg.obs_mode == "state":
             return state_t
-        sensors = {cam: {"rgb": torch.from_numpy(obs[f"sensor_data/{cam}/rgb"][:])} for cam in cfg.cameras}
-        return {"state": state_t, "sensor_data": sensors}  # rgb: (T+1, H, W, 3) uint8
+        sensors = {cam: {"rgb": torch.from_numpy(obs[f"sensor_data/{cam}/rgb"][:T])} for cam in cfg.cameras}
+        return {"state": state_t, "sensor_data": sensors}  # rgb: (T, H, W, 3) uint8
 
     def columns(self) -> dict[str, np.ndarray]:
         """next.reward (T,) float32, next.done (T,) bool, next.success (T,) bool, action (T, A) float32."""
@@ -295,7 +296,7 @@ class _Trajectory:
 
 def _episode_frames(traj: _Trajectory, task: str) -> Iterator[dict[str, Any]]:
     cfg = traj.cfg
-    mapped = map_observation(traj.ms_observation(), cfg)  # batched over the T+1 observations
+    mapped = map_observation(traj.ms_observation(), cfg)  # batched over the T observations kept
     cols = traj.columns()
     T = cols["action"].shape[0]
     for t in range(T):
@@ -322,8 +323,11 @@ def convert_maniskill(
     only_successful: bool = False,
     max_episodes: int | None = None,
     progress: bool = True,
+    writer: WriterOptions | None = None,
 ) -> ConvertResult:
     """Convert one ManiSkill `.h5` (+ `.json`) into a new LeRobotDataset at `root` (must not exist).
+
+    `writer`: codec / quality / thread options of LeRobot's writer (default `WriterOptions()`: h264).
 
     Raises ConversionError (a ValueError) for bad input and FileExistsError when `root` exists; nothing is
     left at `root` (or beside it) when it fails.
@@ -380,17 +384,7 @@ def convert_maniskill(
         max_len = max(T for _, T in trajs)
         num_frames = 0
         with atomic_output_dir(root) as tmp:
-            ds = LeRobotDataset.create(
-                repo_id=repo_id,
-                fps=cfg.fps,
-                features=lerobot_features(cfg, use_videos),
-                root=tmp,
-                robot_type="panda",
-                use_videos=use_videos,
-                # Frames go straight to the encoder thread; a queue holding a whole episode never drops one.
-                streaming_encoding=use_videos and bool(cfg.cameras),
-                encoder_queue_maxsize=max_len + 1,
-            )
+            ds = create_dataset(tmp, repo_id, cfg, use_videos, max_len, writer)
             try:
                 bar = tqdm(trajs, desc="convert", unit="ep", disable=not progress)
                 for traj, _ in bar:
