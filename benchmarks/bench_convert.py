@@ -3,7 +3,8 @@
 Records a PickCube-v1 trajectory file once with ManiSkill's `RecordEpisode` (obs_mode "rgb", the layout
 ManiSkill's converter reads; random actions, reward_mode "sparse") and cuts copies with the first k episodes.
 Each converter then runs as its own `nice`d subprocess on each copy, all converters back to back and the
-whole round repeated (`--repeats`), so they see the same machine load; the table shows the median round.
+whole round repeated (`--repeats`), so they see the same machine load; the table shows each converter's
+fastest round (the least disturbed by other load) and lists the wall time of every round.
 Wall time (process start to exit, imports included) gives frames/s; `os.wait4` gives the child's CPU time
 and peak RSS.
 
@@ -14,6 +15,7 @@ What each writes (compare like with like):
   LeRobot accepts (mp4v / MPEG-4 part 2 is not one of them).
 - ours av1: the same with `--vcodec libsvtav1` (LeRobot's default codec, preset 12, CRF 30).
 - ours image: the same with `--image` (PNG frames embedded in the parquet files, lossless).
+- before (with `--before DIR`): the converter of another checkout with its own defaults.
 - maniskill: `python -m mani_skill.trajectory.convert_to_lerobot --fps 20 --image-size WxH` (camera size, so
   it does not upscale to its 640x480 default): qpos as state and actions only, OpenCV mp4v video, one video
   file per episode, stats without quantiles; it loads every episode into memory first.
@@ -101,10 +103,11 @@ def run(cmd: list[str], env: dict[str, str], log: Path) -> tuple[float, float, f
     return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024, code  # ru_maxrss is KiB
 
 
-def converters(h5: Path, camera: int) -> dict[str, list[str]]:
-    """Command line of each converter ("{out}" = output folder)."""
+def converters(h5: Path, camera: int, before: Path | None = None) -> dict[str, list[str]]:
+    """Command line of each converter ("{out}" = output folder); `before`: another checkout of this repo."""
     ours = [sys.executable, "datasets_scripts/convert_maniskill.py", str(h5), "--root", "{out}"]
-    return {
+    old = {} if before is None else {"before": [sys.executable, str(before / ours[1])] + ours[2:]}
+    return old | {
         "ours h264": ours,
         "ours av1": ours + ["--vcodec", "libsvtav1"],
         "ours image": ours + ["--image"],
@@ -127,10 +130,16 @@ def converters(h5: Path, camera: int) -> dict[str, list[str]]:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", default="5,20", help="comma-separated episode counts to convert")
-    p.add_argument("--repeats", type=int, default=2, help="rounds of all converters back to back (median)")
+    p.add_argument("--repeats", type=int, default=2, help="rounds of all converters back to back")
     p.add_argument("--steps", type=int, default=50, help="steps per episode")
     p.add_argument("--camera", type=int, default=128, help="square camera size in pixels")
     p.add_argument("--workdir", default="outputs/bench_convert", help="scratch folder (kept: the recording)")
+    p.add_argument(
+        "--before",
+        default=None,
+        help="another checkout of this repo (e.g. `git worktree add` of an older commit): its converter, "
+        "with its defaults, is timed too as 'before'",
+    )
     p.add_argument("--record_to", default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.record_to:
@@ -144,6 +153,8 @@ def main() -> int:
     src = work / f"pickcube_rgb_{args.camera}_{max(counts)}x{args.steps}.h5"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     env.setdefault("OMP_NUM_THREADS", "1")
+    before = Path(args.before).resolve() if args.before else None
+    envs = {"before": {**env, "PYTHONPATH": os.pathsep.join([str(before), os.environ.get("PYTHONPATH", "")])}}
     # Recording runs in a child, so this process stays small (a child's peak RSS starts at its parent's).
     if not src.exists():
         subprocess.run(
@@ -156,25 +167,27 @@ def main() -> int:
 
     out = work / "out"
     startup: dict[str, float] = {}  # interpreter start + imports: each CLI with --help
-    for name, cmd in converters(src, args.camera).items():
+    for name, cmd in converters(src, args.camera, before).items():
         key = name.split()[0]
-        if key not in startup:
-            startup[key] = run(cmd[:3] + ["--help"], env, work / "last.log")[0]
+        if key not in startup:  # best of two runs (the first may compile bytecode)
+            cmd_help, env_k = cmd[:3] + ["--help"], envs.get(name, env)
+            startup[key] = min(run(cmd_help, env_k, work / "last.log")[0] for _ in range(2))
     rows = []
     for k in counts:
         h5 = first_k(src, k, work / f"first_{k}.h5")
         frames = k * args.steps
         runs: dict[str, list[tuple[float, float, float, float, int]]] = {}
         for _ in range(args.repeats):
-            for name, cmd in converters(h5, args.camera).items():
+            for name, cmd in converters(h5, args.camera, before).items():
                 shutil.rmtree(out, ignore_errors=True)
-                wall, cpu, rss, rc = run([c.replace("{out}", str(out)) for c in cmd], env, work / "last.log")
+                cmd = [c.replace("{out}", str(out)) for c in cmd]
+                wall, cpu, rss, rc = run(cmd, envs.get(name, env), work / "last.log")
                 files = [f for f in out.rglob("*") if f.is_file()] if rc == 0 else []
                 size = sum(f.stat().st_size for f in files) / 2**20
                 runs.setdefault(name, []).append((wall, cpu, rss, size, rc))
         shutil.rmtree(out, ignore_errors=True)
         for name, rs in runs.items():
-            wall, cpu, rss, size, rc = sorted(rs)[len(rs) // 2]  # median wall (upper median)
+            wall, cpu, rss, size, rc = min(rs)  # the least disturbed round (the CPU is shared)
             rc = max(r[4] for r in rs)
             fps = frames / wall if rc == 0 else float("nan")
             conv = wall - startup[name.split()[0]]  # n/a when start-up noise swamps the conversion itself
@@ -185,7 +198,7 @@ def main() -> int:
     print(
         f"\nPickCube-v1, obs_mode rgb, {args.camera}x{args.camera} camera, {args.steps} steps/episode, "
         f"{os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f} at the end), {args.repeats} rounds, "
-        "median round shown. frames/s: whole CLI run; 'excl. start': minus the CLI's --help time "
+        "fastest round shown. frames/s: whole CLI run; 'excl. start': minus the CLI's --help time "
         "(interpreter + imports: "
         + ", ".join(f"{n} {t:.1f} s" for n, t in startup.items())
         + "); xMS: ratio to maniskill (speed: >1 = faster; RSS: <1 = smaller)\n"

@@ -161,7 +161,9 @@ def test_convert_rgb_state_file_images_exact(traj_files, tmp_path):
     ("vcodec", "streaming", "stream_codec"),
     [("h264", True, "h264"), ("libsvtav1", True, "av1"), ("h264", False, "h264")],
 )
-def test_convert_rgb_dict_file_video_and_derived_reward(traj_files, tmp_path, vcodec, streaming, stream_codec):
+def test_convert_rgb_dict_file_video_and_derived_reward(
+    traj_files, tmp_path, vcodec, streaming, stream_codec
+):
     h5 = traj_files["rgb"]  # obs/agent + obs/extra dicts, dense reward in the file
     writer = WriterOptions(vcodec=vcodec, streaming=streaming)
     res = convert_maniskill(h5, tmp_path / "ds", progress=False, writer=writer)  # video, binary reward
@@ -272,12 +274,12 @@ def test_failure_mid_write_leaves_nothing(traj_files, tmp_path, monkeypatch):
 
     def flaky(ms_obs, cfg):
         calls["n"] += 1
-        if calls["n"] == 2:  # the first episode is already saved when the second fails
+        if calls["n"] == 3:  # episode 0 is saved and episode 1 added when episode 2 (read ahead) fails
             raise OSError("disk went away")
         return real(ms_obs, cfg)
 
     monkeypatch.setattr(convert_mod, "map_observation", flaky)
     with pytest.raises(ConversionError, match="disk went away"):
-        convert_maniskill(traj_files["rgb_state"], tmp_path / "ds", progress=False)
-    assert calls["n"] == 2
+        convert_maniskill(traj_files["state"], tmp_path / "ds", progress=False)
+    assert calls["n"] == 3
     _nothing_left(tmp_path, "ds")

@@ -18,7 +18,8 @@ Rewards: with reward_mode "sparse" (binary, the paper's) the file's rewards are 
 with reward_mode="sparse", otherwise they are derived from its success (and fail) flags exactly like
 ManiSkill's sparse reward (success - fail). Other reward modes need a file recorded in that mode.
 
-Episodes are streamed one at a time (h5py reads one trajectory's arrays; memory is flat in the number of
+Episodes are streamed one at a time (h5py reads one trajectory's arrays with one slice per array; the next
+episode is read while LeRobot encodes the current one, so at most two are in memory: flat in the number of
 episodes). Everything is written into a temporary sibling folder that is renamed at the end, so a failed
 conversion leaves nothing behind.
 """
@@ -386,19 +387,29 @@ def convert_maniskill(
         with atomic_output_dir(root) as tmp:
             ds = create_dataset(tmp, repo_id, cfg, use_videos, max_len, writer)
             try:
-                bar = tqdm(trajs, desc="convert", unit="ep", disable=not progress)
-                for traj, _ in bar:
+
+                def read(traj: _Trajectory) -> list[dict[str, Any]]:
                     try:
-                        for frame in _episode_frames(traj, cfg.task_description):
-                            ds.add_frame(frame)
-                            num_frames += 1
+                        return list(_episode_frames(traj, cfg.task_description))
                     except (OSError, KeyError) as err:
                         raise ConversionError(
                             f"Reading {traj.name} of {h5_path} failed ({err}); "
                             "the file is truncated or corrupt."
                         ) from err
+
+                bar = tqdm(total=len(trajs), desc="convert", unit="ep", disable=not progress)
+                frames = read(trajs[0][0])
+                for i in range(len(trajs)):
+                    for frame in frames:
+                        ds.add_frame(frame)
+                    num_frames += len(frames)
+                    # Read the next episode while LeRobot's encoder thread still works on this one's frames
+                    # (two episodes in memory at most).
+                    frames = read(trajs[i + 1][0]) if i + 1 < len(trajs) else []
                     ds.save_episode()
+                    bar.update(1)
                     bar.set_postfix(frames=num_frames)
+                bar.close()
                 ds.finalize()
             except BaseException:
                 abandon_dataset(ds)
