@@ -62,8 +62,8 @@ class DemoSize:
 
 
 FULL = DemoSize(
-    episodes=50, episode_length=50, fm_steps=1200, fm_batch=64, fm_down_dims=(32, 64, 128), fm_horizon=16,
-    fm_n_action_steps=8, fm_inference_steps=10, fm_lr=1e-3, wm_steps=600, wm_batch=64, wm_hidden=256,
+    episodes=60, episode_length=50, fm_steps=2000, fm_batch=32, fm_down_dims=(32, 64, 128), fm_horizon=16,
+    fm_n_action_steps=4, fm_inference_steps=10, fm_lr=1e-3, wm_steps=600, wm_batch=64, wm_hidden=256,
     num_q=5, num_samples=128, num_fm_samples=24, iterations=3, num_elites=16, num_workers=1,
     online_warmup=1000, online_steps=500,
     online_batch=256, eval_episodes=100, eval_batch=10,
