@@ -159,7 +159,8 @@ def run_demo(
     fm_policy = [
         "--policy.type=flow_matching", "--policy.device=cpu", "--policy.push_to_hub=false",
         f"--policy.horizon={size.fm_horizon}", f"--policy.n_action_steps={size.fm_n_action_steps}",
-        f"--policy.down_dims=[{dims}]", f"--policy.num_inference_steps={size.fm_inference_steps}",
+        f"--policy.down_dims=[{dims}]", "--policy.time_embed_dim=64",
+        f"--policy.num_inference_steps={size.fm_inference_steps}",
         f"--policy.optimizer_lr={size.fm_lr}", f"--policy.scheduler_warmup_steps={min(100, size.fm_steps)}",
     ]
     if obs_mode == "rgb":
