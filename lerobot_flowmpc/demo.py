@@ -118,9 +118,11 @@ def run_demo(
     """Run all stages into ``output_dir`` (must be new); returns the evaluation results."""
     import lerobot_flowmpc  # noqa: F401
     from lerobot_flowmpc.datasets.collect import collect_demos
+    from lerobot_flowmpc.datasets.common import quiet_writer_logs
     from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
     from lerobot_flowmpc.eval import evaluate
 
+    quiet_writer_logs()  # one progress bar for the collection, not one per saved episode
     output_dir = Path(output_dir)
     if output_dir.exists() and any(output_dir.iterdir()):
         raise SystemExit(f"output folder {output_dir} exists and is not empty: pass a new --output_dir")
