@@ -107,6 +107,13 @@ def _run(cmd: list[str], log_path: Path, quiet: bool) -> None:
         raise SystemExit(f"stage failed (exit {proc.returncode}): {' '.join(cmd[1:4])} ... see {log_path}")
 
 
+def _train_cmd(args: list[str], steps: int, batch: int, workers: int, seed: int, out: Path) -> list[str]:
+    """``lerobot-train`` with the stage's own ``args`` and the flags every training stage shares."""
+    return [sys.executable, "-m", "lerobot.scripts.lerobot_train", *args, f"--steps={steps}",
+            f"--batch_size={batch}", f"--num_workers={workers}", f"--save_freq={steps}",
+            f"--log_freq={max(1, steps // 20)}", "--wandb.enable=false", f"--seed={seed}", f"--output_dir={out}"]
+
+
 def _env_args(obs_mode: str, size: DemoSize) -> list[str]:
     return ["--env.type=maniskill", f"--env.obs_mode={obs_mode}",
             f"--env.episode_length={size.episode_length}", "--env.sim_backend=cpu", "--env.render=false"]
@@ -167,11 +174,8 @@ def run_demo(
     ]
     if obs_mode == "rgb":
         fm_policy += ["--policy.vision_backbone=small_conv", "--policy.crop_shape=[56,56]"]
-    _run([py, "-m", "lerobot.scripts.lerobot_train", *fm_policy, *data_args, f"--steps={size.fm_steps}",
-          f"--batch_size={size.fm_batch}", f"--num_workers={size.num_workers}",
-          f"--save_freq={size.fm_steps}",
-          f"--log_freq={max(1, size.fm_steps // 20)}", "--wandb.enable=false", f"--seed={seed}",
-          f"--output_dir={fm_dir}"], logs / "fm_train.log", quiet)
+    _run(_train_cmd(fm_policy + data_args, size.fm_steps, size.fm_batch, size.num_workers, seed, fm_dir),
+         logs / "fm_train.log", quiet)
     stage_done("fm_train", t)
 
     _banner(3, n, f"FlowMPC world model, offline: lerobot-train ({size.wm_steps} steps)", t0)
@@ -181,15 +185,14 @@ def run_demo(
         f"--policy.num_samples={size.num_samples}", f"--policy.num_fm_samples={size.num_fm_samples}",
         f"--policy.iterations={size.iterations}", f"--policy.num_elites={size.num_elites}",
     ]
-    _run([py, "-m", "lerobot.scripts.lerobot_train", "--policy.type=flowmpc",
-          f"--policy.fm_policy_path={fm_dir / CKPT}",
-          "--policy.world_model=state", "--policy.horizon=1", f"--policy.hidden_dim={size.wm_hidden}",
-          f"--policy.num_q={size.num_q}", *planner, "--policy.device=cpu", "--policy.push_to_hub=false",
-          f"--policy.scheduler_decay_steps={size.wm_steps}", *data_args, f"--steps={size.wm_steps}",
-          f"--batch_size={size.wm_batch}", f"--num_workers={size.num_workers}",
-          f"--save_freq={size.wm_steps}",
-          f"--log_freq={max(1, size.wm_steps // 20)}", "--wandb.enable=false", f"--seed={seed}",
-          f"--output_dir={wm_dir}"], logs / "flowmpc_offline_train.log", quiet)
+    wm_policy = [
+        "--policy.type=flowmpc", f"--policy.fm_policy_path={fm_dir / CKPT}",
+        "--policy.world_model=state", "--policy.horizon=1", f"--policy.hidden_dim={size.wm_hidden}",
+        f"--policy.num_q={size.num_q}", *planner, "--policy.device=cpu", "--policy.push_to_hub=false",
+        f"--policy.scheduler_decay_steps={size.wm_steps}",
+    ]
+    _run(_train_cmd(wm_policy + data_args, size.wm_steps, size.wm_batch, size.num_workers, seed, wm_dir),
+         logs / "flowmpc_offline_train.log", quiet)
     stage_done("flowmpc_offline_train", t)
 
     _banner(4, n, f"FlowMPC online phase: flowmpc-train-online ({size.online_steps} env steps)", t0)
