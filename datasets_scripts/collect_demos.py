@@ -51,9 +51,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--camera_height", type=int, default=128, help="camera height in pixels")
     p.add_argument("--episode_length", type=int, default=50, help="steps per episode")
     p.add_argument("--privileged_state", action="store_true", help="also store observation.environment_state")
-    p.add_argument("--image", action="store_true", help="store camera frames as PNG images instead of video")
-    p.add_argument("--push_to_hub", action="store_true", help="upload the dataset to the Hub as --repo_id")
-    p.add_argument("--private", action="store_true", help="with --push_to_hub: create a private repo")
     add_writer_args(p)
     return p.parse_args(argv)
 

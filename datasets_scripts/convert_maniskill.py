@@ -38,11 +38,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         choices=["sparse", "dense", "normalized_dense"],
         help="sparse: binary, from the file or derived from its success flags",
     )
-    p.add_argument("--image", action="store_true", help="store camera frames as PNG images instead of video")
     p.add_argument("--only_successful", action="store_true", help="keep only episodes successful at the end")
     p.add_argument("--max_episodes", type=int, default=None, help="convert only the first N episodes")
-    p.add_argument("--push_to_hub", action="store_true", help="upload the dataset to the Hub as --repo_id")
-    p.add_argument("--private", action="store_true", help="with --push_to_hub: create a private repo")
     add_writer_args(p)
     return p.parse_args(argv)
 

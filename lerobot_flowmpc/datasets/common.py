@@ -9,7 +9,9 @@
 - `atomic_output_dir`: write a dataset into a temporary sibling folder and rename it at the end, so a
   failed run leaves nothing behind and never touches an existing folder.
 - `WriterOptions` / `create_dataset` / `add_writer_args`: how LeRobot writes camera frames (codec, quality,
-  encoder threads, PNG writer threads), shared by collection and conversion and exposed on both CLIs.
+  encoder threads, PNG writer threads), shared by collection and conversion and exposed on both CLIs, with
+  the other output flags both CLIs share (--image, --push_to_hub, --private). `create_dataset` writes through
+  `fast_writer.FastWriteDataset` (LeRobot's writer with a cheaper streaming video encoder).
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ from typing import Any
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+
+from lerobot_flowmpc.datasets.fast_writer import FastWriteDataset
 
 logger = logging.getLogger(__name__)
 
@@ -95,8 +99,9 @@ class WriterOptions:
     gop: int = 2  # keyframe interval in frames (LeRobot's default: cheap random access in training)
     encoder_threads: int | None = 1  # threads per camera encoder (small frames: 1 is fastest); None: codec
     image_writer_threads: int = 4  # threads writing PNG frames (image mode, or video staging); 0: synchronous
-    # Video: True streams frames to LeRobot's encoder thread as they are added (stats over every frame, no PNG
-    # round trip; faster here); False stages PNG frames, encoded at save_episode (stats over sampled frames).
+    # Video: True streams frames to an encoder thread per camera as they are added (`EpisodeVideoEncoder`:
+    # exact stats over every frame, no PNG round trip; fastest); False: LeRobot stages PNG frames, encoded at
+    # save_episode (stats over sampled frames).
     streaming: bool = True
 
     def __post_init__(self) -> None:
@@ -119,10 +124,12 @@ class WriterOptions:
 
 
 def add_writer_args(p: argparse.ArgumentParser) -> None:
-    """Add the `WriterOptions` flags (--vcodec, --crf, --preset, --gop, --encoder_threads,
-    --no_streaming_encoding, --image_writer_threads) to a CLI parser."""
+    """Add the output flags shared by the dataset CLIs: --image, the `WriterOptions` flags (--vcodec, --crf,
+    --preset, --gop, --encoder_threads, --no_streaming_encoding, --image_writer_threads) and --push_to_hub /
+    --private (both need --repo_id, which each CLI defines)."""
     d = WriterOptions()
     g = p.add_argument_group("dataset writer (LeRobotDataset.create)")
+    g.add_argument("--image", action="store_true", help="store camera frames as PNG images instead of video")
     g.add_argument("--vcodec", choices=VCODECS, default=d.vcodec, help="video codec (default: %(default)s)")
     g.add_argument(
         "--crf", type=int, default=None, help=f"video quality, lower = better (per codec: {DEFAULT_CRF})"
@@ -150,6 +157,9 @@ def add_writer_args(p: argparse.ArgumentParser) -> None:
         default=d.image_writer_threads,
         help="threads writing PNG frames with --image (default: %(default)s)",
     )
+    h = p.add_argument_group("Hugging Face Hub")
+    h.add_argument("--push_to_hub", action="store_true", help="upload the dataset to the Hub as --repo_id")
+    h.add_argument("--private", action="store_true", help="with --push_to_hub: create a private repo")
 
 
 def writer_options_from_args(args: argparse.Namespace) -> WriterOptions:
@@ -178,6 +188,10 @@ def quiet_writer_logs() -> None:
     av.logging.set_level(av.logging.ERROR)
 
 
+# Frames a camera's encoder queue holds before `add_frame` waits (bounds memory on long episodes).
+MAX_QUEUED_FRAMES = 256
+
+
 def create_dataset(
     root: str | Path,
     repo_id: str,
@@ -188,14 +202,15 @@ def create_dataset(
 ) -> LeRobotDataset:
     """A new write-mode LeRobotDataset at `root` with the features of `env_cfg`.
 
-    With `writer.streaming`, video frames go to LeRobot's per-camera encoder threads as they are added; the
-    queue holds a whole episode (`max_episode_frames`), so adding an episode in one burst never drops a
-    frame. Otherwise frames are staged as PNGs by `writer.image_writer_threads` threads and encoded (video)
-    or embedded (image mode) at `save_episode`.
+    With `writer.streaming`, video frames go to per-camera encoder threads (`EpisodeVideoEncoder`) as they
+    are added; their queue holds up to a whole episode (`max_episode_frames`, at most `MAX_QUEUED_FRAMES`),
+    so adding an episode in one burst returns while the encoder works, and a full queue waits (no frame is
+    ever dropped). Otherwise frames are staged as PNGs by `writer.image_writer_threads` threads and encoded
+    (video) or embedded (image mode) at `save_episode`.
     """
     writer = writer or WriterOptions()
     streaming = writer.streaming and use_videos and bool(env_cfg.cameras)
-    return LeRobotDataset.create(
+    return FastWriteDataset.create(
         repo_id=repo_id,
         fps=env_cfg.fps,
         features=lerobot_features(env_cfg, use_videos),
@@ -203,10 +218,13 @@ def create_dataset(
         robot_type="panda",
         use_videos=use_videos,
         streaming_encoding=streaming,
-        encoder_queue_maxsize=max_episode_frames + 1,
+        encoder_queue_maxsize=min(max_episode_frames + 1, MAX_QUEUED_FRAMES),
         rgb_encoder=writer.rgb_encoder() if use_videos and env_cfg.cameras else None,
         encoder_threads=writer.encoder_threads,
         image_writer_threads=0 if streaming or not env_cfg.cameras else writer.image_writer_threads,
+        # Decoder of this write-mode object, which is never read through; naming one skips LeRobot's probe
+        # of the default, which imports torchcodec (about 0.3 s).
+        video_backend="pyav",
     )
 
 
