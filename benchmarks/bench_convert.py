@@ -21,6 +21,7 @@ What each writes (compare like with like):
   file per episode, stats without quantiles; it loads every episode into memory first.
 
 Usage: python benchmarks/bench_convert.py [--episodes 5,20] [--repeats 2] [--camera 128]
+       [--converters "ours h264"]
        [--workdir outputs/bench_convert]
 """
 
@@ -103,11 +104,14 @@ def run(cmd: list[str], env: dict[str, str], log: Path) -> tuple[float, float, f
     return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024, code  # ru_maxrss is KiB
 
 
-def converters(h5: Path, camera: int, before: Path | None = None) -> dict[str, list[str]]:
-    """Command line of each converter ("{out}" = output folder); `before`: another checkout of this repo."""
+def converters(
+    h5: Path, camera: int, before: Path | None = None, only: set[str] | None = None
+) -> dict[str, list[str]]:
+    """Command line of each converter ("{out}" = output folder); `before`: another checkout of this repo;
+    `only`: names to keep (maniskill, the reference, and before are always kept)."""
     ours = [sys.executable, "datasets_scripts/convert_maniskill.py", str(h5), "--root", "{out}"]
     old = {} if before is None else {"before": [sys.executable, str(before / ours[1])] + ours[2:]}
-    return old | {
+    cmds = old | {
         "ours h264": ours,
         "ours av1": ours + ["--vcodec", "libsvtav1"],
         "ours image": ours + ["--image"],
@@ -125,6 +129,12 @@ def converters(h5: Path, camera: int, before: Path | None = None) -> dict[str, l
             f"{camera}x{camera}",
         ],
     }
+    if only is not None:
+        unknown = only - set(cmds)
+        if unknown:
+            raise SystemExit(f"error: unknown converters {sorted(unknown)}; pick from {sorted(cmds)}")
+        cmds = {k: v for k, v in cmds.items() if k in only or k in ("maniskill", "before")}
+    return cmds
 
 
 def main() -> int:
@@ -140,6 +150,11 @@ def main() -> int:
         help="another checkout of this repo (e.g. `git worktree add` of an older commit): its converter, "
         "with its defaults, is timed too as 'before'",
     )
+    p.add_argument(
+        "--converters",
+        default=None,
+        help="comma-separated subset of converters to time (default: all; 'maniskill' is always timed)",
+    )
     p.add_argument("--record_to", default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.record_to:
@@ -154,6 +169,7 @@ def main() -> int:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     env.setdefault("OMP_NUM_THREADS", "1")
     before = Path(args.before).resolve() if args.before else None
+    only = None if args.converters is None else {c.strip() for c in args.converters.split(",")}
     envs = {"before": {**env, "PYTHONPATH": os.pathsep.join([str(before), os.environ.get("PYTHONPATH", "")])}}
     # Recording runs in a child, so this process stays small (a child's peak RSS starts at its parent's).
     if not src.exists():
@@ -167,7 +183,7 @@ def main() -> int:
 
     out = work / "out"
     startup: dict[str, float] = {}  # interpreter start + imports: each CLI with --help
-    for name, cmd in converters(src, args.camera, before).items():
+    for name, cmd in converters(src, args.camera, before, only).items():
         key = name.split()[0]
         if key not in startup:  # best of two runs (the first may compile bytecode)
             cmd_help, env_k = cmd[:3] + ["--help"], envs.get(name, env)
@@ -178,7 +194,7 @@ def main() -> int:
         frames = k * args.steps
         runs: dict[str, list[tuple[float, float, float, float, int]]] = {}
         for _ in range(args.repeats):
-            for name, cmd in converters(h5, args.camera, before).items():
+            for name, cmd in converters(h5, args.camera, before, only).items():
                 shutil.rmtree(out, ignore_errors=True)
                 cmd = [c.replace("{out}", str(out)) for c in cmd]
                 wall, cpu, rss, rc = run(cmd, envs.get(name, env), work / "last.log")
