@@ -14,6 +14,7 @@ from pathlib import Path
 import gymnasium as gym
 import h5py
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -186,6 +187,14 @@ def test_convert_rgb_dict_file_video_and_derived_reward(
         assert not np.array_equal(
             f[names[0]]["rewards"][:], _col(ds, "next.reward", by_ep[0])
         )  # not the dense
+        if streaming:  # per-episode image stats: exact over the episode's frames (0..255 -> 0..1)
+            eps = pd.read_parquet(res.root / "meta/episodes/chunk-000/file-000.parquet")
+            for e, name in enumerate(names):
+                rgb = f[name]["obs/sensor_data/base_camera/rgb"][:-1].reshape(-1, 3).astype(np.float64)
+                for stat, want in (("mean", rgb.mean(0)), ("min", rgb.min(0)), ("max", rgb.max(0))):
+                    cell = eps[f"stats/observation.images.base_camera/{stat}"].iloc[e]  # 3 x (1, 1)
+                    got = np.concatenate([np.ravel(v) for v in cell]).astype(float) * 255
+                    np.testing.assert_allclose(got, want, rtol=1e-9, err_msg=stat)
     assert ds.meta.video_keys == ["observation.images.base_camera"]
     assert ds.meta.features["observation.images.base_camera"]["info"]["video.codec"] == stream_codec
     assert read_env_metadata(ds)["reward_mode"] == "sparse"
@@ -210,8 +219,18 @@ def test_writer_options_errors_and_cli_flags():
     args = parse_args(["x.h5", "--root", "out", "--encoder_threads", "0", "--no_streaming_encoding"])
     opts = writer_options_from_args(args)
     assert opts.encoder_threads is None and not opts.streaming
-    enc = opts.rgb_encoder()  # defaults: fast x264
-    assert (enc.vcodec, enc.preset, enc.crf) == ("h264", "veryfast", 23)
+    enc = opts.rgb_encoder()  # defaults: fastest x264 preset, at the PSNR of x264's default preset and CRF
+    assert (enc.vcodec, enc.preset, enc.crf) == ("h264", "ultrafast", 26)
+    # output flags shared by both dataset CLIs (defined once, in add_writer_args)
+    from datasets_scripts.collect_demos import parse_args as collect_args
+
+    for args in (
+        parse_args(["x.h5", "--root", "out", "--image", "--push_to_hub", "--private"]),
+        collect_args(["--root", "out", "--image", "--push_to_hub", "--private"]),
+    ):
+        assert args.image and args.push_to_hub and args.private
+    args = parse_args(["x.h5", "--root", "out"])
+    assert not (args.image or args.push_to_hub or args.private)
 
 
 def _copy_traj(src: Path, dst_dir: Path, name: str = "bad") -> Path:

@@ -83,10 +83,13 @@ def lerobot_features(env_cfg: Any, use_videos: bool = True) -> dict[str, dict]:
 
 
 VCODECS: tuple[str, ...] = ("h264", "libsvtav1", "hevc")
-# Speed presets used when none is given: x264/x265 "veryfast"; SVT-AV1 LeRobot's default (12, its fastest).
-DEFAULT_PRESETS: dict[str, str | int] = {"h264": "veryfast", "hevc": "veryfast", "libsvtav1": 12}
-# Quality used when none is given: x264/x265's own default CRF; LeRobot's default CRF for SVT-AV1.
-DEFAULT_CRF: dict[str, int] = {"h264": 23, "hevc": 28, "libsvtav1": 30}
+# Speed presets used when none is given: x264 "ultrafast", x265 "veryfast"; SVT-AV1 LeRobot's default (12,
+# its fastest). Quality used when none is given: for x264 CRF 26, which gives ultrafast the PSNR of x264's
+# default (veryfast-class presets at CRF 23); measured on 128x128 PickCube frames with GOP 2: 31.1 dB both,
+# ultrafast 2.3x faster to encode (0.38 vs 0.89 ms a frame) and 2.2x faster to decode, files 13% larger.
+# x265's own default CRF; LeRobot's default CRF for SVT-AV1.
+DEFAULT_PRESETS: dict[str, str | int] = {"h264": "ultrafast", "hevc": "veryfast", "libsvtav1": 12}
+DEFAULT_CRF: dict[str, int] = {"h264": 26, "hevc": 28, "libsvtav1": 30}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -12,6 +12,13 @@ Where LeRobot 0.6.1's writer spends its time on 128x128 episodes of 50 frames (m
 - `save_episode` runs `embed_images`, a `datasets` map of `embed_table_storage` one row at a time (about
   2-3 ms a row), also when the table holds no image column (video datasets), where it rewrites the same
   table. `FastWriteDataset.save_episode` skips that call exactly when no feature needs embedding.
+- `save_episode` builds each episode's table with `datasets.Dataset.from_dict`, which fingerprints it by
+  pickling and hashing the whole table (about 15 ms an episode); the fingerprint only names cache files of
+  later transforms, and the episode dataset is dropped right after its table is written. While
+  `FastWriteDataset.save_episode` runs, it gets a random fingerprint instead, as `datasets` itself does
+  when hashing fails.
+The frame table written is the same table with the same features (tests/test_fast_writer.py); its schema
+metadata just lacks the `datasets` cache fingerprint that LeRobot's no-op map leaves there.
 Everything else (parquet layout, video concatenation, metadata, episode stats of the other features) is
 LeRobot's writer, unchanged.
 """
@@ -31,7 +38,9 @@ from typing import Any
 
 import av
 import numpy as np
+from datasets import arrow_dataset
 from datasets.features.features import require_storage_embed
+from datasets.fingerprint import generate_random_fingerprint
 from lerobot.configs.video import RGBEncoderConfig, rgb_encoder_defaults
 from lerobot.datasets import dataset_writer
 from lerobot.datasets.compute_stats import DEFAULT_QUANTILES
@@ -126,7 +135,9 @@ class _CameraThread(threading.Thread):
     def _open(self, height: int, width: int) -> tuple[Any, Any]:
         container = av.open(str(self.path), "w")
         stream = container.add_stream(
-            self.encoder.vcodec, self.fps, options=self.encoder.get_codec_options(self.threads, as_strings=True)
+            self.encoder.vcodec,
+            self.fps,
+            options=self.encoder.get_codec_options(self.threads, as_strings=True),
         )
         stream.pix_fmt = self.encoder.pix_fmt
         stream.width, stream.height = width, height
@@ -203,7 +214,9 @@ class EpisodeVideoEncoder:
                 thread.join()
                 if thread.error is not None:
                     raise RuntimeError(f"Video encoder for {key} failed: {thread.error!r}") from thread.error
-                stats = None if thread.counts is None else uint8_channel_stats(thread.counts, thread.num_frames)
+                stats = (
+                    None if thread.counts is None else uint8_channel_stats(thread.counts, thread.num_frames)
+                )
                 results[key] = (thread.path, stats)
             return results
         except BaseException:
@@ -234,26 +247,33 @@ class EpisodeVideoEncoder:
 
 
 @contextlib.contextmanager
-def _embed_only_when_needed() -> Iterator[None]:
-    """While active, LeRobot's writer skips `embed_images` for tables with no feature to embed (there the
-    row-by-row map returns the same table), and calls it as before otherwise."""
-    original = dataset_writer.embed_images
+def _episode_write_shortcuts() -> Iterator[None]:
+    """While active: LeRobot's writer skips `embed_images` for tables with no feature to embed (there the
+    row-by-row map returns the same table) and calls it as before otherwise; new `datasets.Dataset`s get a
+    random fingerprint instead of a hash of their whole table."""
+    embed_original = dataset_writer.embed_images
+    fingerprint_original = arrow_dataset.generate_fingerprint
 
     def embed_images(dataset: Any) -> Any:
         if not any(require_storage_embed(ft) for ft in dataset.features.values()):
             return dataset
-        return original(dataset)
+        return embed_original(dataset)
+
+    def generate_fingerprint(dataset: Any) -> str:
+        return generate_random_fingerprint()
 
     dataset_writer.embed_images = embed_images
+    arrow_dataset.generate_fingerprint = generate_fingerprint
     try:
         yield
     finally:
-        dataset_writer.embed_images = original
+        dataset_writer.embed_images = embed_original
+        arrow_dataset.generate_fingerprint = fingerprint_original
 
 
 class FastWriteDataset(LeRobotDataset):
     """`LeRobotDataset` whose streaming video encoder is `EpisodeVideoEncoder` and whose `save_episode`
-    skips the no-op image embedding of tables without images. Create it with `FastWriteDataset.create(...)`
+    skips the no-op image embedding of tables without images and the fingerprinting of episode tables. Create it with `FastWriteDataset.create(...)`
     (same arguments); reading is LeRobot's."""
 
     @staticmethod
@@ -265,11 +285,14 @@ class FastWriteDataset(LeRobotDataset):
         encoder_threads: int | None,
     ) -> EpisodeVideoEncoder:
         return EpisodeVideoEncoder(
-            fps=fps, rgb_encoder=rgb_encoder, queue_maxsize=encoder_queue_maxsize, encoder_threads=encoder_threads
+            fps=fps,
+            rgb_encoder=rgb_encoder,
+            queue_maxsize=encoder_queue_maxsize,
+            encoder_threads=encoder_threads,
         )
 
     def save_episode(self, episode_data: dict | None = None, parallel_encoding: bool = True) -> None:
-        with _embed_only_when_needed():
+        with _episode_write_shortcuts():
             super().save_episode(episode_data, parallel_encoding)
 
 
