@@ -207,6 +207,8 @@ def test_writer_options_errors_and_cli_flags():
         WriterOptions(encoder_threads=0)
     with pytest.raises(ValueError, match="gop=0"):
         WriterOptions(gop=0)
+    with pytest.raises(ValueError, match="video_file_mb=0"):
+        WriterOptions(video_file_mb=0)
     from datasets_scripts.convert_maniskill import parse_args
 
     from lerobot_flowmpc.datasets.common import writer_options_from_args
@@ -218,7 +220,11 @@ def test_writer_options_errors_and_cli_flags():
     assert (enc.vcodec, enc.preset, enc.crf, enc.g) == ("libsvtav1", 8, 35, 2)
     args = parse_args(["x.h5", "--root", "out", "--encoder_threads", "0", "--no_streaming_encoding"])
     opts = writer_options_from_args(args)
-    assert opts.encoder_threads is None and not opts.streaming
+    assert opts.encoder_threads is None and not opts.streaming and opts.video_file_mb == 2.0
+    assert (
+        writer_options_from_args(parse_args(["x.h5", "--root", "o", "--video_file_mb", "0.5"])).video_file_mb
+        == 0.5
+    )
     enc = opts.rgb_encoder()  # defaults: fastest x264 preset, at the PSNR of x264's default preset and CRF
     assert (enc.vcodec, enc.preset, enc.crf) == ("h264", "ultrafast", 26)
     # output flags shared by both dataset CLIs (defined once, in add_writer_args)

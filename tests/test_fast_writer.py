@@ -111,10 +111,11 @@ FEATURES = {
 }
 
 
-def _write(cls: type[LeRobotDataset], root: Path, episodes: list[int]) -> None:
+def _write(cls: type[LeRobotDataset], root: Path, episodes: list[int], video_mb: float | None = None) -> None:
     ds = cls.create(
         repo_id="local/t", fps=20, features=FEATURES, root=root, streaming_encoding=True,
         encoder_queue_maxsize=64, rgb_encoder=RGBEncoderConfig(vcodec="h264", crf=23, g=2), encoder_threads=1,
+        video_files_size_in_mb=video_mb,
     )  # fmt: skip
     rng = np.random.default_rng(2)
     for e, n in enumerate(episodes):
@@ -164,3 +165,18 @@ def test_fast_writer_matches_lerobot_writer(tmp_path):
     ds = LeRobotDataset("local/t", root=b)
     assert len(ds) == sum(episodes) and ds[len(ds) - 1][CAM].shape == (3, H, W)
     assert [p.name for p in b.rglob("*.mp4")] == ["file-000.mp4"]
+
+
+def test_fast_writer_small_video_files(tmp_path):
+    """With a tiny video file size every episode starts a new file; frames still read back in order."""
+    episodes = [5, 7, 6]
+    _write(FastWriteDataset, tmp_path / "ds", episodes, video_mb=0.001)
+    assert sorted(p.name for p in (tmp_path / "ds").rglob("*.mp4")) == [f"file-00{i}.mp4" for i in range(3)]
+    ds = LeRobotDataset("local/t", root=tmp_path / "ds")
+    start = 0
+    for e, n in enumerate(episodes):
+        src = _frames(n, seed=10 + e).astype(float)  # (n, H, W, 3)
+        got = np.stack([ds[start + t][CAM].permute(1, 2, 0).numpy() * 255 for t in range(n)])
+        err = np.abs(got[:, None] - src[None]).mean(axis=(2, 3, 4))  # (decoded t, source s)
+        assert (err.argmin(axis=1) == np.arange(n)).all() and err.diagonal().max() < 8
+        start += n

@@ -106,6 +106,10 @@ class WriterOptions:
     # exact stats over every frame, no PNG round trip; fastest); False: LeRobot stages PNG frames, encoded at
     # save_episode (stats over sampled frames).
     streaming: bool = True
+    # A camera's video file is closed and a new one started once it reaches this size (MB). LeRobot appends
+    # each episode by remuxing the whole file (about 22 us a frame), so the cost grows with the square of the
+    # episodes per file; LeRobot's default, 200 MB, holds ~1900 episodes of 50 128x128 frames.
+    video_file_mb: float = 2.0
 
     def __post_init__(self) -> None:
         if self.vcodec not in VCODECS:
@@ -116,6 +120,8 @@ class WriterOptions:
             raise ValueError(f"encoder_threads={self.encoder_threads} must be >= 1 (or None: codec decides).")
         if self.image_writer_threads < 0:
             raise ValueError(f"image_writer_threads={self.image_writer_threads} must be >= 0.")
+        if not self.video_file_mb > 0:
+            raise ValueError(f"video_file_mb={self.video_file_mb} must be > 0 (MB per video file).")
 
     def rgb_encoder(self) -> Any:
         """LeRobot's `RGBEncoderConfig` for these options (it checks the codec and options with PyAV)."""
@@ -128,7 +134,8 @@ class WriterOptions:
 
 def add_writer_args(p: argparse.ArgumentParser) -> None:
     """Add the output flags shared by the dataset CLIs: --image, the `WriterOptions` flags (--vcodec, --crf,
-    --preset, --gop, --encoder_threads, --no_streaming_encoding, --image_writer_threads) and --push_to_hub /
+    --preset, --gop, --encoder_threads, --no_streaming_encoding, --video_file_mb, --image_writer_threads) and
+    --push_to_hub /
     --private (both need --repo_id, which each CLI defines)."""
     d = WriterOptions()
     g = p.add_argument_group("dataset writer (LeRobotDataset.create)")
@@ -155,6 +162,12 @@ def add_writer_args(p: argparse.ArgumentParser) -> None:
         help="stage video frames as PNGs and encode at the end of each episode instead of streaming them",
     )
     g.add_argument(
+        "--video_file_mb",
+        type=float,
+        default=d.video_file_mb,
+        help="start a new video file per camera once one reaches this many MB (default: %(default)s)",
+    )
+    g.add_argument(
         "--image_writer_threads",
         type=int,
         default=d.image_writer_threads,
@@ -178,6 +191,7 @@ def writer_options_from_args(args: argparse.Namespace) -> WriterOptions:
         encoder_threads=args.encoder_threads or None,
         image_writer_threads=args.image_writer_threads,
         streaming=not args.no_streaming_encoding,
+        video_file_mb=args.video_file_mb,
     )
 
 
@@ -228,6 +242,7 @@ def create_dataset(
         # Decoder of this write-mode object, which is never read through; naming one skips LeRobot's probe
         # of the default, which imports torchcodec (about 0.3 s).
         video_backend="pyav",
+        video_files_size_in_mb=writer.video_file_mb,
     )
 
 
