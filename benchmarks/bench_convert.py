@@ -1,7 +1,9 @@
 """Conversion throughput and peak memory: our converter vs ManiSkill's `convert_to_lerobot.py`, same file.
 
 Records a PickCube-v1 trajectory file once with ManiSkill's `RecordEpisode` (obs_mode "rgb", the layout
-ManiSkill's converter reads; random actions, reward_mode "sparse") and cuts copies with the first k episodes.
+ManiSkill's converter reads; random actions, reward_mode "sparse") and cuts copies with the first k episodes
+(`--recorded N` records only N; copies with more episodes repeat them cyclically under new ids, which costs
+every converter the same work as new episodes, so large counts need no long recording).
 Each converter then runs as its own `nice`d subprocess on each copy, all converters back to back and the
 whole round repeated (`--repeats`), so they see the same machine load; the table shows each converter's
 fastest round (the least disturbed by other load) and lists the wall time of every round.
@@ -9,8 +11,8 @@ Wall time (process start to exit, imports included) gives frames/s; `os.wait4` g
 and peak RSS.
 
 What each writes (compare like with like):
-- ours h264: `datasets_scripts/convert_maniskill.py` defaults: H.264 (x264 "veryfast", CRF 23) streamed to
-  LeRobot's encoder thread; writes state, action, next.reward, next.done, next.success, full LeRobot stats
+- ours h264: `datasets_scripts/convert_maniskill.py` defaults: H.264 (x264 "ultrafast", CRF 26) streamed to
+  an encoder thread per camera; writes state, action, next.reward, next.done, next.success, full LeRobot stats
   (quantiles over every frame), env metadata. The codec closest in speed to ManiSkill's mp4v among those
   LeRobot accepts (mp4v / MPEG-4 part 2 is not one of them).
 - ours av1: the same with `--vcodec libsvtav1` (LeRobot's default codec, preset 12, CRF 30).
@@ -21,7 +23,7 @@ What each writes (compare like with like):
   file per episode, stats without quantiles; it loads every episode into memory first.
 
 Usage: python benchmarks/bench_convert.py [--episodes 5,20] [--repeats 2] [--camera 128]
-       [--converters "ours h264"]
+       [--converters "ours h264"] [--recorded 20]
        [--workdir outputs/bench_convert]
 """
 
@@ -77,14 +79,15 @@ def record(path: Path, episodes: int, camera: int, steps: int) -> Path:
 
 
 def first_k(src: Path, k: int, dst: Path) -> Path:
-    """Copy of trajectory file `src` holding only its first k episodes."""
+    """Copy of trajectory file `src` holding its first k episodes (recorded ones repeated when k is larger)."""
     import h5py
 
     meta = json.loads(src.with_suffix(".json").read_text())
-    meta["episodes"] = meta["episodes"][:k]
+    recorded = meta["episodes"]
+    meta["episodes"] = [{**recorded[i % len(recorded)], "episode_id": i} for i in range(k)]
     with h5py.File(src, "r") as fi, h5py.File(dst, "w") as fo:
-        for ep in meta["episodes"]:
-            fi.copy(fi[f"traj_{ep['episode_id']}"], fo, name=f"traj_{ep['episode_id']}")
+        for i in range(k):
+            fi.copy(fi[f"traj_{recorded[i % len(recorded)]['episode_id']}"], fo, name=f"traj_{i}")
     dst.with_suffix(".json").write_text(json.dumps(meta))
     return dst
 
@@ -141,6 +144,9 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", default="5,20", help="comma-separated episode counts to convert")
     p.add_argument("--repeats", type=int, default=2, help="rounds of all converters back to back")
+    p.add_argument(
+        "--recorded", type=int, default=None, help="episodes to record (default: the largest count)"
+    )
     p.add_argument("--steps", type=int, default=50, help="steps per episode")
     p.add_argument("--camera", type=int, default=128, help="square camera size in pixels")
     p.add_argument("--workdir", default="outputs/bench_convert", help="scratch folder (kept: the recording)")
@@ -165,7 +171,10 @@ def main() -> int:
     counts = sorted({int(c) for c in args.episodes.split(",")})
     work = (REPO / args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
-    src = work / f"pickcube_rgb_{args.camera}_{max(counts)}x{args.steps}.h5"
+    recorded = args.recorded or max(counts)
+    if recorded < 1:
+        raise SystemExit(f"error: --recorded={recorded} must be >= 1")
+    src = work / f"pickcube_rgb_{args.camera}_{recorded}x{args.steps}.h5"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     env.setdefault("OMP_NUM_THREADS", "1")
     before = Path(args.before).resolve() if args.before else None
@@ -174,7 +183,7 @@ def main() -> int:
     # Recording runs in a child, so this process stays small (a child's peak RSS starts at its parent's).
     if not src.exists():
         subprocess.run(
-            [sys.executable, __file__, "--record_to", str(src), "--episodes", str(max(counts))]
+            [sys.executable, __file__, "--record_to", str(src), "--episodes", str(recorded)]
             + ["--steps", str(args.steps), "--camera", str(args.camera)],
             env=env,
             check=True,
