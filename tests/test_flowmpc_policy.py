@@ -271,3 +271,20 @@ def test_config_files_parse_as_lerobot_train_configs(name, expected):
     pol = cfg.policy
     assert isinstance(pol, FlowMPCConfig)
     assert (pol.world_model, pol.horizon, pol.hidden_dim, pol.num_fm_samples) == expected
+
+
+def test_model_states_are_clipped_and_batch_untouched(fm_dirs):
+    policy = FlowMPCPolicy(small_cfg(fm_dirs[False], state_clip=2.0))
+    batch = make_batch(1, with_camera=False)
+    batch[STATE][0, 0, 0] = 80.0  # off-data state (normalized), e.g. a tilted gripper
+    batch[STATE][1, 1, 2] = -300.0
+    before = batch[STATE].clone()
+    x = policy.model_states(batch)  # (B, 2, Dx)
+    assert x[0, 0, 0].item() == 2.0 and x[1, 1, 2].item() == -2.0
+    inside = before.abs() <= 2.0
+    assert torch.equal(x[inside], before[inside])  # in-range entries pass through unchanged
+    assert torch.equal(batch[STATE], before)  # the caller's batch is not modified
+    unclipped = FlowMPCPolicy(small_cfg(fm_dirs[False], state_clip=0.0)).model_states(batch)
+    assert unclipped[1, 1, 2].item() == -300.0
+    with pytest.raises(ValueError, match="state_clip"):
+        small_cfg(fm_dirs[False], state_clip=-1.0)

@@ -114,3 +114,32 @@ def test_bad_config_raises():
         plan(wm, torch.zeros(1, 2), None, None, PlannerConfig(num_samples=8, num_elites=16))
     with pytest.raises(ValueError, match="proposals exceed"):
         plan(wm, torch.zeros(1, 2), torch.zeros(1, 9, 3, 2), None, PlannerConfig(num_samples=8, num_elites=4))
+
+
+def test_proposal_init_refines_around_the_best_proposal():
+    # Proposals: the goal offset by 0.3 (best) and far-off ones. With init from the proposals the Gaussian
+    # samples start at the best proposal (temperature high: its weight ~1) and MPPI walks to the goal.
+    goal = torch.tensor([[0.4, -0.2]])
+    wm = QuadraticToy(goal[:, None])
+    x = torch.zeros(1, 2)
+    near = (goal + 0.3)[:, None, None]  # (1, 1, H=1, A)
+    far = torch.full((1, 7, 1, 2), -1.0)
+    proposals = torch.cat([near, far], 1)  # (1, K_pi=8, 1, A)
+    cfg = PlannerConfig(horizon=1, num_samples=256, iterations=6, num_elites=32, temperature=50.0,
+                        max_std=0.5, action_selection="mean", sampling_init="proposals")
+    action, _ = plan(wm, x, proposals, None, cfg, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(action, goal, atol=0.03, rtol=0)
+
+
+def test_proposal_init_with_zero_std_returns_the_best_proposal():
+    goal = torch.tensor([[0.4, -0.2]])
+    wm = QuadraticToy(goal[:, None])
+    proposals = torch.tensor([[[[0.0, 0.0]], [[0.5, -0.1]], [[-0.9, 0.9]]]])  # (1, 3, 1, 2); best: index 1
+    cfg = PlannerConfig(horizon=1, num_samples=16, iterations=2, num_elites=4, temperature=1e4,
+                        min_std=1e-7, max_std=1e-7, action_selection="mean", sampling_init="proposals")
+    action, _ = plan(wm, torch.zeros(1, 2), proposals, None, cfg, torch.Generator().manual_seed(0))
+    # Every Gaussian sample sits on the best proposal, so the mean is that proposal (no warm start, no zero).
+    torch.testing.assert_close(action, proposals[:, 1, 0], atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="sampling_init"):
+        plan(wm, torch.zeros(1, 2), proposals, None, PlannerConfig(num_samples=8, num_elites=4,
+                                                                   sampling_init="fm"))

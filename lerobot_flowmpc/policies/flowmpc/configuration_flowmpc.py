@@ -27,6 +27,7 @@ from .planner import PlannerConfig
 WORLD_MODELS = ("state", "latent")
 MODES = ("flowmpc", "mppi", "fm_only")
 ACTION_SELECTIONS = ("sample_elite", "mean")
+SAMPLING_INITS = ("zero", "proposals")
 
 
 def load_fm_config_dict(fm_policy_path: str) -> dict[str, Any]:
@@ -124,6 +125,12 @@ class FlowMPCConfig(PreTrainedConfig):
     action_selection: str = "sample_elite"
     # Reward discount inside the planning score J (1.0: the paper's undiscounted sum).
     planning_discount: float = 1.0
+    # First MPPI sampling distribution: "zero" (TD-MPC2: warm-start mean, std max_std) or "proposals"
+    # (one MPPI update over the FM proposals first, so Gaussian samples start at their mean and spread).
+    sampling_init: str = "zero"
+    # Normalized model-state entries are clipped to [-state_clip, state_clip] (MIN_MAX maps the
+    # demonstrations to [-1, 1]; off-data states, e.g. a tilted gripper, can reach 100s); 0 disables.
+    state_clip: float = 5.0
     # Seed of the policy's planner/FM-sampling generator (reseeded by ``policy.seed``).
     seed: int = 0
 
@@ -158,6 +165,8 @@ class FlowMPCConfig(PreTrainedConfig):
                 self.action_selection in ACTION_SELECTIONS,
                 f"action_selection must be one of {ACTION_SELECTIONS}",
             ),
+            (self.sampling_init in SAMPLING_INITS, f"sampling_init must be one of {SAMPLING_INITS}"),
+            (self.state_clip >= 0.0, "state_clip must be >= 0 (0 disables clipping)"),
             (self.horizon >= 1, "horizon must be >= 1"),
             (self.hidden_dim >= 1 and self.num_layers >= 1, "hidden_dim and num_layers must be >= 1"),
             (self.num_q >= 1, "num_q must be >= 1"),
@@ -173,7 +182,8 @@ class FlowMPCConfig(PreTrainedConfig):
         ]
         values = (
             f"world_model={self.world_model!r}, mode={self.mode!r}, "
-            f"action_selection={self.action_selection!r}, "
+            f"action_selection={self.action_selection!r}, sampling_init={self.sampling_init!r}, "
+            f"state_clip={self.state_clip}, "
             f"horizon={self.horizon}, hidden_dim={self.hidden_dim}, num_layers={self.num_layers}, "
             f"num_q={self.num_q}, latent_dim={self.latent_dim}, simnorm_dim={self.simnorm_dim}, "
             f"gamma={self.gamma}, tau={self.tau}, rho={self.rho}, num_samples={self.num_samples}, "
@@ -228,6 +238,7 @@ class FlowMPCConfig(PreTrainedConfig):
             max_std=self.max_std,
             action_selection=self.action_selection,
             planning_discount=self.planning_discount,
+            sampling_init=self.sampling_init,
         )
 
     def get_optimizer_preset(self) -> AdamConfig:

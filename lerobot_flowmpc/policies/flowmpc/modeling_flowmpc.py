@@ -163,7 +163,13 @@ class FlowMPCPolicy(PreTrainedPolicy):
             frames = {k: v.unsqueeze(1) for k, v in frames.items()}  # (B, 1, ...)
         z_viz = self.encode_viz(frames)
         state = frames[OBS_STATE]
-        return state if z_viz is None else torch.cat([state, z_viz.to(state.dtype)], -1)  # (B, T, Dx)
+        x = state if z_viz is None else torch.cat([state, z_viz.to(state.dtype)], -1)  # (B, T, Dx)
+        return self.clip_states(x)
+
+    def clip_states(self, x: Tensor) -> Tensor:
+        """Clip model states to [-state_clip, state_clip] (off-data states would dominate the MSE)."""
+        c = self.config.state_clip
+        return x if c <= 0 else x.clamp(-c, c)
 
     # ---- training ----------------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
@@ -216,6 +222,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
             self._history.append((frame, z_viz))
         state = frame[OBS_STATE][:, 0]
         x = state if z_viz is None else torch.cat([state, z_viz[:, 0].to(state.dtype)], -1)  # (B, Dx)
+        x = self.clip_states(x)
 
         if self._prev_mean is not None and self._prev_mean.shape[0] != x.shape[0]:
             self._prev_mean = None  # the number of envs changed: no warm start

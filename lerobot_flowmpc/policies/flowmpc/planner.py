@@ -12,7 +12,12 @@ Choices (documented here, as the paper leaves them open):
 - Samples: the K_pi proposals are fixed over the iterations (as TD-MPC2's policy trajectories); the other
   K - K_pi are redrawn each iteration from N(mean, std) and clamped to the action bounds [-1, 1].
 - MPPI update: softmax(temperature * (J_elite - max J)) weights over the ``num_elites`` best samples;
-  std clamped to [min_std, max_std]; std restarts at max_std every call (TD-MPC2).
+  std clamped to [min_std, max_std].
+- Initial sampling distribution: ``sampling_init="zero"`` (TD-MPC2) starts from the warm-start mean (zero at the new
+  last step) with std = max_std; ``sampling_init="proposals"`` first applies one MPPI update to the FM proposals
+  alone, so the Gaussian samples start at the FM policy's own mean and spread (a local refinement of the
+  proposals; the warm start is then not used). The second keeps the planner inside the data the world
+  model was trained on when that data is only demonstrations.
 - Executed action: ``action_selection="sample_elite"`` (TD-MPC2 at evaluation) draws one elite with
   probability equal to its MPPI weight and executes its first action; ``"mean"`` executes the first action
   of the MPPI mean. The returned mean is always the MPPI mean; the caller passes it back next step and the
@@ -52,6 +57,7 @@ class PlannerConfig:
     max_std: float = 2.0  # upper bound (and initial value) of the sampling std
     action_selection: str = "sample_elite"  # "sample_elite" (TD-MPC2 eval) or "mean"
     planning_discount: float = 1.0  # reward discount inside J (1.0: the paper's undiscounted sum)
+    sampling_init: str = "zero"  # first sampling distribution: "zero" (TD-MPC2) or "proposals" (FM mean and spread)
 
 
 def _randn(shape: tuple[int, ...], generator: Generators, like: Tensor) -> Tensor:
@@ -124,6 +130,23 @@ def plan(
     std = torch.full_like(mean, cfg.max_std)  # (B, H, A)
     fixed = None if proposals is None else proposals[:, :, :horizon].clamp(-1.0, 1.0)  # (B, K_pi, H, A)
 
+    def mppi_update(actions: Tensor, value: Tensor, n_elites: int) -> tuple[Tensor, ...]:
+        """Elites of (B, N, H, A) by value (B, N) -> (elite actions, weights, mean, std)."""
+        value = torch.nan_to_num(value, nan=-torch.inf)
+        elite_value, elite_idx = value.topk(n_elites, dim=1)  # (B, E)
+        idx = elite_idx[:, :, None, None].expand(-1, -1, horizon, a_dim)  # (B, E, H, A)
+        elites = torch.gather(actions, 1, idx)  # (B, E, H, A)
+        score = torch.exp(cfg.temperature * (elite_value - elite_value[:, :1]))  # (B, E), max first
+        score = score / score.sum(1, keepdim=True)
+        new_mean = (score[:, :, None, None] * elites).sum(1)  # (B, H, A)
+        var = (score[:, :, None, None] * (elites - new_mean.unsqueeze(1)).pow(2)).sum(1)  # (B, H, A)
+        return elites, score, new_mean, var.sqrt().clamp(cfg.min_std, cfg.max_std)
+
+    if cfg.sampling_init == "proposals" and fixed is not None:
+        value = evaluate_trajectories(world_model, z[:, :k_pi], fixed, cfg.planning_discount)  # (B, K_pi)
+        elite_actions, score, mean, std = mppi_update(fixed, value, min(cfg.num_elites, k_pi))
+    elif cfg.sampling_init not in ("zero", "proposals"):
+        raise ValueError(f"sampling_init must be 'zero' or 'proposals', got {cfg.sampling_init!r}")
     n_gauss = cfg.num_samples - k_pi
     for _ in range(cfg.iterations):
         parts = [] if fixed is None else [fixed]
@@ -132,16 +155,7 @@ def plan(
             parts.append((mean.unsqueeze(1) + std.unsqueeze(1) * eps).clamp(-1.0, 1.0))
         actions = torch.cat(parts, 1)  # (B, K, H, A)
         value = evaluate_trajectories(world_model, z, actions, cfg.planning_discount)  # (B, K)
-        value = torch.nan_to_num(value, nan=-torch.inf)
-        elite_value, elite_idx = value.topk(cfg.num_elites, dim=1)  # (B, E)
-        elite_actions = torch.gather(
-            actions, 1, elite_idx[:, :, None, None].expand(-1, -1, horizon, a_dim)
-        )  # (B, E, H, A)
-        score = torch.exp(cfg.temperature * (elite_value - elite_value[:, :1]))  # (B, E), max first
-        score = score / score.sum(1, keepdim=True)
-        mean = (score[:, :, None, None] * elite_actions).sum(1)  # (B, H, A)
-        var = (score[:, :, None, None] * (elite_actions - mean.unsqueeze(1)).pow(2)).sum(1)  # (B, H, A)
-        std = var.sqrt().clamp(cfg.min_std, cfg.max_std)
+        elite_actions, score, mean, std = mppi_update(actions, value, cfg.num_elites)
 
     if cfg.action_selection == "sample_elite":
         pick = _categorical(score, generator)  # (B,)
