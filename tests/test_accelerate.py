@@ -1,5 +1,5 @@
-"""Multi-process training: ``accelerate launch`` of ``lerobot-train`` (LeRobot's multi-GPU path) with two CPU
-processes (DDP over gloo) for the flow_matching policy, then for FlowMPC on top of the FM checkpoint it wrote."""
+"""Multi-process training: ``accelerate launch`` of ``lerobot-train`` (LeRobot's multi-GPU path) with two
+CPU processes (DDP over gloo) for the flow_matching policy, then for FlowMPC on the FM checkpoint it wrote."""
 
 import json
 import os
@@ -54,10 +54,11 @@ def free_port() -> int:
 def accelerate_train(tmp_path: Path, out: Path, *policy_args: str) -> str:
     """``accelerate launch --multi_gpu --num_processes=2 -m lerobot.scripts.lerobot_train ...`` on the CPU.
 
-    Without GPUs, accelerate's multi-GPU launcher (torchrun) still starts two processes; ``--policy.device=cpu``
-    makes LeRobot's Accelerator run them as a MULTI_CPU (gloo) DDP job.
+    Without GPUs, accelerate's multi-GPU launcher (torchrun) still starts two processes;
+    ``--policy.device=cpu`` makes LeRobot's Accelerator run them as a MULTI_CPU (gloo) DDP job.
     """
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", HF_HUB_OFFLINE="1", WANDB_MODE="disabled")
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", HF_HUB_OFFLINE="1")
+    env["WANDB_MODE"] = "disabled"
     env["HF_HOME"] = str(tmp_path / "hf_home")  # no user accelerate config file can change the launch
     env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     cmd = [
@@ -72,7 +73,9 @@ def accelerate_train(tmp_path: Path, out: Path, *policy_args: str) -> str:
         "--wandb.enable=false", f"--output_dir={out}",
     ]  # fmt: skip
     t0 = time.time()
-    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300, check=False
+    )
     print(f"accelerate launch {policy_args[0]}: {time.time() - t0:.1f} s")
     log = proc.stdout + proc.stderr
     assert proc.returncode == 0, log[-6000:]
@@ -87,7 +90,9 @@ def check_two_process_run(log: str, out: Path) -> tuple[dict, dict]:
     assert log.count(f"Checkpoint policy after step {STEPS}") == 1
     saved = sorted(p.name for p in (out / "checkpoints").iterdir())
     assert saved == [f"{STEPS // 2:06d}", f"{STEPS:06d}", "last"]
-    first, last = (load_file(out / "checkpoints" / d / "pretrained_model" / "model.safetensors") for d in saved[:2])
+    first, last = (
+        load_file(out / "checkpoints" / d / "pretrained_model" / "model.safetensors") for d in saved[:2]
+    )
     assert first.keys() == last.keys()
     assert all(torch.isfinite(v).all() for v in last.values())
     return first, last

@@ -67,7 +67,10 @@ CONFIG_NAME = "online_train_config.json"
 
 @dataclass
 class OnlineTrainConfig:
-    """Online training run (draccus; ``--policy.path`` or ``--policy.type`` like ``lerobot-train``)."""
+    """Online training run (draccus; ``--policy.path`` or ``--policy.type`` like ``lerobot-train``).
+
+    ``--config_path=<file>.json`` reads these fields from JSON (see configs/); flags beside it override it.
+    """
 
     # Expert LeRobotDataset whose transitions preload the replay (Hub id and/or local root).
     dataset: DatasetConfig
@@ -119,8 +122,9 @@ class OnlineTrainConfig:
     def __post_init__(self) -> None:
         policy_path = parser.get_path_arg("policy")
         if policy_path:
-            cli_overrides = parser.get_cli_overrides("policy") or []
-            self.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=cli_overrides)
+            # "policy": {"path": ..., <field>: ...} in a --config_path file, then --policy.<field> flags.
+            overrides = parser.get_yaml_overrides("policy") + (parser.get_cli_overrides("policy") or [])
+            self.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=overrides)
             self.policy.pretrained_path = Path(policy_path)
         for name in ("online_steps", "n_envs", "batch_size", "eval_n_episodes", "eval_batch_size"):
             if getattr(self, name) < 1:
