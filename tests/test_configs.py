@@ -177,3 +177,15 @@ def test_eval_config_path_overrides_and_errors(tmp_path):
     copy = str(tmp_path / "copy.json")
     args, _, _ = evaluate.parse_args(["--config_path", copy, "--label=x", "--policy.path=p"])
     assert (args.paths, args.labels) == (["p"], ["x"])
+
+
+def test_online_config_path_errors(tmp_path):
+    from lerobot_flowmpc.online.train_online import check_config_path
+
+    with pytest.raises(SystemExit, match="cannot read --config_path=.*missing.json"):
+        check_config_path(str(tmp_path / "missing.json"))
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(SystemExit, match="cannot read --config_path=.*bad.json"):
+        check_config_path(str(bad))
+    check_config_path(str(CONFIGS / "online_pickcube_cpu.json"))  # a good file passes

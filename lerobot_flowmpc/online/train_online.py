@@ -531,7 +531,21 @@ def main() -> None:
     from lerobot.utils.import_utils import register_third_party_plugins
 
     register_third_party_plugins()
+    check_config_path(parser.parse_arg("config_path"))
     _main()
+
+
+def check_config_path(config_path: str | None) -> None:
+    """A one-line error for a ``--config_path`` that is missing or not valid JSON (before LeRobot's parser)."""
+    if not config_path or not config_path.endswith(".json"):
+        return
+    try:
+        json.loads(Path(config_path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise SystemExit(
+            f"cannot read --config_path={config_path} ({e}): pass a JSON file such as "
+            "configs/online_pickcube_cpu.json"
+        ) from e
 
 
 if __name__ == "__main__":
