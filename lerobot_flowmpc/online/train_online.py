@@ -536,7 +536,7 @@ def main() -> None:
 
 
 def check_config_path(config_path: str | None) -> None:
-    """A one-line error for a ``--config_path`` that is missing or not valid JSON (before LeRobot's parser)."""
+    """One-line error for a ``--config_path`` that is missing or not valid JSON (before LeRobot parses it)."""
     if not config_path or not config_path.endswith(".json"):
         return
     try:
