@@ -51,7 +51,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def accelerate_train(tmp_path: Path, out: Path, *policy_args: str) -> str:
+def accelerate_train(tmp_path: Path, out: Path, *policy_args: str, script: list[str] | None = None) -> str:
     """``accelerate launch --multi_gpu --num_processes=2 -m lerobot.scripts.lerobot_train ...`` on the CPU.
 
     Without GPUs, accelerate's multi-GPU launcher (torchrun) still starts two processes;
@@ -65,7 +65,7 @@ def accelerate_train(tmp_path: Path, out: Path, *policy_args: str) -> str:
         sys.executable, "-m", "accelerate.commands.launch",  # == the `accelerate launch` console script
         "--multi_gpu", "--num_processes=2", "--num_machines=1", "--mixed_precision=no", "--dynamo_backend=no",
         f"--main_process_port={free_port()}",
-        "-m", "lerobot.scripts.lerobot_train",
+        *(script or ["-m", "lerobot.scripts.lerobot_train"]),
         *policy_args,
         "--policy.device=cpu", "--policy.push_to_hub=false",
         "--dataset.repo_id=local/flowmpc_tiny", f"--dataset.root={tmp_path / 'data'}",
@@ -115,8 +115,15 @@ def test_accelerate_launch_two_cpu_processes(tmp_path):
 
     # --- flowmpc on that FM checkpoint: the FM stays frozen, the world model trains, targets follow by EMA
     mpc_out = tmp_path / "flowmpc"
-    log = accelerate_train(tmp_path, mpc_out, *FLOWMPC_ARGS, f"--policy.fm_policy_path={fm_ckpt}")
+    # same lerobot-train main(), plus a per-rank digest of the trained weights at the end
+    log = accelerate_train(tmp_path, mpc_out, *FLOWMPC_ARGS, f"--policy.fm_policy_path={fm_ckpt}",
+                           script=[str(Path(__file__).with_name("ddp_rank_digest.py"))])
     mpc_first, mpc_last = check_two_process_run(log, mpc_out)
+    digests = sorted(line.split(" ", 2)[1:] for line in log.splitlines() if line.startswith("RANK_DIGEST"))
+    assert [rank for rank, _ in digests] == ["rank=0", "rank=1"], log[-3000:]
+    assert digests[0][1] == digests[1][1]  # identical FM, world model and EMA targets on both ranks
+    assert digests[0][1].startswith("wrapper=DistributedDataParallel ")
+    assert {"fm", "world_model", "world_model/targets"} <= {p.split("=")[0] for p in digests[0][1].split()}
     for k, v in fm_weights.items():
         assert torch.equal(mpc_first[f"fm.{k}"], v) and torch.equal(mpc_last[f"fm.{k}"], v), k
     wm = [k for k in mpc_last if k.startswith("world_model.")]
