@@ -32,6 +32,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--expert", choices=EXPERTS, default="scripted", help="who acts")
     p.add_argument("--expert_path", default=None, help="SAC checkpoint dir (with --expert=sac)")
     p.add_argument("--keep_only_successful", action="store_true", help="discard failed episodes")
+    p.add_argument("--action_noise", type=float, default=0.0,
+                   help="std of Gaussian noise on the executed+recorded expert actions (DART-style coverage "
+                   "for world-model training); 0 = clean expert")
     p.add_argument(
         "--success_criterion",
         choices=SUCCESS_CRITERIA,
@@ -87,6 +90,7 @@ def main(argv: list[str] | None = None) -> int:
             max_attempts=args.max_attempts,
             use_videos=not args.image,
             writer=writer,
+            action_noise=args.action_noise,
         )
     except (ValueError, FileExistsError, RuntimeError) as err:
         raise SystemExit(f"error: {err}") from None

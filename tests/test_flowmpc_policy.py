@@ -288,3 +288,29 @@ def test_model_states_are_clipped_and_batch_untouched(fm_dirs):
     assert unclipped[1, 1, 2].item() == -300.0
     with pytest.raises(ValueError, match="state_clip"):
         small_cfg(fm_dirs[False], state_clip=-1.0)
+
+
+def test_rerank_executes_the_best_fm_chunk_open_loop(fm_dirs):
+    policy = FlowMPCPolicy(small_cfg(fm_dirs[False], mode="rerank", num_fm_samples=5)).eval()
+    n = policy.fm_config.n_action_steps
+    g = torch.Generator().manual_seed(0)
+    chunks = torch.rand(2, 5, policy.fm_config.horizon, ACTION_DIM, generator=g) * 2 - 1  # (B, K_pi, Hf, A)
+    calls = []
+
+    def fixed_chunks(batch, num_samples, generator=None, z_viz=None):
+        calls.append(num_samples)
+        return chunks
+
+    policy.fm.sample_action_chunks = fixed_chunks
+    # Toy values: J of chunk k = its first action's first coordinate -> the best chunk is known.
+    policy.world_model.reward = lambda z, a: torch.logit((a[..., 0] + 1) / 2, eps=1e-6)
+    policy.world_model.q = lambda z, a: torch.zeros(2, *z.shape[:-1])
+    best = chunks[:, :, 0, 0].argmax(1)  # (B,)
+    actions = [policy.select_action(obs(False, seed=i)) for i in range(n + 1)]
+    assert calls == [5, 5]  # one FM call per executed chunk
+    for t in range(n):
+        torch.testing.assert_close(actions[t], chunks[torch.arange(2), best, t], atol=1e-6, rtol=0)
+    policy.reset()
+    assert len(policy._queue) == 0
+    with pytest.raises(ValueError, match="rerank"):
+        small_cfg(fm_dirs[False], mode="rerank", num_fm_samples=0)

@@ -3,7 +3,12 @@
 import pytest
 import torch
 
-from lerobot_flowmpc.policies.flowmpc.planner import PlannerConfig, evaluate_trajectories, plan
+from lerobot_flowmpc.policies.flowmpc.planner import (
+    PlannerConfig,
+    evaluate_trajectories,
+    plan,
+    rank_proposals,
+)
 from lerobot_flowmpc.policies.flowmpc.world_model import StateWorldModel
 
 
@@ -125,8 +130,16 @@ def test_proposal_init_refines_around_the_best_proposal():
     near = (goal + 0.3)[:, None, None]  # (1, 1, H=1, A)
     far = torch.full((1, 7, 1, 2), -1.0)
     proposals = torch.cat([near, far], 1)  # (1, K_pi=8, 1, A)
-    cfg = PlannerConfig(horizon=1, num_samples=256, iterations=6, num_elites=32, temperature=50.0,
-                        max_std=0.5, action_selection="mean", sampling_init="proposals")
+    cfg = PlannerConfig(
+        horizon=1,
+        num_samples=256,
+        iterations=6,
+        num_elites=32,
+        temperature=50.0,
+        max_std=0.5,
+        action_selection="mean",
+        sampling_init="proposals",
+    )
     action, _ = plan(wm, x, proposals, None, cfg, torch.Generator().manual_seed(0))
     torch.testing.assert_close(action, goal, atol=0.03, rtol=0)
 
@@ -135,11 +148,38 @@ def test_proposal_init_with_zero_std_returns_the_best_proposal():
     goal = torch.tensor([[0.4, -0.2]])
     wm = QuadraticToy(goal[:, None])
     proposals = torch.tensor([[[[0.0, 0.0]], [[0.5, -0.1]], [[-0.9, 0.9]]]])  # (1, 3, 1, 2); best: index 1
-    cfg = PlannerConfig(horizon=1, num_samples=16, iterations=2, num_elites=4, temperature=1e4,
-                        min_std=1e-7, max_std=1e-7, action_selection="mean", sampling_init="proposals")
+    cfg = PlannerConfig(
+        horizon=1,
+        num_samples=16,
+        iterations=2,
+        num_elites=4,
+        temperature=1e4,
+        min_std=1e-7,
+        max_std=1e-7,
+        action_selection="mean",
+        sampling_init="proposals",
+    )
     action, _ = plan(wm, torch.zeros(1, 2), proposals, None, cfg, torch.Generator().manual_seed(0))
     # Every Gaussian sample sits on the best proposal, so the mean is that proposal (no warm start, no zero).
     torch.testing.assert_close(action, proposals[:, 1, 0], atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="sampling_init"):
-        plan(wm, torch.zeros(1, 2), proposals, None, PlannerConfig(num_samples=8, num_elites=4,
-                                                                   sampling_init="fm"))
+        plan(
+            wm,
+            torch.zeros(1, 2),
+            proposals,
+            None,
+            PlannerConfig(num_samples=8, num_elites=4, sampling_init="fm"),
+        )
+
+
+def test_rank_proposals_picks_the_chunk_that_reaches_the_goal():
+    goal = torch.tensor([[0.3, 0.1], [-0.2, 0.5]])
+    wm = QuadraticToy(goal[:, None])
+    x = torch.zeros(2, 2)
+    g = torch.Generator().manual_seed(0)
+    proposals = torch.rand(2, 6, 4, 2, generator=g) * 2 - 1  # (B, K_pi, Hf, A)
+    proposals[0, 4, 0] = goal[0]  # exact hits at known indices
+    proposals[1, 2, 0] = goal[1]
+    chunk, value = rank_proposals(wm, x, proposals, PlannerConfig(horizon=1))
+    assert value.shape == (2, 6) and value.argmax(1).tolist() == [4, 2]
+    assert torch.equal(chunk[0], proposals[0, 4]) and torch.equal(chunk[1], proposals[1, 2])

@@ -9,6 +9,11 @@ is reproducible. fps = the env's control frequency; the task string is the env's
 The expert always sees `environment_state` (the env is built with privileged state for it); the dataset
 stores `observation.environment_state` only when the env config asks for it (`privileged_state=True`).
 An episode is buffered in memory until it is known to be kept, then written with add_frame/save_episode.
+
+``action_noise`` > 0 executes the expert's action plus Gaussian noise of that std (clipped to the action
+bounds; noise injection as in DART) and records the executed action. A deterministic expert otherwise
+never shows two actions in one state, so a world model trained on its data cannot learn what actions do.
+The noise of episode i is drawn from a generator seeded with the episode's seed.
 """
 
 from __future__ import annotations
@@ -91,16 +96,27 @@ def _expert_env_cfg(env_cfg: ManiSkillEnvConfig) -> ManiSkillEnvConfig:
 
 
 def rollout_episode(
-    env: Any, expert: Expert, seed: int, store_env_state: bool, cameras: tuple[str, ...], task: str
+    env: Any,
+    expert: Expert,
+    seed: int,
+    store_env_state: bool,
+    cameras: tuple[str, ...],
+    task: str,
+    action_noise: float = 0.0,
 ) -> tuple[list[dict[str, Any]], bool, bool]:
     """One episode -> (frames ready for add_frame, success_at_end, success_once)."""
     obs, _ = env.reset(seed=seed)
     expert.reset()
+    rng = np.random.default_rng(seed)
+    low, high = env.action_space.low, env.action_space.high
     frames: list[dict[str, Any]] = []
     success = success_once = False
     done = False
     while not done:
         action = np.asarray(expert.act(obs["environment_state"][None]), dtype=np.float32)[0]  # (A,)
+        if action_noise > 0:
+            noise = rng.normal(0.0, action_noise, action.shape)
+            action = np.clip(action + noise, low, high).astype(np.float32)
         next_obs, reward, terminated, truncated, info = env.step(action)
         done = bool(terminated or truncated)
         success = bool(info["is_success"])
@@ -133,6 +149,7 @@ def collect_demos(
     use_videos: bool = True,
     progress: bool = True,
     writer: WriterOptions | None = None,
+    action_noise: float = 0.0,
 ) -> CollectResult:
     """Record `num_episodes` expert episodes of `env_cfg` into a new LeRobotDataset at `root`
     (which must not exist).
@@ -140,8 +157,11 @@ def collect_demos(
     keep_only_successful: discard failed episodes and go on until `num_episodes` are kept (at most
     `max_attempts` rollouts, default 3 * num_episodes); success is judged `at_end` (success_at_end) or
     `once` (success at any step). `writer`: codec / quality / thread options of LeRobot's writer
-    (default `WriterOptions()`: h264, streamed).
+    (default `WriterOptions()`: h264, streamed). `action_noise`: std of Gaussian noise added to the
+    executed (and recorded) expert actions, in action units (bounds [-1, 1]); 0 records the clean expert.
     """
+    if not 0.0 <= action_noise <= 1.0:
+        raise ValueError(f"action_noise must be in [0, 1] (std in action units), got {action_noise}.")
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}.")
     if success_criterion not in SUCCESS_CRITERIA:
@@ -185,6 +205,7 @@ def collect_demos(
                         env_cfg.privileged_state,
                         env_cfg.cameras,
                         env_cfg.task_description,
+                        action_noise,
                     )
                     attempts += 1
                     ok = at_end if success_criterion == "at_end" else once
@@ -212,6 +233,7 @@ def collect_demos(
                     keep_only_successful=keep_only_successful,
                     success_criterion=success_criterion,
                     attempts=attempts,
+                    action_noise=action_noise,
                 ),
             )
     finally:

@@ -56,7 +56,7 @@ from lerobot_flowmpc.eval.metrics import (
 
 logger = logging.getLogger(__name__)
 
-PLANNER_MODES = ("flowmpc", "mppi", "fm_only")
+PLANNER_MODES = ("flowmpc", "mppi", "fm_only", "rerank")
 
 
 @dataclass

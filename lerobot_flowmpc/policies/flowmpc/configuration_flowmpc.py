@@ -25,7 +25,7 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from .planner import PlannerConfig
 
 WORLD_MODELS = ("state", "latent")
-MODES = ("flowmpc", "mppi", "fm_only")
+MODES = ("flowmpc", "mppi", "fm_only", "rerank")
 ACTION_SELECTIONS = ("sample_elite", "mean")
 SAMPLING_INITS = ("zero", "proposals")
 
@@ -103,7 +103,9 @@ class FlowMPCConfig(PreTrainedConfig):
     bc_coef: float = 0.5
 
     # --- planner (paper: "Planning Objective"; TD-MPC2 defaults) ---
-    # FlowMPC: MPPI over FM proposals; mppi: no FM proposals (num_fm_samples=0); fm_only: FM acts alone.
+    # flowmpc: MPPI over FM proposals + Gaussian samples, first action executed (paper); mppi: no FM
+    # proposals; fm_only: FM acts alone; rerank: the world model picks the best of the K_pi FM chunks and
+    # its first n_action_steps (the FM's) are executed open-loop.
     mode: str = "flowmpc"
     # Planning horizon H (paper: 1 PickCube, 3 PickSingleYCB); the latent variant also trains on H steps.
     horizon: int = 1
@@ -131,6 +133,8 @@ class FlowMPCConfig(PreTrainedConfig):
     # Normalized model-state entries are clipped to [-state_clip, state_clip] (MIN_MAX maps the
     # demonstrations to [-1, 1]; off-data states, e.g. a tilted gripper, can reach 100s); 0 disables.
     state_clip: float = 5.0
+    # Std of the Gaussian noise on executed actions in rerank mode during online collection.
+    explore_std: float = 0.1
     # Seed of the policy's planner/FM-sampling generator (reseeded by ``policy.seed``).
     seed: int = 0
 
@@ -167,6 +171,8 @@ class FlowMPCConfig(PreTrainedConfig):
             ),
             (self.sampling_init in SAMPLING_INITS, f"sampling_init must be one of {SAMPLING_INITS}"),
             (self.state_clip >= 0.0, "state_clip must be >= 0 (0 disables clipping)"),
+            (self.explore_std >= 0.0, "explore_std must be >= 0"),
+            (self.mode != "rerank" or self.num_fm_samples >= 1, "mode='rerank' needs num_fm_samples >= 1"),
             (self.horizon >= 1, "horizon must be >= 1"),
             (self.hidden_dim >= 1 and self.num_layers >= 1, "hidden_dim and num_layers must be >= 1"),
             (self.num_q >= 1, "num_q must be >= 1"),
@@ -183,7 +189,7 @@ class FlowMPCConfig(PreTrainedConfig):
         values = (
             f"world_model={self.world_model!r}, mode={self.mode!r}, "
             f"action_selection={self.action_selection!r}, sampling_init={self.sampling_init!r}, "
-            f"state_clip={self.state_clip}, "
+            f"state_clip={self.state_clip}, explore_std={self.explore_std}, "
             f"horizon={self.horizon}, hidden_dim={self.hidden_dim}, num_layers={self.num_layers}, "
             f"num_q={self.num_q}, latent_dim={self.latent_dim}, simnorm_dim={self.simnorm_dim}, "
             f"gamma={self.gamma}, tau={self.tau}, rho={self.rho}, num_samples={self.num_samples}, "

@@ -21,7 +21,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE, REWARD
 
 from .configuration_flowmpc import FlowMPCConfig, fm_config_from_dict
-from .planner import plan
+from .planner import plan, rank_proposals
 from .world_model import LatentWorldModel, StateWorldModel, WorldModelLossWeights
 
 DONE = "next.done"
@@ -135,6 +135,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         self._prev_mean: Tensor | None = None
+        self._queue: deque = deque()  # rerank mode: actions (B, A) of the chosen chunk still to execute
         self._history: deque = deque(maxlen=self.fm_config.n_obs_steps)
         self.fm.reset()
 
@@ -227,6 +228,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
         if self._prev_mean is not None and self._prev_mean.shape[0] != x.shape[0]:
             self._prev_mean = None  # the number of envs changed: no warm start
         gen = self._get_generator()
+        if self.config.mode == "rerank" and self._queue and self._queue[0].shape[0] == x.shape[0]:
+            return self._explore_noise(self._queue.popleft(), gen)
         proposals = None
         k_pi = self.config.effective_num_fm_samples
         if k_pi > 0:
@@ -235,7 +238,18 @@ class FlowMPCPolicy(PreTrainedPolicy):
             proposals = self.fm.sample_action_chunks(
                 hist, k_pi, generator=gen, z_viz=hist_z
             )  # (B, K_pi, Hf, A)
+        if self.config.mode == "rerank":
+            chunk, _ = rank_proposals(self.world_model, x, proposals, self.config.planner_config())
+            self._queue = deque(chunk[:, : self.fm_config.n_action_steps].transpose(0, 1))  # n x (B, A)
+            return self._explore_noise(self._queue.popleft(), gen)
         action, self._prev_mean = plan(
             self.world_model, x, proposals, self._prev_mean, self.config.planner_config(), gen, self.explore
         )
         return action
+
+    def _explore_noise(self, action: Tensor, gen: torch.Generator) -> Tensor:
+        """Rerank mode: N(0, explore_std^2) on the executed action while collecting online."""
+        if not self.explore or self.config.explore_std == 0:
+            return action
+        noise = torch.randn(action.shape, generator=gen, device=action.device, dtype=action.dtype)
+        return (action + self.config.explore_std * noise).clamp(-1.0, 1.0)

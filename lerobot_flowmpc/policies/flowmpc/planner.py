@@ -13,11 +13,12 @@ Choices (documented here, as the paper leaves them open):
   K - K_pi are redrawn each iteration from N(mean, std) and clamped to the action bounds [-1, 1].
 - MPPI update: softmax(temperature * (J_elite - max J)) weights over the ``num_elites`` best samples;
   std clamped to [min_std, max_std].
-- Initial sampling distribution: ``sampling_init="zero"`` (TD-MPC2) starts from the warm-start mean (zero at the new
-  last step) with std = max_std; ``sampling_init="proposals"`` first applies one MPPI update to the FM proposals
-  alone, so the Gaussian samples start at the FM policy's own mean and spread (a local refinement of the
-  proposals; the warm start is then not used). The second keeps the planner inside the data the world
-  model was trained on when that data is only demonstrations.
+- Initial sampling distribution: ``sampling_init="zero"`` (TD-MPC2) starts from the warm-start mean (zero
+  at the new last step) with std = max_std; ``sampling_init="proposals"`` first applies one MPPI update to
+  the FM proposals alone, so the Gaussian samples start at the FM policy's own mean and spread (a local
+  refinement of the proposals; the warm start is then not used).
+- ``rank_proposals`` (the policy's ``mode="rerank"``) scores whole FM chunks and returns the best one, for
+  open-loop execution of its first actions like the FM policy's own chunking.
 - Executed action: ``action_selection="sample_elite"`` (TD-MPC2 at evaluation) draws one elite with
   probability equal to its MPPI weight and executes its first action; ``"mean"`` executes the first action
   of the MPPI mean. The returned mean is always the MPPI mean; the caller passes it back next step and the
@@ -57,7 +58,7 @@ class PlannerConfig:
     max_std: float = 2.0  # upper bound (and initial value) of the sampling std
     action_selection: str = "sample_elite"  # "sample_elite" (TD-MPC2 eval) or "mean"
     planning_discount: float = 1.0  # reward discount inside J (1.0: the paper's undiscounted sum)
-    sampling_init: str = "zero"  # first sampling distribution: "zero" (TD-MPC2) or "proposals" (FM mean and spread)
+    sampling_init: str = "zero"  # first sampling distribution: "zero" (TD-MPC2) or "proposals" (FM's)
 
 
 def _randn(shape: tuple[int, ...], generator: Generators, like: Tensor) -> Tensor:
@@ -94,6 +95,25 @@ def evaluate_trajectories(world_model: PlannerWorldModel, z: Tensor, actions: Te
         w *= discount
     a_term = world_model.pi(z)  # (B, K, A) in-distribution terminal action
     return value + w * world_model.q(z, a_term).mean(0)  # (B, K)
+
+
+@torch.no_grad()
+def rank_proposals(
+    world_model: PlannerWorldModel, x: Tensor, proposals: Tensor, cfg: PlannerConfig
+) -> tuple[Tensor, Tensor]:
+    """Score whole FM chunks with J over their first H actions and pick the best one per env.
+
+    x (B, Dx), proposals (B, K_pi, H_p >= H, A) -> (best chunk (B, H_p, A), J (B, K_pi)). The caller executes
+    the chunk's first actions open-loop, as the FM policy itself does; choosing a chunk at random would be
+    exactly the FM policy, so the world model only has to rank its own proposals.
+    """
+    b, k = proposals.shape[:2]
+    z = world_model.encode(x).unsqueeze(1).expand(b, k, -1)  # (B, K_pi, Z)
+    chunks = proposals.clamp(-1.0, 1.0)  # (B, K_pi, H_p, A)
+    value = evaluate_trajectories(world_model, z, chunks[:, :, : cfg.horizon], cfg.planning_discount)
+    # value: (B, K_pi)
+    best = torch.nan_to_num(value, nan=-torch.inf).argmax(1)  # (B,)
+    return chunks[torch.arange(b, device=x.device), best], value  # (B, H_p, A)
 
 
 @torch.no_grad()
