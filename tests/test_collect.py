@@ -212,3 +212,21 @@ def test_collect_with_sac_checkpoint_cli(tmp_path, capsys):
     with pytest.raises(SystemExit, match="control_mode=pd_ee_delta_pos"):
         main(args[:-1] + [str(tmp_path / "ds2")] + ["--control_mode", "pd_ee_delta_pose"])
     assert not (tmp_path / "ds2").exists()
+
+
+def test_collect_with_action_noise_records_the_executed_actions(tmp_path):
+    cfg = ManiSkillEnvConfig(obs_mode="state", episode_length=12, sim_backend="cpu", render=False)
+    clean = collect_demos(cfg, tmp_path / "clean", 2, seed=3, progress=False)
+    noisy = collect_demos(cfg, tmp_path / "noisy", 2, seed=3, progress=False, action_noise=0.2)
+    ds_clean = LeRobotDataset("local/clean", root=clean.root)
+    ds_noisy = LeRobotDataset("local/noisy", root=noisy.root)
+    a_clean, a_noisy = _rows(ds_clean, "action"), _rows(ds_noisy, "action")
+    assert np.abs(a_noisy).max() <= 1.0 and not np.allclose(a_clean, a_noisy)
+    assert 0.05 < np.std(a_noisy[:, :3] - a_clean[:, :3]) < 1.0  # noise at about its std (first steps align)
+    _replay(cfg, ds_noisy, seed=3)  # the recorded (noisy) actions reproduce every observation exactly
+    assert read_env_metadata(ds_noisy.meta)["action_noise"] == 0.2
+    again = collect_demos(cfg, tmp_path / "again", 2, seed=3, progress=False, action_noise=0.2)
+    np.testing.assert_array_equal(_rows(LeRobotDataset("local/again", root=again.root), "action"), a_noisy)
+    with pytest.raises(ValueError, match="action_noise"):
+        collect_demos(cfg, tmp_path / "bad", 1, progress=False, action_noise=-0.1)
+    assert not (tmp_path / "bad").exists()
