@@ -151,13 +151,13 @@ def _cell(r: dict) -> str:
 
 def table(rows: list[dict]) -> str:
     """Markdown table of the benchmark rows."""
-    lines = ["| policy | episodes | anytime success [95% CI] | end success [95% CI] | train wall / CPU | eval wall |",
+    lines = ["| policy | episodes | anytime success [95% CI] | end success [95% CI] | train wall / CPU | eval wall / CPU |",
              "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
         train = ("reused checkpoint" if r["train_s"] is None
                  else f"{r['train_s'] / 60:.1f} min / {r['train_cpu_s'] / 60:.1f} CPU-min")
         lines.append(f"| {r['label']} | {r['n_episodes']} | {_cell(r['anytime'])} | {_cell(r['end'])} | {train} | "
-                     f"{r['eval_s'] / 60:.1f} min |")
+                     f"{r['eval_s'] / 60:.1f} min / {r['eval_cpu_s'] / 60:.1f} CPU-min |")
     return "\n".join(lines)
 
 
@@ -251,11 +251,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
             ckpt = a.output_dir / kind / CKPT
         print(f"[{label}] flowmpc-eval ({a.n_episodes} episodes, seeds {a.eval_seed}+)", flush=True)
         eval_dir = a.output_dir / f"eval_{kind}"
-        eval_s, _ = _run(eval_cmd(ckpt, label, a, eval_dir), logs / f"{kind}_eval.log")
+        eval_s, eval_cpu = _run(eval_cmd(ckpt, label, a, eval_dir), logs / f"{kind}_eval.log")
         res = json.loads((eval_dir / "results.json").read_text())["results"][label]
         rows.append({"label": label, "checkpoint": str(ckpt), "n_episodes": res["n_episodes"],
                      "anytime": res["anytime"], "end": res["end"], "train_s": train_s, "train_cpu_s": train_cpu,
-                     "eval_s": eval_s})
+                     "eval_s": eval_s, "eval_cpu_s": eval_cpu})
     md = table(rows)
     (a.output_dir / "results.md").write_text(md + "\n")
     (a.output_dir / "summary.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(a).items()},
