@@ -57,6 +57,7 @@ class DemoSize:
     online_warmup: int  # world-model updates on the preloaded replay before collecting
     online_steps: int  # online env transitions
     online_batch: int  # online batch size
+    online_envs: int  # parallel envs while collecting online
     eval_episodes: int  # episodes per evaluated policy
     eval_batch: int  # parallel eval envs
 
@@ -66,14 +67,14 @@ FULL = DemoSize(
     fm_n_action_steps=4, fm_inference_steps=10, fm_lr=1e-3, wm_steps=600, wm_batch=64, wm_hidden=256,
     num_q=5, num_samples=128, num_fm_samples=24, iterations=3, num_elites=16, num_workers=1,
     online_warmup=1000, online_steps=500,
-    online_batch=256, eval_episodes=100, eval_batch=10,
+    online_batch=256, online_envs=10, eval_episodes=100, eval_batch=10,
 )
 TOY = DemoSize(
     episodes=2, episode_length=6, fm_steps=2, fm_batch=4, fm_down_dims=(16, 32), fm_horizon=4,
     fm_n_action_steps=2, fm_inference_steps=2, fm_lr=1e-3, wm_steps=2, wm_batch=4, wm_hidden=32,
     num_q=2, num_samples=16, num_fm_samples=4, iterations=1, num_elites=4, num_workers=0,
     online_warmup=2, online_steps=6,
-    online_batch=4, eval_episodes=2, eval_batch=2,
+    online_batch=4, online_envs=2, eval_episodes=2, eval_batch=2,
 )
 
 
@@ -120,7 +121,12 @@ def _env_args(obs_mode: str, size: DemoSize) -> list[str]:
 
 
 def run_demo(
-    output_dir: Path, size: DemoSize, obs_mode: str = "state", seed: int = 0, quiet: bool = False
+    output_dir: Path,
+    size: DemoSize,
+    obs_mode: str = "state",
+    seed: int = 0,
+    quiet: bool = False,
+    flowmpc_mode: str = "rerank",
 ) -> dict:
     """Run all stages into ``output_dir`` (must be new); returns the evaluation results."""
     import lerobot_flowmpc  # noqa: F401
@@ -184,6 +190,7 @@ def run_demo(
     planner = [
         f"--policy.num_samples={size.num_samples}", f"--policy.num_fm_samples={size.num_fm_samples}",
         f"--policy.iterations={size.iterations}", f"--policy.num_elites={size.num_elites}",
+        f"--policy.mode={flowmpc_mode}",
     ]
     wm_policy = [
         "--policy.type=flowmpc", f"--policy.fm_policy_path={fm_dir / CKPT}",
@@ -201,6 +208,7 @@ def run_demo(
     _run([py, "-m", "lerobot_flowmpc.online.train_online", f"--policy.path={wm_dir / CKPT}", *data_args,
           *_env_args(obs_mode, size), *cam, f"--online_steps={size.online_steps}",
           f"--warmup_updates={size.online_warmup}", f"--batch_size={size.online_batch}",
+          f"--n_envs={size.online_envs}",
           f"--save_freq={size.online_steps}", "--eval_freq=-1",
           f"--seed={seed + 10_000}", f"--output_dir={online_dir}"], logs / "flowmpc_online.log", quiet)
     stage_done("flowmpc_online", t)
@@ -217,7 +225,8 @@ def run_demo(
     for name in ("results.md", "results.json", "comparison.png"):
         shutil.copy2(eval_dir / name, output_dir / name)
     total = time.perf_counter() - t0
-    summary = {"size": asdict(size), "obs_mode": obs_mode, "seed": seed, "stage_seconds": stage_s,
+    summary = {"size": asdict(size), "obs_mode": obs_mode, "seed": seed, "flowmpc_mode": flowmpc_mode,
+               "stage_seconds": stage_s,
                "stage_cpu_seconds": stage_cpu,
                "total_seconds": total, "cpu_count": os.cpu_count(),
                "results": {k: {m: v[m] for m in ("anytime", "end", "n_episodes")}
@@ -263,6 +272,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="override any size field, e.g. --set fm_steps=300 --set fm_batch=32 (see DemoSize)")
     p.add_argument("--seed", type=int, default=0, help="seed of demonstrations and training")
+    p.add_argument("--flowmpc_mode", choices=("rerank", "flowmpc"), default="rerank",
+                   help="FlowMPC planner for collection and evaluation: rerank (world model picks the best FM "
+                   "chunk; default, see README) or flowmpc (the paper's MPPI over FM + Gaussian samples)")
     p.add_argument("--quiet", action="store_true",
                    help="do not echo the training CLIs' output (logs/ keeps it)")
     args = p.parse_args(argv)
@@ -275,7 +287,8 @@ def main(argv: list[str] | None = None) -> None:
             size = replace(size, **{name: value})
     size = apply_overrides(size, args.overrides)
     output_dir = args.output_dir or Path("outputs/demo") / time.strftime("%Y-%m-%d_%H-%M-%S")
-    run_demo(output_dir, size, obs_mode=args.obs_mode, seed=args.seed, quiet=args.quiet)
+    run_demo(output_dir, size, obs_mode=args.obs_mode, seed=args.seed, quiet=args.quiet,
+             flowmpc_mode=args.flowmpc_mode)
 
 
 if __name__ == "__main__":

@@ -238,16 +238,24 @@ def test_forward_maps_done_and_padding_to_the_world_model(fm_dirs):
     batch["action_is_pad"][3, 1] = True  # sample 3: the second action is padding
     seen = {}
 
-    def capture(x, action, reward, done, valid, next_valid):
-        seen.update(x=x, reward=reward, done=done, valid=valid, next_valid=next_valid)
+    def capture(x, action, reward, done, valid, next_valid, value_valid):
+        seen.update(x=x, reward=reward, done=done, valid=valid, next_valid=next_valid, value_valid=value_valid)
         return x.sum() * 0, {}
 
     policy.world_model.loss = capture
     policy.forward(batch)
     assert seen["x"].shape == (B, 3, D_S) and seen["reward"].shape == (B, 2)
-    assert seen["done"].tolist() == [[False, False], [True, False], [False, False], [False, False]]
+    # Default: next.done is a time-limit end, so nothing is terminal; the transition without x_{t+1}
+    # (sample 2, step 1) is left out of the Q loss instead.
+    assert not seen["done"].any()
     assert seen["next_valid"].tolist() == [[True, True], [True, True], [True, False], [True, True]]
     assert seen["valid"].tolist() == [[True, True], [True, True], [True, True], [True, False]]
+    assert seen["value_valid"].tolist() == [[True, True], [True, True], [True, False], [True, False]]
+    terminal = FlowMPCPolicy(small_cfg(fm_dirs[False], world_model="latent", horizon=2, done_is_terminal=True))
+    terminal.world_model.loss = capture
+    terminal.forward(batch)
+    assert seen["done"].tolist() == [[False, False], [True, False], [False, False], [False, False]]
+    assert torch.equal(seen["value_valid"], seen["valid"])
 
 
 @pytest.mark.parametrize(

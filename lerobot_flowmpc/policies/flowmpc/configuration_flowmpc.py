@@ -93,6 +93,9 @@ class FlowMPCConfig(PreTrainedConfig):
     tau: float = 0.01
     # Per-step loss down-weighting rho^t over the latent unroll (TD-MPC2: 0.5).
     rho: float = 0.5
+    # Treat next.done as terminal (no bootstrap). False suits ManiSkill's time-limited tasks, whose episodes
+    # end by truncation: Q then does not have to guess the (unobserved) time left.
+    done_is_terminal: bool = False
     # Weight of the dynamics (state) / consistency (latent) loss (TD-MPC2: 20).
     dynamics_coef: float = 20.0
     # Weight of the reward BCE loss (TD-MPC2: 0.1).

@@ -193,7 +193,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
         reward = batch[REWARD].reshape(b, -1)[:, :t].to(x.dtype)  # (B, T)
         done_in = batch[DONE].reshape(b, -1).bool()  # (B, 1) or (B, T)
         done = torch.zeros(b, t, dtype=torch.bool, device=x.device)  # (B, T)
-        done[:, : done_in.shape[1]] = done_in[:, :t]
+        if self.config.done_is_terminal:
+            done[:, : done_in.shape[1]] = done_in[:, :t]
 
         def not_pad(key: str, sl: slice) -> Tensor:
             pad = batch.get(f"{key}_is_pad")
@@ -201,7 +202,10 @@ class FlowMPCPolicy(PreTrainedPolicy):
 
         valid = not_pad(ACTION, slice(0, t)) & not_pad(REWARD, slice(0, t)) & not_pad(OBS_STATE, slice(0, t))
         next_valid = not_pad(OBS_STATE, slice(1, t + 1))  # (B, T): x_{t+1} is real data
-        loss, info = self.world_model.loss(x, action, reward, done, valid, next_valid)
+        # Time-limit ends (the default): bootstrap through next.done; a transition whose x_{t+1} was not
+        # stored (an episode's last frame) is left out of the Q loss instead of being treated as terminal.
+        value_valid = valid if self.config.done_is_terminal else valid & next_valid
+        loss, info = self.world_model.loss(x, action, reward, done, valid, next_valid, value_valid)
         return loss, info
 
     # ---- acting ------------------------------------------------------------------------------

@@ -204,12 +204,15 @@ class _WorldModelBase(nn.Module):
         done: Tensor,
         valid: Tensor | None = None,
         next_valid: Tensor | None = None,
+        value_valid: Tensor | None = None,
     ) -> tuple[Tensor, dict[str, float]]:
         """World-model losses on a slice of T transitions.
 
         x (B, T+1, Dx) model states, action (B, T, A), reward (B, T) binary, done (B, T) bool (no bootstrap
         after t), valid (B, T) bool (transition t exists), next_valid (B, T) bool (x_{t+1} is real data).
         Where x_{t+1} is missing the dynamics loss is masked and the TD target stops bootstrapping.
+        value_valid (B, T) bool: transitions in the Q loss (default ``valid``; leaving out those without
+        x_{t+1} keeps time-limit ends from being learnt as terminal).
         """
         b, t = action.shape[:2]
         if x.shape[1] != t + 1:
@@ -218,6 +221,7 @@ class _WorldModelBase(nn.Module):
         next_valid = torch.ones_like(valid) if next_valid is None else next_valid
         done = done | ~next_valid  # (B, T)
         dyn_mask = valid & next_valid  # (B, T)
+        value_valid = valid if value_valid is None else value_valid
 
         z, z_pred, z_next_target = self._unroll(x, action)  # (B, T, Z) each
         # L_dyn = ||x_hat_{t+1} - x_{t+1}||^2 (state) / consistency to sg(target-encoded z_{t+1}) (latent).
@@ -234,7 +238,7 @@ class _WorldModelBase(nn.Module):
         parts = {
             "dynamics": (w * _masked_step_mean(dyn, dyn_mask)).sum() / t,
             "reward": (w * _masked_step_mean(rew, valid)).sum() / t,
-            "value": (w * _masked_step_mean(q_loss, valid)).sum() / t,
+            "value": (w * _masked_step_mean(q_loss, value_valid)).sum() / t,
             "bc": (w * _masked_step_mean(bc, valid)).sum() / t,
         }
         lw = self.loss_weights
