@@ -238,16 +238,24 @@ def test_forward_maps_done_and_padding_to_the_world_model(fm_dirs):
     batch["action_is_pad"][3, 1] = True  # sample 3: the second action is padding
     seen = {}
 
-    def capture(x, action, reward, done, valid, next_valid):
-        seen.update(x=x, reward=reward, done=done, valid=valid, next_valid=next_valid)
+    def capture(x, action, reward, done, valid, next_valid, value_valid):
+        seen.update(x=x, reward=reward, done=done, valid=valid, next_valid=next_valid, value_valid=value_valid)
         return x.sum() * 0, {}
 
     policy.world_model.loss = capture
     policy.forward(batch)
     assert seen["x"].shape == (B, 3, D_S) and seen["reward"].shape == (B, 2)
-    assert seen["done"].tolist() == [[False, False], [True, False], [False, False], [False, False]]
+    # Default: next.done is a time-limit end, so nothing is terminal; the transition without x_{t+1}
+    # (sample 2, step 1) is left out of the Q loss instead.
+    assert not seen["done"].any()
     assert seen["next_valid"].tolist() == [[True, True], [True, True], [True, False], [True, True]]
     assert seen["valid"].tolist() == [[True, True], [True, True], [True, True], [True, False]]
+    assert seen["value_valid"].tolist() == [[True, True], [True, True], [True, False], [True, False]]
+    terminal = FlowMPCPolicy(small_cfg(fm_dirs[False], world_model="latent", horizon=2, done_is_terminal=True))
+    terminal.world_model.loss = capture
+    terminal.forward(batch)
+    assert seen["done"].tolist() == [[False, False], [True, False], [False, False], [False, False]]
+    assert torch.equal(seen["value_valid"], seen["valid"])
 
 
 @pytest.mark.parametrize(
@@ -271,3 +279,46 @@ def test_config_files_parse_as_lerobot_train_configs(name, expected):
     pol = cfg.policy
     assert isinstance(pol, FlowMPCConfig)
     assert (pol.world_model, pol.horizon, pol.hidden_dim, pol.num_fm_samples) == expected
+
+
+def test_model_states_are_clipped_and_batch_untouched(fm_dirs):
+    policy = FlowMPCPolicy(small_cfg(fm_dirs[False], state_clip=2.0))
+    batch = make_batch(1, with_camera=False)
+    batch[STATE][0, 0, 0] = 80.0  # off-data state (normalized), e.g. a tilted gripper
+    batch[STATE][1, 1, 2] = -300.0
+    before = batch[STATE].clone()
+    x = policy.model_states(batch)  # (B, 2, Dx)
+    assert x[0, 0, 0].item() == 2.0 and x[1, 1, 2].item() == -2.0
+    inside = before.abs() <= 2.0
+    assert torch.equal(x[inside], before[inside])  # in-range entries pass through unchanged
+    assert torch.equal(batch[STATE], before)  # the caller's batch is not modified
+    unclipped = FlowMPCPolicy(small_cfg(fm_dirs[False], state_clip=0.0)).model_states(batch)
+    assert unclipped[1, 1, 2].item() == -300.0
+    with pytest.raises(ValueError, match="state_clip"):
+        small_cfg(fm_dirs[False], state_clip=-1.0)
+
+
+def test_rerank_executes_the_best_fm_chunk_open_loop(fm_dirs):
+    policy = FlowMPCPolicy(small_cfg(fm_dirs[False], mode="rerank", num_fm_samples=5)).eval()
+    n = policy.fm_config.n_action_steps
+    g = torch.Generator().manual_seed(0)
+    chunks = torch.rand(2, 5, policy.fm_config.horizon, ACTION_DIM, generator=g) * 2 - 1  # (B, K_pi, Hf, A)
+    calls = []
+
+    def fixed_chunks(batch, num_samples, generator=None, z_viz=None):
+        calls.append(num_samples)
+        return chunks
+
+    policy.fm.sample_action_chunks = fixed_chunks
+    # Toy values: J of chunk k = its first action's first coordinate -> the best chunk is known.
+    policy.world_model.reward = lambda z, a: torch.logit((a[..., 0] + 1) / 2, eps=1e-6)
+    policy.world_model.q = lambda z, a: torch.zeros(2, *z.shape[:-1])
+    best = chunks[:, :, 0, 0].argmax(1)  # (B,)
+    actions = [policy.select_action(obs(False, seed=i)) for i in range(n + 1)]
+    assert calls == [5, 5]  # one FM call per executed chunk
+    for t in range(n):
+        torch.testing.assert_close(actions[t], chunks[torch.arange(2), best, t], atol=1e-6, rtol=0)
+    policy.reset()
+    assert len(policy._queue) == 0
+    with pytest.raises(ValueError, match="rerank"):
+        small_cfg(fm_dirs[False], mode="rerank", num_fm_samples=0)

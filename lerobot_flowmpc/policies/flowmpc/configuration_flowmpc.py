@@ -25,8 +25,9 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from .planner import PlannerConfig
 
 WORLD_MODELS = ("state", "latent")
-MODES = ("flowmpc", "mppi", "fm_only")
+MODES = ("flowmpc", "mppi", "fm_only", "rerank")
 ACTION_SELECTIONS = ("sample_elite", "mean")
+SAMPLING_INITS = ("zero", "proposals")
 
 
 def load_fm_config_dict(fm_policy_path: str) -> dict[str, Any]:
@@ -92,6 +93,9 @@ class FlowMPCConfig(PreTrainedConfig):
     tau: float = 0.01
     # Per-step loss down-weighting rho^t over the latent unroll (TD-MPC2: 0.5).
     rho: float = 0.5
+    # Treat next.done as terminal (no bootstrap). False suits ManiSkill's time-limited tasks, whose episodes
+    # end by truncation: Q then does not have to guess the (unobserved) time left.
+    done_is_terminal: bool = False
     # Weight of the dynamics (state) / consistency (latent) loss (TD-MPC2: 20).
     dynamics_coef: float = 20.0
     # Weight of the reward BCE loss (TD-MPC2: 0.1).
@@ -102,7 +106,9 @@ class FlowMPCConfig(PreTrainedConfig):
     bc_coef: float = 0.5
 
     # --- planner (paper: "Planning Objective"; TD-MPC2 defaults) ---
-    # FlowMPC: MPPI over FM proposals; mppi: no FM proposals (num_fm_samples=0); fm_only: FM acts alone.
+    # flowmpc: MPPI over FM proposals + Gaussian samples, first action executed (paper); mppi: no FM
+    # proposals; fm_only: FM acts alone; rerank: the world model picks the best of the K_pi FM chunks and
+    # its first n_action_steps (the FM's) are executed open-loop.
     mode: str = "flowmpc"
     # Planning horizon H (paper: 1 PickCube, 3 PickSingleYCB); the latent variant also trains on H steps.
     horizon: int = 1
@@ -124,6 +130,14 @@ class FlowMPCConfig(PreTrainedConfig):
     action_selection: str = "sample_elite"
     # Reward discount inside the planning score J (1.0: the paper's undiscounted sum).
     planning_discount: float = 1.0
+    # First MPPI sampling distribution: "zero" (TD-MPC2: warm-start mean, std max_std) or "proposals"
+    # (one MPPI update over the FM proposals first, so Gaussian samples start at their mean and spread).
+    sampling_init: str = "zero"
+    # Normalized model-state entries are clipped to [-state_clip, state_clip] (MIN_MAX maps the
+    # demonstrations to [-1, 1]; off-data states, e.g. a tilted gripper, can reach 100s); 0 disables.
+    state_clip: float = 5.0
+    # Std of the Gaussian noise on executed actions in rerank mode during online collection.
+    explore_std: float = 0.1
     # Seed of the policy's planner/FM-sampling generator (reseeded by ``policy.seed``).
     seed: int = 0
 
@@ -158,6 +172,10 @@ class FlowMPCConfig(PreTrainedConfig):
                 self.action_selection in ACTION_SELECTIONS,
                 f"action_selection must be one of {ACTION_SELECTIONS}",
             ),
+            (self.sampling_init in SAMPLING_INITS, f"sampling_init must be one of {SAMPLING_INITS}"),
+            (self.state_clip >= 0.0, "state_clip must be >= 0 (0 disables clipping)"),
+            (self.explore_std >= 0.0, "explore_std must be >= 0"),
+            (self.mode != "rerank" or self.num_fm_samples >= 1, "mode='rerank' needs num_fm_samples >= 1"),
             (self.horizon >= 1, "horizon must be >= 1"),
             (self.hidden_dim >= 1 and self.num_layers >= 1, "hidden_dim and num_layers must be >= 1"),
             (self.num_q >= 1, "num_q must be >= 1"),
@@ -173,7 +191,8 @@ class FlowMPCConfig(PreTrainedConfig):
         ]
         values = (
             f"world_model={self.world_model!r}, mode={self.mode!r}, "
-            f"action_selection={self.action_selection!r}, "
+            f"action_selection={self.action_selection!r}, sampling_init={self.sampling_init!r}, "
+            f"state_clip={self.state_clip}, explore_std={self.explore_std}, "
             f"horizon={self.horizon}, hidden_dim={self.hidden_dim}, num_layers={self.num_layers}, "
             f"num_q={self.num_q}, latent_dim={self.latent_dim}, simnorm_dim={self.simnorm_dim}, "
             f"gamma={self.gamma}, tau={self.tau}, rho={self.rho}, num_samples={self.num_samples}, "
@@ -228,6 +247,7 @@ class FlowMPCConfig(PreTrainedConfig):
             max_std=self.max_std,
             action_selection=self.action_selection,
             planning_discount=self.planning_discount,
+            sampling_init=self.sampling_init,
         )
 
     def get_optimizer_preset(self) -> AdamConfig:

@@ -21,7 +21,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE, REWARD
 
 from .configuration_flowmpc import FlowMPCConfig, fm_config_from_dict
-from .planner import plan
+from .planner import plan, rank_proposals
 from .world_model import LatentWorldModel, StateWorldModel, WorldModelLossWeights
 
 DONE = "next.done"
@@ -135,6 +135,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         self._prev_mean: Tensor | None = None
+        self._queue: deque = deque()  # rerank mode: actions (B, A) of the chosen chunk still to execute
         self._history: deque = deque(maxlen=self.fm_config.n_obs_steps)
         self.fm.reset()
 
@@ -163,7 +164,13 @@ class FlowMPCPolicy(PreTrainedPolicy):
             frames = {k: v.unsqueeze(1) for k, v in frames.items()}  # (B, 1, ...)
         z_viz = self.encode_viz(frames)
         state = frames[OBS_STATE]
-        return state if z_viz is None else torch.cat([state, z_viz.to(state.dtype)], -1)  # (B, T, Dx)
+        x = state if z_viz is None else torch.cat([state, z_viz.to(state.dtype)], -1)  # (B, T, Dx)
+        return self.clip_states(x)
+
+    def clip_states(self, x: Tensor) -> Tensor:
+        """Clip model states to [-state_clip, state_clip] (off-data states would dominate the MSE)."""
+        c = self.config.state_clip
+        return x if c <= 0 else x.clamp(-c, c)
 
     # ---- training ----------------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
@@ -186,7 +193,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
         reward = batch[REWARD].reshape(b, -1)[:, :t].to(x.dtype)  # (B, T)
         done_in = batch[DONE].reshape(b, -1).bool()  # (B, 1) or (B, T)
         done = torch.zeros(b, t, dtype=torch.bool, device=x.device)  # (B, T)
-        done[:, : done_in.shape[1]] = done_in[:, :t]
+        if self.config.done_is_terminal:
+            done[:, : done_in.shape[1]] = done_in[:, :t]
 
         def not_pad(key: str, sl: slice) -> Tensor:
             pad = batch.get(f"{key}_is_pad")
@@ -194,7 +202,10 @@ class FlowMPCPolicy(PreTrainedPolicy):
 
         valid = not_pad(ACTION, slice(0, t)) & not_pad(REWARD, slice(0, t)) & not_pad(OBS_STATE, slice(0, t))
         next_valid = not_pad(OBS_STATE, slice(1, t + 1))  # (B, T): x_{t+1} is real data
-        loss, info = self.world_model.loss(x, action, reward, done, valid, next_valid)
+        # Time-limit ends (the default): bootstrap through next.done; a transition whose x_{t+1} was not
+        # stored (an episode's last frame) is left out of the Q loss instead of being treated as terminal.
+        value_valid = valid if self.config.done_is_terminal else valid & next_valid
+        loss, info = self.world_model.loss(x, action, reward, done, valid, next_valid, value_valid)
         return loss, info
 
     # ---- acting ------------------------------------------------------------------------------
@@ -216,10 +227,13 @@ class FlowMPCPolicy(PreTrainedPolicy):
             self._history.append((frame, z_viz))
         state = frame[OBS_STATE][:, 0]
         x = state if z_viz is None else torch.cat([state, z_viz[:, 0].to(state.dtype)], -1)  # (B, Dx)
+        x = self.clip_states(x)
 
         if self._prev_mean is not None and self._prev_mean.shape[0] != x.shape[0]:
             self._prev_mean = None  # the number of envs changed: no warm start
         gen = self._get_generator()
+        if self.config.mode == "rerank" and self._queue and self._queue[0].shape[0] == x.shape[0]:
+            return self._explore_noise(self._queue.popleft(), gen)
         proposals = None
         k_pi = self.config.effective_num_fm_samples
         if k_pi > 0:
@@ -228,7 +242,18 @@ class FlowMPCPolicy(PreTrainedPolicy):
             proposals = self.fm.sample_action_chunks(
                 hist, k_pi, generator=gen, z_viz=hist_z
             )  # (B, K_pi, Hf, A)
+        if self.config.mode == "rerank":
+            chunk, _ = rank_proposals(self.world_model, x, proposals, self.config.planner_config())
+            self._queue = deque(chunk[:, : self.fm_config.n_action_steps].transpose(0, 1))  # n x (B, A)
+            return self._explore_noise(self._queue.popleft(), gen)
         action, self._prev_mean = plan(
             self.world_model, x, proposals, self._prev_mean, self.config.planner_config(), gen, self.explore
         )
         return action
+
+    def _explore_noise(self, action: Tensor, gen: torch.Generator) -> Tensor:
+        """Rerank mode: N(0, explore_std^2) on the executed action while collecting online."""
+        if not self.explore or self.config.explore_std == 0:
+            return action
+        noise = torch.randn(action.shape, generator=gen, device=action.device, dtype=action.dtype)
+        return (action + self.config.explore_std * noise).clamp(-1.0, 1.0)
