@@ -303,6 +303,8 @@ def test_rerank_executes_the_best_fm_chunk_open_loop(fm_dirs):
     n = policy.fm_config.n_action_steps
     g = torch.Generator().manual_seed(0)
     chunks = torch.rand(2, 5, policy.fm_config.horizon, ACTION_DIM, generator=g) * 2 - 1  # (B, K_pi, Hf, A)
+    chunks[:, 0, 0, 0], chunks[:, 0, 1:n, 0] = 0.99, -1.0  # best first action, poor afterwards
+    chunks[:, 1, :n, 0] = 0.9  # best over the n executed actions
     calls = []
 
     def fixed_chunks(batch, num_samples, generator=None, z_viz=None):
@@ -320,5 +322,14 @@ def test_rerank_executes_the_best_fm_chunk_open_loop(fm_dirs):
         torch.testing.assert_close(actions[t], chunks[torch.arange(2), best, t], atol=1e-6, rtol=0)
     policy.reset()
     assert len(policy._queue) == 0
+    # rerank_horizon=0 scores the n executed actions: toy reward on each action's first coordinate,
+    # identity dynamics, so J = sum over the first n actions and the best chunk is known again.
+    policy.config.rerank_horizon = 0
+    policy.world_model.next = lambda z, a: z
+    calls.clear()
+    best_n = chunks[:, :, :n, 0].add(1).div(2).sum(-1).argmax(1)  # (B,)
+    assert best.tolist() == [0, 0] and best_n.tolist() == [1, 1]
+    a0 = policy.select_action(obs(False))
+    torch.testing.assert_close(a0, chunks[torch.arange(2), best_n, 0], atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="rerank"):
         small_cfg(fm_dirs[False], mode="rerank", num_fm_samples=0)

@@ -136,6 +136,9 @@ class FlowMPCConfig(PreTrainedConfig):
     # Normalized model-state entries are clipped to [-state_clip, state_clip] (MIN_MAX maps the
     # demonstrations to [-1, 1]; off-data states, e.g. a tilted gripper, can reach 100s); 0 disables.
     state_clip: float = 5.0
+    # Rerank mode: actions of each FM chunk scored by J (world-model rollout); 0 = the FM's n_action_steps,
+    # i.e. exactly the part of the chunk that will be executed.
+    rerank_horizon: int = 1
     # Std of the Gaussian noise on executed actions in rerank mode during online collection.
     explore_std: float = 0.1
     # Seed of the policy's planner/FM-sampling generator (reseeded by ``policy.seed``).
@@ -175,6 +178,7 @@ class FlowMPCConfig(PreTrainedConfig):
             (self.sampling_init in SAMPLING_INITS, f"sampling_init must be one of {SAMPLING_INITS}"),
             (self.state_clip >= 0.0, "state_clip must be >= 0 (0 disables clipping)"),
             (self.explore_std >= 0.0, "explore_std must be >= 0"),
+            (self.rerank_horizon >= 0, "rerank_horizon must be >= 0 (0: the FM's n_action_steps)"),
             (self.mode != "rerank" or self.num_fm_samples >= 1, "mode='rerank' needs num_fm_samples >= 1"),
             (self.horizon >= 1, "horizon must be >= 1"),
             (self.hidden_dim >= 1 and self.num_layers >= 1, "hidden_dim and num_layers must be >= 1"),
@@ -193,6 +197,7 @@ class FlowMPCConfig(PreTrainedConfig):
             f"world_model={self.world_model!r}, mode={self.mode!r}, "
             f"action_selection={self.action_selection!r}, sampling_init={self.sampling_init!r}, "
             f"state_clip={self.state_clip}, explore_std={self.explore_std}, "
+            f"rerank_horizon={self.rerank_horizon}, "
             f"horizon={self.horizon}, hidden_dim={self.hidden_dim}, num_layers={self.num_layers}, "
             f"num_q={self.num_q}, latent_dim={self.latent_dim}, simnorm_dim={self.simnorm_dim}, "
             f"gamma={self.gamma}, tau={self.tau}, rho={self.rho}, num_samples={self.num_samples}, "

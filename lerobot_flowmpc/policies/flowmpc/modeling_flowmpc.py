@@ -12,6 +12,7 @@ and its weights and config are embedded in the FlowMPC checkpoint.
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import replace
 from typing import Any
 
 import torch
@@ -243,7 +244,10 @@ class FlowMPCPolicy(PreTrainedPolicy):
                 hist, k_pi, generator=gen, z_viz=hist_z
             )  # (B, K_pi, Hf, A)
         if self.config.mode == "rerank":
-            chunk, _ = rank_proposals(self.world_model, x, proposals, self.config.planner_config())
+            n_exec = self.fm_config.n_action_steps
+            h = min(self.config.rerank_horizon or n_exec, proposals.shape[2])
+            cfg = replace(self.config.planner_config(), horizon=h)
+            chunk, _ = rank_proposals(self.world_model, x, proposals, cfg)
             self._queue = deque(chunk[:, : self.fm_config.n_action_steps].transpose(0, 1))  # n x (B, A)
             return self._explore_noise(self._queue.popleft(), gen)
         action, self._prev_mean = plan(
