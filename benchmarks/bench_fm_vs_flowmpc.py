@@ -2,7 +2,7 @@
 
 The demo pipeline (``lerobot_flowmpc.demo``) at a larger size: more demonstrations and training steps, and
 at least 200 evaluation episodes per policy on the same seeds. Prints the results table and the wall/CPU
-time of every stage; everything lands in ``--output_dir``. Takes well over an hour on a 2-core CPU.
+time of every stage; everything lands in ``--output_dir``. Takes about an hour on a 2-core CPU.
 
     python benchmarks/bench_fm_vs_flowmpc.py --output_dir outputs/bench_fm_vs_flowmpc
 """
@@ -13,8 +13,7 @@ from pathlib import Path
 
 from lerobot_flowmpc.demo import FULL, apply_overrides, run_demo
 
-BENCH = replace(FULL, episodes=100, fm_steps=4000, wm_steps=2000, online_warmup=2000, online_steps=2000,
-                eval_episodes=200)
+BENCH = replace(FULL, episodes=100, fm_steps=3000, wm_steps=1000, online_steps=3000, eval_episodes=200)
 
 
 def main() -> None:
@@ -24,11 +23,14 @@ def main() -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a size field (see lerobot_flowmpc.demo.DemoSize)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--flowmpc_mode", choices=("rerank", "flowmpc"), default="rerank",
+                   help="FlowMPC planner for collection and evaluation (see lerobot_flowmpc.demo)")
     args = p.parse_args()
     size = apply_overrides(BENCH, args.overrides)
     if size.eval_episodes < 200:
         raise SystemExit(f"the benchmark needs >= 200 eval episodes per policy, got {size.eval_episodes}")
-    run_demo(args.output_dir, size, obs_mode=args.obs_mode, seed=args.seed, quiet=True)
+    run_demo(args.output_dir, size, obs_mode=args.obs_mode, seed=args.seed, quiet=True,
+             flowmpc_mode=args.flowmpc_mode)
 
 
 if __name__ == "__main__":

@@ -5,8 +5,8 @@ Stages (each prints its progress; heavy ones run LeRobot's own CLIs as subproces
 1. scripted privileged expert -> LeRobotDataset (``lerobot_flowmpc.datasets.collect``);
 2. Flow Matching policy: ``lerobot-train --policy.type=flow_matching``;
 3. FlowMPC world model, offline: ``lerobot-train --policy.type=flowmpc --policy.fm_policy_path=<FM>``;
-4. short online phase: ``flowmpc-train-online`` (replay preloaded with the demonstrations; a block of
-   updates on that replay first, then collection with the planner interleaved with updates);
+4. short online phase: ``flowmpc-train-online`` (replay preloaded with the demonstrations; collection
+   in 10 parallel envs with the FlowMPC planner plus exploration noise, interleaved with updates);
 5. evaluation of FM alone and FlowMPC on the same env seeds (``flowmpc-eval``): anytime and end success
    with 95% Wilson intervals -> ``results.md``, ``results.json``, ``comparison.png`` in the output folder.
 
@@ -14,6 +14,10 @@ The default size targets about 20 minutes on a 2-core CPU with ``obs_mode=state`
 ManiSkill's flat state, which includes the cube pose; ``--obs_mode=rgb`` uses the camera and proprioception
 as in the paper, at several times the cost). ``--toy`` runs every stage at a tiny size (pipeline check; its
 numbers mean nothing).
+
+The FlowMPC planner defaults to ``rerank`` (the world model picks the best of the 24 FM chunks, executed
+open-loop like the FM policy); ``--flowmpc_mode=flowmpc`` uses the paper's MPPI over FM + Gaussian samples,
+which a world model trained on this little data scores unreliably (see the README's results).
 """
 
 from __future__ import annotations
@@ -66,7 +70,7 @@ FULL = DemoSize(
     episodes=60, episode_length=50, fm_steps=2000, fm_batch=32, fm_down_dims=(32, 64, 128), fm_horizon=16,
     fm_n_action_steps=4, fm_inference_steps=10, fm_lr=1e-3, wm_steps=600, wm_batch=64, wm_hidden=256,
     num_q=5, num_samples=128, num_fm_samples=24, iterations=3, num_elites=16, num_workers=1,
-    online_warmup=1000, online_steps=500,
+    online_warmup=0, online_steps=1500,
     online_batch=256, online_envs=10, eval_episodes=100, eval_batch=10,
 )
 TOY = DemoSize(
