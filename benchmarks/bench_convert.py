@@ -153,7 +153,7 @@ def main() -> int:
     p.add_argument(
         "--before",
         default=None,
-        help="another checkout of this repo (e.g. `git worktree add` of an older commit): its converter, "
+        help="another checkout of this repo (e.g. an older commit checked out elsewhere): its converter, "
         "with its defaults, is timed too as 'before'",
     )
     p.add_argument(
