@@ -248,7 +248,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
             h = min(self.config.rerank_horizon or n_exec, proposals.shape[2])
             cfg = replace(self.config.planner_config(), horizon=h)
             chunk, _ = rank_proposals(self.world_model, x, proposals, cfg)
-            self._queue = deque(chunk[:, : self.fm_config.n_action_steps].transpose(0, 1))  # n x (B, A)
+            self._queue = deque(chunk[:, :n_exec].transpose(0, 1))  # n_exec x (B, A)
             return self._explore_noise(self._queue.popleft(), gen)
         action, self._prev_mean = plan(
             self.world_model, x, proposals, self._prev_mean, self.config.planner_config(), gen, self.explore

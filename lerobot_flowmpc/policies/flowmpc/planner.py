@@ -140,6 +140,8 @@ def plan(
         raise ValueError(f"{k_pi} proposals exceed num_samples={cfg.num_samples}; lower num_fm_samples")
     if cfg.num_elites > cfg.num_samples:
         raise ValueError(f"num_elites={cfg.num_elites} exceeds num_samples={cfg.num_samples}")
+    if cfg.sampling_init not in ("zero", "proposals"):
+        raise ValueError(f"sampling_init must be 'zero' or 'proposals', got {cfg.sampling_init!r}")
     z = world_model.encode(x)  # (B, Z)
     a_dim = world_model.action_dim if hasattr(world_model, "action_dim") else proposals.shape[-1]
     z = z.unsqueeze(1).expand(b, cfg.num_samples, z.shape[-1])  # (B, K, Z)
@@ -165,8 +167,6 @@ def plan(
     if cfg.sampling_init == "proposals" and fixed is not None:
         value = evaluate_trajectories(world_model, z[:, :k_pi], fixed, cfg.planning_discount)  # (B, K_pi)
         elite_actions, score, mean, std = mppi_update(fixed, value, min(cfg.num_elites, k_pi))
-    elif cfg.sampling_init not in ("zero", "proposals"):
-        raise ValueError(f"sampling_init must be 'zero' or 'proposals', got {cfg.sampling_init!r}")
     n_gauss = cfg.num_samples - k_pi
     for _ in range(cfg.iterations):
         parts = [] if fixed is None else [fixed]
