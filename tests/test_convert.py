@@ -335,3 +335,14 @@ def test_reader_process_writes_the_same_dataset(traj_files, tmp_path):
     with pytest.raises(ValueError, match="read_ahead=-1 must be >= 0"):
         convert_maniskill(traj_files["state"], tmp_path / "bad", progress=False, read_ahead=-1)
     _nothing_left(tmp_path, "bad")
+
+
+def test_cli_converts_quietly(traj_files, tmp_path, capfd):
+    """The CLI prints its summary line and no per-episode libav / x264 report (LeRobot's video concatenation
+    hands logging back to libav after every episode)."""
+    from datasets_scripts.convert_maniskill import main
+
+    assert main([str(traj_files["rgb_state"]), "--root", str(tmp_path / "ds"), "--repo_id", "local/cli"]) == 0
+    out, err = capfd.readouterr()
+    assert "wrote 2 episodes / 16 frames" in out
+    assert "libx264" not in err and "Auto-inserting" not in err, err[-2000:]

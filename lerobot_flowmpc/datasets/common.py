@@ -203,6 +203,9 @@ def quiet_writer_logs() -> None:
 
     datasets.disable_progress_bars()
     av.logging.set_level(av.logging.ERROR)
+    # LeRobot's video concatenation hands logging back to libav's own callback after each episode, which
+    # prints at libav's level (x264's per-file report is INFO): quiet that level too.
+    av.logging.set_libav_level(av.logging.ERROR)
 
 
 # Frames a camera's encoder queue holds before `add_frame` waits (bounds memory on long episodes).
