@@ -352,8 +352,8 @@ def _episode_source(
     read_ahead > 0 (and fork available): a forked reader process decompresses and maps up to `read_ahead`
     episodes ahead, on another core while LeRobot writes (h5py holds the GIL while it reads, so a thread
     would not run beside the writer); about read_ahead + 3 episodes are in memory at once (queued, being
-    sent, being read, and the writer's two). read_ahead 0: read in this process, one episode ahead. The h5 file must not be open in this process (HDF5 handles do not
-    survive a fork)."""
+    sent, being read, and the writer's two). read_ahead 0: read in this process, one episode ahead. The h5
+    file must not be open in this process (HDF5 handles do not survive a fork)."""
     if read_ahead > 0 and "fork" in mp.get_all_start_methods():
         ctx = mp.get_context("fork")
         queue = ctx.Queue(maxsize=read_ahead)
@@ -387,12 +387,8 @@ def _episode_source(
             queue.cancel_join_thread()
         return
 
-    def in_process() -> Iterator[dict[str, Any]]:
-        with h5py.File(h5_path, "r") as f:
-            for name in names:
-                yield _episode_arrays(_Trajectory(f[name], name, cfg, reward_from_file))
-
-    yield in_process()
+    with h5py.File(h5_path, "r") as f:
+        yield (_episode_arrays(_Trajectory(f[name], name, cfg, reward_from_file)) for name in names)
 
 
 def convert_maniskill(
