@@ -11,12 +11,10 @@ Wall time (process start to exit, imports included) gives frames/s; `os.wait4` g
 and peak RSS.
 
 What each writes (compare like with like):
-- ours h264: `datasets_scripts/convert_maniskill.py` defaults: a reader process decompresses and maps the
-  next episodes while H.264 (x264 "ultrafast", CRF 26) is streamed to an encoder thread per camera; writes
-  state, action, next.reward, next.done, next.success, full LeRobot stats (quantiles over every frame), env
-  metadata. The codec closest in speed to ManiSkill's mp4v among those LeRobot accepts (mp4v / MPEG-4 part 2
-  is not one of them).
-- ours 1proc: the same with `--read_ahead 0` (episodes read in the writer's process).
+- ours h264: `datasets_scripts/convert_maniskill.py` defaults: H.264 (x264 "ultrafast", CRF 26) streamed to
+  an encoder thread per camera; writes state, action, next.reward, next.done, next.success, full LeRobot stats
+  (quantiles over every frame), env metadata. The codec closest in speed to ManiSkill's mp4v among those
+  LeRobot accepts (mp4v / MPEG-4 part 2 is not one of them).
 - ours av1: the same with `--vcodec libsvtav1` (LeRobot's default codec, preset 12, CRF 30).
 - ours image: the same with `--image` (PNG frames embedded in the parquet files, lossless).
 - before (with `--before DIR`): the converter of another checkout with its own defaults.
@@ -118,7 +116,6 @@ def converters(
     old = {} if before is None else {"before": [sys.executable, str(before / ours[1])] + ours[2:]}
     cmds = old | {
         "ours h264": ours,
-        "ours 1proc": ours + ["--read_ahead", "0"],
         "ours av1": ours + ["--vcodec", "libsvtav1"],
         "ours image": ours + ["--image"],
         "maniskill": [

@@ -40,12 +40,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--only_successful", action="store_true", help="keep only episodes successful at the end")
     p.add_argument("--max_episodes", type=int, default=None, help="convert only the first N episodes")
-    p.add_argument(
-        "--read_ahead",
-        type=int,
-        default=2,
-        help="episodes a reader process decompresses ahead of the writer, on another core (0: no reader process)",
-    )
     add_writer_args(p)
     return p.parse_args(argv)
 
@@ -66,7 +60,6 @@ def main(argv: list[str] | None = None) -> int:
             only_successful=args.only_successful,
             max_episodes=args.max_episodes,
             writer=writer,
-            read_ahead=args.read_ahead,
         )
     except (ValueError, FileExistsError) as err:
         raise SystemExit(f"error: {err}") from None

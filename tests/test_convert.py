@@ -237,7 +237,6 @@ def test_writer_options_errors_and_cli_flags():
         assert args.image and args.push_to_hub and args.private
     args = parse_args(["x.h5", "--root", "out"])
     assert not (args.image or args.push_to_hub or args.private)
-    assert args.read_ahead == 2 and parse_args(["x.h5", "--root", "o", "--read_ahead", "0"]).read_ahead == 0
 
 
 def _copy_traj(src: Path, dst_dir: Path, name: str = "bad") -> Path:
@@ -294,47 +293,21 @@ def test_bad_inputs_give_errors_and_leave_nothing(traj_files, tmp_path):
     assert [p.name for p in (out / "ds").iterdir()] == ["keep.txt"]
 
 
-@pytest.mark.parametrize("read_ahead", [0, 2])
-def test_failure_mid_write_leaves_nothing(traj_files, tmp_path, monkeypatch, read_ahead):
+def test_failure_mid_write_leaves_nothing(traj_files, tmp_path, monkeypatch):
     calls = {"n": 0}
     real = convert_mod.map_observation
 
     def flaky(ms_obs, cfg):
         calls["n"] += 1
-        if calls["n"] == 3:  # in-process: episode 0 is saved and episode 1 added when episode 2 fails
+        if calls["n"] == 3:  # episode 0 is saved and episode 1 added when episode 2 (read ahead) fails
             raise OSError("disk went away")
         return real(ms_obs, cfg)
 
-    # With read_ahead > 0 the forked reader process inherits the patch and reports its error.
     monkeypatch.setattr(convert_mod, "map_observation", flaky)
-    with pytest.raises(ConversionError, match="traj_2 .*disk went away"):
-        convert_maniskill(traj_files["state"], tmp_path / "ds", progress=False, read_ahead=read_ahead)
-    assert calls["n"] == (3 if read_ahead == 0 else 0)  # the reader process counted in its own memory
+    with pytest.raises(ConversionError, match="disk went away"):
+        convert_maniskill(traj_files["state"], tmp_path / "ds", progress=False)
+    assert calls["n"] == 3
     _nothing_left(tmp_path, "ds")
-
-
-def test_reader_process_writes_the_same_dataset(traj_files, tmp_path):
-    """Reading in a separate process (read_ahead > 0, the default) changes nothing in what is written:
-    every file is byte-identical to an in-process conversion except stats.json, whose key order differs
-    (its values are equal)."""
-    roots = {}
-    for read_ahead in (0, 1, 3):
-        roots[read_ahead] = tmp_path / f"ds{read_ahead}"
-        convert_maniskill(traj_files["rgb_state"], roots[read_ahead], privileged_state=True, progress=False,
-                          read_ahead=read_ahead)
-    files = sorted(p.relative_to(roots[0]) for p in roots[0].rglob("*") if p.is_file())
-    assert any(f.suffix == ".mp4" for f in files) and any(f.suffix == ".parquet" for f in files)
-    for read_ahead in (1, 3):
-        assert sorted(p.relative_to(roots[read_ahead]) for p in roots[read_ahead].rglob("*") if p.is_file()) == files
-        for f in files:
-            a, b = (roots[0] / f).read_bytes(), (roots[read_ahead] / f).read_bytes()
-            if f.name == "stats.json":
-                assert json.loads(a) == json.loads(b)
-            else:
-                assert a == b, f
-    with pytest.raises(ValueError, match="read_ahead=-1 must be >= 0"):
-        convert_maniskill(traj_files["state"], tmp_path / "bad", progress=False, read_ahead=-1)
-    _nothing_left(tmp_path, "bad")
 
 
 def test_cli_converts_quietly(traj_files, tmp_path, capfd):

@@ -18,24 +18,20 @@ Rewards: with reward_mode "sparse" (binary, the paper's) the file's rewards are 
 with reward_mode="sparse", otherwise they are derived from its success (and fail) flags exactly like
 ManiSkill's sparse reward (success - fail). Other reward modes need a file recorded in that mode.
 
-Episodes are streamed (h5py reads one trajectory's arrays with one slice per array). By default a forked
-reader process decompresses and maps the next episodes on another core while LeRobot writes the current one
-(`read_ahead` episodes queued; memory stays flat in the number of episodes); `read_ahead=0` reads in this
-process, one episode ahead. Everything is written into a temporary sibling folder that is renamed at the
-end, so a failed conversion leaves nothing behind.
+Episodes are streamed one at a time (h5py reads one trajectory's arrays with one slice per array; the next
+episode is read while LeRobot encodes the current one, so at most two are in memory: flat in the number of
+episodes). Everything is written into a temporary sibling folder that is renamed at the end, so a failed
+conversion leaves nothing behind.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
-import multiprocessing as mp
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from queue import Empty
 from typing import Any
 
 import h5py
@@ -299,21 +295,10 @@ class _Trajectory:
         }
 
 
-def _episode_arrays(traj: _Trajectory) -> dict[str, Any]:
-    """One episode as arrays over its T frames: the mapped observation (`map_observation`'s dict) and the
-    action / next.* columns. Bad data raises ConversionError."""
-    try:
-        mapped = map_observation(traj.ms_observation(), traj.cfg)  # batched over the T observations kept
-        return {"mapped": mapped, "cols": traj.columns()}
-    except (OSError, KeyError) as err:
-        raise ConversionError(
-            f"Reading {traj.name} of {traj.g.file.filename} failed ({err}); the file is truncated or corrupt."
-        ) from err
-
-
-def _episode_frames(arrays: dict[str, Any], cfg: ManiSkillEnvConfig, task: str) -> Iterator[dict[str, Any]]:
-    """LeRobot frames (views into `arrays`) of one episode, in order."""
-    mapped, cols = arrays["mapped"], arrays["cols"]
+def _episode_frames(traj: _Trajectory, task: str) -> Iterator[dict[str, Any]]:
+    cfg = traj.cfg
+    mapped = map_observation(traj.ms_observation(), cfg)  # batched over the T observations kept
+    cols = traj.columns()
     T = cols["action"].shape[0]
     for t in range(T):
         frame: dict[str, Any] = {"task": task, "observation.state": mapped["agent_pos"][t]}
@@ -325,70 +310,6 @@ def _episode_frames(arrays: dict[str, Any], cfg: ManiSkillEnvConfig, task: str) 
         for key in (REWARD, DONE, SUCCESS):
             frame[key] = cols[key][t : t + 1]  # (1,)
         yield frame
-
-
-def _read_episodes_into(
-    queue: Any, h5_path: Path, names: list[str], cfg: ManiSkillEnvConfig, reward_from_file: bool
-) -> None:
-    """Reader process: put ("ok", arrays) for each trajectory of `names` in order on `queue`, or one
-    ("error", message) and stop."""
-    torch.set_num_threads(1)  # the writer process owns the other cores
-    try:
-        with h5py.File(h5_path, "r") as f:
-            for name in names:
-                queue.put(("ok", _episode_arrays(_Trajectory(f[name], name, cfg, reward_from_file))))
-    except ConversionError as err:
-        queue.put(("error", str(err)))
-    except BaseException as err:  # noqa: BLE001 - reported to the writer process
-        queue.put(("error", f"reading {h5_path.name} failed: {err!r}"))
-
-
-@contextlib.contextmanager
-def _episode_source(
-    h5_path: Path, names: list[str], cfg: ManiSkillEnvConfig, reward_from_file: bool, read_ahead: int
-) -> Iterator[Iterator[dict[str, Any]]]:
-    """The episodes `names` of `h5_path` as `_episode_arrays` dicts, in order.
-
-    read_ahead > 0 (and fork available): a forked reader process decompresses and maps up to `read_ahead`
-    episodes ahead, on another core while LeRobot writes (h5py holds the GIL while it reads, so a thread
-    would not run beside the writer); about read_ahead + 3 episodes are in memory at once (queued, being
-    sent, being read, and the writer's two). read_ahead 0: read in this process, one episode ahead. The h5
-    file must not be open in this process (HDF5 handles do not survive a fork)."""
-    if read_ahead > 0 and "fork" in mp.get_all_start_methods():
-        ctx = mp.get_context("fork")
-        queue = ctx.Queue(maxsize=read_ahead)
-        proc = ctx.Process(
-            target=_read_episodes_into, args=(queue, h5_path, names, cfg, reward_from_file), daemon=True
-        )
-        proc.start()
-
-        def from_reader() -> Iterator[dict[str, Any]]:
-            for _ in names:
-                while True:
-                    try:
-                        status, payload = queue.get(timeout=1.0)
-                        break
-                    except Empty:
-                        if not proc.is_alive():
-                            raise ConversionError(
-                                f"The reader process of {h5_path.name} died (exit code {proc.exitcode}); "
-                                "convert with read_ahead=0 (--read_ahead 0) to see the error."
-                            ) from None
-                if status == "error":
-                    raise ConversionError(payload)
-                yield payload
-
-        try:
-            yield from_reader()
-        finally:
-            proc.terminate()  # stops a reader still blocked on a full queue
-            proc.join()
-            queue.close()
-            queue.cancel_join_thread()
-        return
-
-    with h5py.File(h5_path, "r") as f:
-        yield (_episode_arrays(_Trajectory(f[name], name, cfg, reward_from_file)) for name in names)
 
 
 def convert_maniskill(
@@ -404,21 +325,16 @@ def convert_maniskill(
     max_episodes: int | None = None,
     progress: bool = True,
     writer: WriterOptions | None = None,
-    read_ahead: int = 2,
 ) -> ConvertResult:
     """Convert one ManiSkill `.h5` (+ `.json`) into a new LeRobotDataset at `root` (must not exist).
 
     `writer`: codec / quality / thread options of LeRobot's writer (default `WriterOptions()`: h264).
-    `read_ahead`: episodes a separate reader process decompresses and maps ahead of the writer (0: read in
-    this process).
 
     Raises ConversionError (a ValueError) for bad input and FileExistsError when `root` exists; nothing is
     left at `root` (or beside it) when it fails.
     """
     t0 = time.perf_counter()
     h5_path, root = Path(h5_path), Path(root)
-    if read_ahead < 0:
-        raise ValueError(f"read_ahead={read_ahead} must be >= 0 (0 reads in this process).")
     if root.exists():
         raise FileExistsError(f"Output folder {root} already exists; pick another --root or remove it first.")
     if not h5_path.is_file():
@@ -439,9 +355,9 @@ def convert_maniskill(
         raise ConversionError(
             f"Cannot open {h5_path} as HDF5 ({err}); the file is truncated or corrupt."
         ) from err
-    with f:  # validate every episode first (structure and lengths; no data read), then close the file
+    with f:
         episodes = meta["episodes"][:max_episodes] if max_episodes is not None else meta["episodes"]
-        names, lengths = [], []
+        trajs = []
         try:
             for ep in episodes:
                 name = f"traj_{ep['episode_id']}"
@@ -459,28 +375,37 @@ def convert_maniskill(
                     )
                 if only_successful and not bool(traj.g["success"][-1]):
                     continue
-                names.append(name)
-                lengths.append(T)
+                trajs.append((traj, T))
         except (OSError, KeyError) as err:
             raise ConversionError(
                 f"Reading {h5_path} failed ({err}); the file is truncated or corrupt."
             ) from err
-    if not names:
-        raise ConversionError(f"No episode of {h5_path} to convert (only_successful={only_successful}).")
-    num_frames = 0
-    with atomic_output_dir(root) as tmp:
-        # The reader starts before the dataset (and its encoder threads) exists: forking is then safe.
-        with _episode_source(h5_path, names, cfg, reward_from_file, read_ahead) as source:
-            ds = create_dataset(tmp, repo_id, cfg, use_videos, max(lengths), writer)
+        if not trajs:
+            raise ConversionError(f"No episode of {h5_path} to convert (only_successful={only_successful}).")
+        max_len = max(T for _, T in trajs)
+        num_frames = 0
+        with atomic_output_dir(root) as tmp:
+            ds = create_dataset(tmp, repo_id, cfg, use_videos, max_len, writer)
             try:
-                bar = tqdm(total=len(names), desc="convert", unit="ep", disable=not progress)
-                arrays = next(source)
-                for i in range(len(names)):
-                    for frame in _episode_frames(arrays, cfg, cfg.task_description):
+
+                def read(traj: _Trajectory) -> list[dict[str, Any]]:
+                    try:
+                        return list(_episode_frames(traj, cfg.task_description))
+                    except (OSError, KeyError) as err:
+                        raise ConversionError(
+                            f"Reading {traj.name} of {h5_path} failed ({err}); "
+                            "the file is truncated or corrupt."
+                        ) from err
+
+                bar = tqdm(total=len(trajs), desc="convert", unit="ep", disable=not progress)
+                frames = read(trajs[0][0])
+                for i in range(len(trajs)):
+                    for frame in frames:
                         ds.add_frame(frame)
-                    num_frames += lengths[i]
-                    # Take the next episode while LeRobot's encoder thread still works on this one's frames.
-                    arrays = next(source) if i + 1 < len(names) else None
+                    num_frames += len(frames)
+                    # Read the next episode while LeRobot's encoder thread still works on this one's frames
+                    # (two episodes in memory at most).
+                    frames = read(trajs[i + 1][0]) if i + 1 < len(trajs) else []
                     ds.save_episode()
                     bar.update(1)
                     bar.set_postfix(frames=num_frames)
@@ -489,18 +414,18 @@ def convert_maniskill(
             except BaseException:
                 abandon_dataset(ds)
                 raise
-        write_env_metadata(
-            tmp,
-            env_metadata(
-                cfg,
-                source="convert",
-                source_file=h5_path.name,
-                source_obs_mode=_file_obs_mode(meta),
-                source_reward_mode=file_reward_mode,
-                source_type=meta.get("source_type"),
-            ),
-        )
-    return ConvertResult(root, len(names), num_frames, cfg, time.perf_counter() - t0)
+            write_env_metadata(
+                tmp,
+                env_metadata(
+                    cfg,
+                    source="convert",
+                    source_file=h5_path.name,
+                    source_obs_mode=_file_obs_mode(meta),
+                    source_reward_mode=file_reward_mode,
+                    source_type=meta.get("source_type"),
+                ),
+            )
+    return ConvertResult(root, len(trajs), num_frames, cfg, time.perf_counter() - t0)
 
 
 __all__ = ["ConversionError", "ConvertResult", "convert_maniskill", "env_config_from_trajectory"]
