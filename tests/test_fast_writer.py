@@ -67,10 +67,11 @@ def _decode(path: Path) -> np.ndarray:
         return np.stack([f.to_ndarray(format="rgb24") for f in c.decode(video=0)])
 
 
-def test_episode_video_encoder_frames_stats_and_cleanup(tmp_path):
+@pytest.mark.parametrize("processes", [True, False], ids=["process", "thread"])
+def test_episode_video_encoder_frames_stats_and_cleanup(tmp_path, processes):
     frames = _frames(9, seed=1)
     enc = EpisodeVideoEncoder(
-        fps=20, rgb_encoder=RGBEncoderConfig(vcodec="h264", crf=18, g=2), queue_maxsize=2
+        fps=20, rgb_encoder=RGBEncoderConfig(vcodec="h264", crf=18, g=2), queue_maxsize=2, processes=processes
     )
     enc.start_episode([CAM], tmp_path)
     for i, f in enumerate(frames):  # alternate HWC uint8 and CHW float input: the same frames
@@ -101,6 +102,46 @@ def test_episode_video_encoder_frames_stats_and_cleanup(tmp_path):
     assert set(tmp_path.iterdir()) == before
     with pytest.raises(ValueError, match="Depth cameras"):
         enc.start_episode([CAM], tmp_path, depth_video_keys=[CAM])
+
+
+def test_encoder_process_and_thread_write_the_same_episodes(tmp_path):
+    """Two episodes through the encoder process (a ring of 2 slots, so the writer waits on it) and through
+    the thread encoder: every frame, in order, and the same exact stats (H.264 bytes are not compared: x264
+    itself does not always give the same bytes twice in one process); a dead encoder process is reported,
+    not waited for."""
+    episodes = [_frames(7, seed=2), _frames(5, seed=3)]
+    out = {}
+    for processes in (True, False):
+        enc = EpisodeVideoEncoder(fps=20, rgb_encoder=RGBEncoderConfig(vcodec="h264", crf=18, g=2),
+                                  queue_maxsize=2, processes=processes)
+        out[processes] = []
+        for e, frames in enumerate(episodes):
+            (tmp_path / f"{processes}{e}").mkdir()
+            enc.start_episode([CAM], tmp_path / f"{processes}{e}")
+            for f in frames:
+                enc.feed_frame(CAM, f)
+            ((path, stats),) = enc.finish_episode().values()
+            decoded = _decode(path).astype(float)
+            assert decoded.shape == frames.shape
+            err = np.abs(decoded[:, None] - frames[None]).mean(axis=(2, 3, 4))  # (decoded t, source s)
+            assert (err.argmin(axis=1) == np.arange(len(frames))).all() and err.diagonal().max() < 8
+            out[processes].append(stats)
+        enc.close()
+    for stats_p, stats_t in zip(out[True], out[False], strict=True):
+        assert stats_p.keys() == stats_t.keys()
+        for key in stats_p:
+            np.testing.assert_array_equal(stats_p[key], stats_t[key])
+    enc = EpisodeVideoEncoder(fps=20, queue_maxsize=2)
+    enc.start_episode([CAM], tmp_path)
+    enc.feed_frame(CAM, episodes[0][0])
+    (proc,) = enc._procs.values()
+    proc.proc.kill()
+    proc.proc.join()
+    with pytest.raises(RuntimeError, match="encoder process stopped"):
+        for f in episodes[0]:  # the ring fills up; then the dead process is noticed
+            enc.feed_frame(CAM, f)
+        enc.finish_episode()
+    enc.close()
 
 
 FEATURES = {

@@ -102,7 +102,7 @@ class WriterOptions:
     gop: int = 2  # keyframe interval in frames (LeRobot's default: cheap random access in training)
     encoder_threads: int | None = 1  # threads per camera encoder (small frames: 1 is fastest); None: codec
     image_writer_threads: int = 4  # threads writing PNG frames (image mode, or video staging); 0: synchronous
-    # Video: True streams frames to an encoder thread per camera as they are added (`EpisodeVideoEncoder`:
+    # Video: True streams frames to an encoder process per camera as they are added (`EpisodeVideoEncoder`:
     # exact stats over every frame, no PNG round trip; fastest); False: LeRobot stages PNG frames, encoded at
     # save_episode (stats over sampled frames).
     streaming: bool = True
@@ -222,7 +222,7 @@ def create_dataset(
 ) -> LeRobotDataset:
     """A new write-mode LeRobotDataset at `root` with the features of `env_cfg`.
 
-    With `writer.streaming`, video frames go to per-camera encoder threads (`EpisodeVideoEncoder`) as they
+    With `writer.streaming`, video frames go to per-camera encoder processes (`EpisodeVideoEncoder`) as they
     are added; their queue holds up to a whole episode (`max_episode_frames`, at most `MAX_QUEUED_FRAMES`),
     so adding an episode in one burst returns while the encoder works, and a full queue waits (no frame is
     ever dropped). Otherwise frames are staged as PNGs by `writer.image_writer_threads` threads and encoded
