@@ -220,10 +220,10 @@ def test_writer_options_errors_and_cli_flags():
     assert (enc.vcodec, enc.preset, enc.crf, enc.g) == ("libsvtav1", 8, 35, 2)
     args = parse_args(["x.h5", "--root", "out", "--encoder_threads", "0", "--no_streaming_encoding"])
     opts = writer_options_from_args(args)
-    assert opts.encoder_threads is None and not opts.streaming and opts.video_file_mb == 2.0
+    assert opts.encoder_threads is None and not opts.streaming and opts.video_file_mb == 0.5
     assert (
-        writer_options_from_args(parse_args(["x.h5", "--root", "o", "--video_file_mb", "0.5"])).video_file_mb
-        == 0.5
+        writer_options_from_args(parse_args(["x.h5", "--root", "o", "--video_file_mb", "3"])).video_file_mb
+        == 3.0
     )
     enc = opts.rgb_encoder()  # defaults: fastest x264 preset, at the PSNR of x264's default preset and CRF
     assert (enc.vcodec, enc.preset, enc.crf) == ("h264", "ultrafast", 26)

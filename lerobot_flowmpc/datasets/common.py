@@ -108,8 +108,9 @@ class WriterOptions:
     streaming: bool = True
     # A camera's video file is closed and a new one started once it reaches this size (MB). LeRobot appends
     # each episode by remuxing the whole file (about 22 us a frame), so the cost grows with the square of the
-    # episodes per file; LeRobot's default, 200 MB, holds ~1900 episodes of 50 128x128 frames.
-    video_file_mb: float = 2.0
+    # episodes per file; LeRobot's default, 200 MB, holds ~1900 episodes of 50 128x128 frames, 0.5 MB about
+    # 5 (100 converted episodes: 1-2 CPU-s less than with 2 MB; 1000 episodes make ~220 files per camera).
+    video_file_mb: float = 0.5
 
     def __post_init__(self) -> None:
         if self.vcodec not in VCODECS:
