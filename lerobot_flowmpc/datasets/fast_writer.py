@@ -238,7 +238,7 @@ class _CameraProcess:
     A Python thread would share the GIL with LeRobot's writer, and each of its many short PyAV calls waits
     for it; a process encodes truly beside the writer. Frames pass through a shared-memory ring of `slots`
     frames (one copy, no pickling), control messages through a pipe. The ring's shape is that of the first
-    frame; the process is forked then, before LeRobot's writer has threads of its own."""
+    frame, when the process is forked; the child touches only PyAV, NumPy and its pipe."""
 
     def __init__(self, shape: tuple[int, ...], fps: int, encoder: RGBEncoderConfig, threads: int | None,
                  slots: int):
