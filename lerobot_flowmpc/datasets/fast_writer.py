@@ -35,6 +35,7 @@ import mmap
 import multiprocessing as mp
 import queue
 import shutil
+import sys
 import tempfile
 import threading
 from collections.abc import Iterator
@@ -314,7 +315,7 @@ class EpisodeVideoEncoder:
     """Drop-in for LeRobot's `StreamingVideoEncoder` (same methods, same results) for 8-bit RGB cameras.
 
     Each camera's frames are encoded as they arrive, beside the writer: by default in one forked process per
-    camera, kept for the whole dataset (`_CameraProcess`; `processes=False`, or a platform without fork:
+    camera, kept for the whole dataset (`_CameraProcess`, on Linux; `processes=False`, or another platform:
     one thread per camera and episode, which shares the GIL with the writer). `finish_episode` returns
     {video_key: (mp4 path, stats)} with `uint8_channel_stats` over every frame. Frames are copied when
     queued (the caller may reuse its buffer); at most `queue_maxsize` frames per camera wait, more block the
@@ -333,7 +334,9 @@ class EpisodeVideoEncoder:
         self.rgb_encoder = rgb_encoder or rgb_encoder_defaults()
         self.queue_maxsize = max(1, queue_maxsize)
         self.encoder_threads = encoder_threads
-        self.processes = processes and "fork" in mp.get_all_start_methods()
+        # fork is safe for this child (PyAV and NumPy only) on Linux; elsewhere (macOS's system libraries,
+        # Windows without fork) the thread encoder is used.
+        self.processes = processes and sys.platform.startswith("linux")
         self._paths: dict[str, Path] = {}  # the episode in progress: video key -> its temp mp4
         self._threads: dict[str, _CameraThread] = {}  # thread mode: this episode's encoders
         self._procs: dict[str, _CameraProcess] = {}  # process mode: one per camera, kept across episodes
