@@ -12,7 +12,7 @@ and peak RSS.
 
 What each writes (compare like with like):
 - ours h264: `datasets_scripts/convert_maniskill.py` defaults: H.264 (x264 "ultrafast", CRF 26) streamed to
-  an encoder thread per camera; writes state, action, next.reward, next.done, next.success, full LeRobot stats
+  an encoder process per camera; writes state, action, next.reward, next.done, next.success, full LeRobot stats
   (quantiles over every frame), env metadata. The codec closest in speed to ManiSkill's mp4v among those
   LeRobot accepts (mp4v / MPEG-4 part 2 is not one of them).
 - ours av1: the same with `--vcodec libsvtav1` (LeRobot's default codec, preset 12, CRF 30).

@@ -325,7 +325,7 @@ def atomic_output_dir(final: str | Path) -> Iterator[Path]:
 
 
 def abandon_dataset(ds: Any) -> None:
-    """Stop a half-written dataset's encoder threads and writers (its folder is deleted afterwards)."""
+    """Stop a half-written dataset's encoders and writers (its folder is deleted afterwards)."""
     try:
         if ds.writer is not None:
             ds.writer.cancel_pending_videos()

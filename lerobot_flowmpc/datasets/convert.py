@@ -403,7 +403,7 @@ def convert_maniskill(
                     for frame in frames:
                         ds.add_frame(frame)
                     num_frames += len(frames)
-                    # Read the next episode while LeRobot's encoder thread still works on this one's frames
+                    # Read the next episode while the encoder process still works on this one's frames
                     # (two episodes in memory at most).
                     frames = read(trajs[i + 1][0]) if i + 1 < len(trajs) else []
                     ds.save_episode()
