@@ -4,6 +4,9 @@ LeRobot's own writer wherever the content does not depend on the encoder."""
 from __future__ import annotations
 
 import json
+import os
+import signal
+import time
 from pathlib import Path
 
 import av
@@ -107,8 +110,8 @@ def test_episode_video_encoder_frames_stats_and_cleanup(tmp_path, processes):
 def test_encoder_process_and_thread_write_the_same_episodes(tmp_path):
     """Two episodes through the encoder process (a ring of 2 slots, so the writer waits on it) and through
     the thread encoder: every frame, in order, and the same exact stats (H.264 bytes are not compared: x264
-    itself does not always give the same bytes twice in one process); a dead encoder process is reported,
-    not waited for."""
+    itself does not always give the same bytes twice in one process); the encoder process ignores Ctrl-C
+    (the writer ends it), and a dead encoder process is reported, not waited for."""
     episodes = [_frames(7, seed=2), _frames(5, seed=3)]
     out = {}
     for processes in (True, False):
@@ -134,7 +137,13 @@ def test_encoder_process_and_thread_write_the_same_episodes(tmp_path):
     enc = EpisodeVideoEncoder(fps=20, queue_maxsize=2)
     enc.start_episode([CAM], tmp_path)
     enc.feed_frame(CAM, episodes[0][0])
+    enc.finish_episode()  # the encoder process now waits for the next message
     (proc,) = enc._procs.values()
+    os.kill(proc.proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole process group: the encoder ignores it
+    time.sleep(0.3)
+    assert proc.proc.is_alive()
+    enc.start_episode([CAM], tmp_path)
+    enc.feed_frame(CAM, episodes[0][0])
     proc.proc.kill()
     proc.proc.join()
     with pytest.raises(RuntimeError, match="encoder process stopped"):

@@ -35,6 +35,7 @@ import mmap
 import multiprocessing as mp
 import queue
 import shutil
+import signal
 import sys
 import tempfile
 import threading
@@ -205,7 +206,8 @@ def _camera_worker(conn: Any, ring: np.ndarray, free: Any, fps: int, encoder: RG
                    threads: int | None) -> None:
     """Body of a `_CameraProcess`: ("open", path) starts an episode, ("frame", slot) encodes ring[slot] and
     frees the slot, ("close",) / ("cancel",) end the episode and answer ("done", counts, n) or
-    ("error", text), ("exit",) returns."""
+    ("error", text), ("exit",) returns. Ctrl-C is left to the writer, which ends the process itself."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     video: _EpisodeEncoding | None = None
     error: BaseException | None = None
     while True:
