@@ -178,7 +178,7 @@ class _CameraThread(threading.Thread):
             if self.error is not None or not self.is_alive():
                 raise RuntimeError(f"Video encoder for {self.path.name} stopped: {self.error!r}")
             try:
-                self.frames.put(img.copy() if img is not None else None, timeout=0.5)
+                self.frames.put(img, timeout=0.5)
                 return
             except queue.Full:
                 continue
@@ -368,7 +368,7 @@ class EpisodeVideoEncoder:
             raise RuntimeError(f"No active episode for {video_key}; call start_episode() first.")
         img = _as_hwc_uint8(image)
         if not self.processes:
-            self._threads[video_key].put(img)
+            self._threads[video_key].put(img.copy() if img is image else img)  # the caller may reuse `image`
             return
         proc = self._procs.get(video_key)
         if proc is None:  # first frame of the dataset: its shape sizes the shared ring

@@ -22,12 +22,11 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
-from .planner import PlannerConfig
+from .planner import SAMPLING_INITS, PlannerConfig
 
 WORLD_MODELS = ("state", "latent")
 MODES = ("flowmpc", "mppi", "fm_only", "rerank")
 ACTION_SELECTIONS = ("sample_elite", "mean")
-SAMPLING_INITS = ("zero", "proposals")
 
 
 def load_fm_config_dict(fm_policy_path: str) -> dict[str, Any]:

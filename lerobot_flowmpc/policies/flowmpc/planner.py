@@ -45,6 +45,10 @@ class PlannerWorldModel(Protocol):
     def pi(self, z: Tensor) -> Tensor: ...
 
 
+# First MPPI sampling distributions (see `PlannerConfig.sampling_init`).
+SAMPLING_INITS = ("zero", "proposals")
+
+
 @dataclass
 class PlannerConfig:
     """The planner's settings (FlowMPCConfig carries the same field names)."""
@@ -140,7 +144,7 @@ def plan(
         raise ValueError(f"{k_pi} proposals exceed num_samples={cfg.num_samples}; lower num_fm_samples")
     if cfg.num_elites > cfg.num_samples:
         raise ValueError(f"num_elites={cfg.num_elites} exceeds num_samples={cfg.num_samples}")
-    if cfg.sampling_init not in ("zero", "proposals"):
+    if cfg.sampling_init not in SAMPLING_INITS:
         raise ValueError(f"sampling_init must be 'zero' or 'proposals', got {cfg.sampling_init!r}")
     z = world_model.encode(x)  # (B, Z)
     a_dim = world_model.action_dim if hasattr(world_model, "action_dim") else proposals.shape[-1]
