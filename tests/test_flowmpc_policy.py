@@ -119,7 +119,7 @@ def test_modes_fm_calls_and_warm_start(fm_dirs, with_camera):
     a = policy.select_action(obs(with_camera))
     policy.select_action(obs(with_camera, seed=1))
     assert a.shape == (2, ACTION_DIM) and a.abs().max() <= 1
-    assert calls == [8, 8] and policy._prev_mean.shape == (2, 2, ACTION_DIM)
+    assert calls == [8, 8] and policy._prev_mean.shape == (2, 3, ACTION_DIM)  # (B, H+1, A): paper J
     policy.reset()
     assert policy._prev_mean is None and len(policy._history) == 0
 
@@ -227,7 +227,7 @@ def test_config_validation_delta_indices_and_presets(fm_dirs):
         FlowMPCConfig(device="cpu").validate_features()
     with pytest.raises(ValueError, match="not a readable FM checkpoint"):
         FlowMPCConfig(device="cpu", fm_policy_path=str(fm_dirs[False] / "missing"))
-    with pytest.raises(ValueError, match="planning horizon"):
+    with pytest.raises(ValueError, match="planned actions"):
         FlowMPCPolicy(small_cfg(fm_dirs[False], horizon=6))  # FM chunks have 4 steps
 
 
@@ -333,3 +333,26 @@ def test_rerank_executes_the_best_fm_chunk_open_loop(fm_dirs):
     torch.testing.assert_close(a0, chunks[torch.arange(2), best_n, 0], atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="rerank"):
         small_cfg(fm_dirs[False], mode="rerank", num_fm_samples=0)
+
+
+def test_trust_radius_zero_executes_the_fm_chunks_as_the_fm_does(fm_dirs):
+    policy = FlowMPCPolicy(small_cfg(fm_dirs[False], mode="flowmpc", num_fm_samples=5, trust_radius=0.0)).eval()
+    n, hf = policy.fm_config.n_action_steps, policy.fm_config.horizon
+    g = torch.Generator().manual_seed(0)
+    draws = [torch.rand(2, 5, hf, ACTION_DIM, generator=g) * 2 - 1 for _ in range(2 * n)]  # one per step
+
+    calls = []
+
+    def fixed_chunks(batch, num_samples, generator=None, z_viz=None):
+        calls.append(num_samples)
+        return draws[len(calls) - 1]
+
+    policy.fm.sample_action_chunks = fixed_chunks
+    actions = [policy.select_action(obs(False, seed=i)) for i in range(2 * n)]
+    assert calls == [5] * (2 * n)  # the paper's planner samples fresh proposals every step
+    # The FM's own schedule: chunk 0 of the first draw for n steps, then chunk 0 of draw n.
+    for t in range(2 * n):
+        start = 0 if t < n else n
+        torch.testing.assert_close(actions[t], draws[start][:, 0, t - start], atol=0, rtol=0)
+    policy.reset()
+    assert policy._anchor is None and policy._anchor_step == 0

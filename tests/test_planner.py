@@ -43,12 +43,13 @@ def test_evaluate_trajectories_exact():
     assert evaluate_trajectories(wm, x, best).item() == pytest.approx(1.0, abs=1e-7)
 
 
-@pytest.mark.parametrize("selection", ["mean", "sample_elite"])
+@pytest.mark.parametrize("selection", ["mean", "sample_elite", "best"])
 def test_mppi_converges_to_known_best_sequence(selection):
     goal = torch.tensor([[0.6, -0.3, 0.2], [-0.5, 0.4, 0.0]])
     x = torch.tensor([[0.1, 0.1, -0.1], [0.0, 0.0, 0.3]])
     wm = QuadraticToy(goal[:, None])  # goal broadcast over the K samples
-    cfg = PlannerConfig(horizon=2, num_samples=512, iterations=8, num_elites=64, action_selection=selection)
+    # Paper J with H=1: two actions planned.
+    cfg = PlannerConfig(horizon=1, num_samples=512, iterations=8, num_elites=64, action_selection=selection)
     g = torch.Generator().manual_seed(0)
     action, mean = plan(wm, x, None, None, cfg, g)
     best = torch.stack([goal - x, torch.zeros_like(x)], 1)  # (B, H, A): reach the goal, then stay
@@ -71,7 +72,7 @@ def test_all_proposals_result_is_one_of_them():
 
 def test_warm_start_shifts_previous_mean():
     wm = QuadraticToy(torch.zeros(2))
-    cfg = PlannerConfig(horizon=3, num_samples=16, iterations=0 + 1, num_elites=4, min_std=1e-6, max_std=1e-6)
+    cfg = PlannerConfig(horizon=2, num_samples=16, iterations=0 + 1, num_elites=4, min_std=1e-6, max_std=1e-6)
     prev = torch.tensor([[[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]]])
     _, mean = plan(wm, torch.zeros(1, 2), None, prev, cfg, torch.Generator().manual_seed(0))
     # std ~ 0: every sample equals the shifted mean [prev_1, prev_2, 0].
@@ -85,7 +86,7 @@ def test_batched_equals_each_env_alone():
     b = 3
     x = torch.randn(b, 6, dtype=torch.float64)
     proposals = torch.rand(b, 5, 4, 2, dtype=torch.float64) * 2 - 1
-    prev = torch.rand(b, 3, 2, dtype=torch.float64) * 2 - 1
+    prev = torch.rand(b, 4, 2, dtype=torch.float64) * 2 - 1  # (B, H+1, A)
     cfg = PlannerConfig(horizon=3, num_samples=64, num_elites=8, iterations=4)
     gens = [torch.Generator().manual_seed(10 + i) for i in range(b)]
     action, mean = plan(wm, x, proposals, prev, cfg, gens)
@@ -106,7 +107,7 @@ def test_same_generator_seed_reproduces_and_actions_in_bounds():
     torch.manual_seed(0)
     wm = StateWorldModel(4, 2, hidden_dim=16, num_layers=1, num_q=2, gamma=0.9, tau=0.01, rho=0.5)
     x = torch.randn(2, 4)
-    cfg = PlannerConfig(horizon=1, num_samples=64, num_elites=8)
+    cfg = PlannerConfig(horizon=0, num_samples=64, num_elites=8)
     a1, m1 = plan(wm, x, None, None, cfg, torch.Generator().manual_seed(3), explore=True)
     a2, m2 = plan(wm, x, None, None, cfg, torch.Generator().manual_seed(3), explore=True)
     assert torch.equal(a1, a2) and torch.equal(m1, m2)
@@ -131,7 +132,7 @@ def test_proposal_init_refines_around_the_best_proposal():
     far = torch.full((1, 7, 1, 2), -1.0)
     proposals = torch.cat([near, far], 1)  # (1, K_pi=8, 1, A)
     cfg = PlannerConfig(
-        horizon=1,
+        horizon=0,
         num_samples=256,
         iterations=6,
         num_elites=32,
@@ -149,7 +150,7 @@ def test_proposal_init_with_zero_std_returns_the_best_proposal():
     wm = QuadraticToy(goal[:, None])
     proposals = torch.tensor([[[[0.0, 0.0]], [[0.5, -0.1]], [[-0.9, 0.9]]]])  # (1, 3, 1, 2); best: index 1
     cfg = PlannerConfig(
-        horizon=1,
+        horizon=0,
         num_samples=16,
         iterations=2,
         num_elites=4,
@@ -180,6 +181,127 @@ def test_rank_proposals_picks_the_chunk_that_reaches_the_goal():
     proposals = torch.rand(2, 6, 4, 2, generator=g) * 2 - 1  # (B, K_pi, Hf, A)
     proposals[0, 4, 0] = goal[0]  # exact hits at known indices
     proposals[1, 2, 0] = goal[1]
-    chunk, value = rank_proposals(wm, x, proposals, PlannerConfig(horizon=1))
+    chunk, value = rank_proposals(wm, x, proposals, PlannerConfig(horizon=0))
     assert value.shape == (2, 6) and value.argmax(1).tolist() == [4, 2]
     assert torch.equal(chunk[0], proposals[0, 4]) and torch.equal(chunk[1], proposals[1, 2])
+
+
+class HeadsToy(QuadraticToy):
+    """QuadraticToy whose Q heads are constants ``heads`` (so min, mean and std are known)."""
+
+    def __init__(self, goal, heads):
+        super().__init__(goal, num_q=len(heads))
+        self.heads = torch.tensor(heads)
+
+    def q(self, z, a):
+        return self.heads.to(z.dtype).view(-1, *([1] * (z.dim() - 1))).expand(-1, *z.shape[:-1])
+
+
+def test_paper_score_sums_h_plus_1_rewards_and_takes_the_min_head():
+    goal = torch.tensor([0.5, -0.25])
+    wm = HeadsToy(goal, [1.0, 3.0, 2.0])
+    z = torch.zeros(1, 1, 2)
+    # H=1: two actions; the first reaches the goal (logit 0), the second moves 1 away (logit -1).
+    actions = torch.stack([goal, torch.tensor([1.0, 0.0])])[None, None]  # (1, 1, H+1=2, 2)
+    r = torch.sigmoid(torch.tensor(0.0)) + torch.sigmoid(torch.tensor(-1.0))
+    paper = evaluate_trajectories(wm, z, actions, PlannerConfig(horizon=1))
+    assert paper.item() == pytest.approx((r + 1.0).item(), abs=1e-6)  # min over heads
+    tdmpc2 = evaluate_trajectories(wm, z, actions, PlannerConfig(horizon=2, value_form="tdmpc2"))
+    assert tdmpc2.item() == pytest.approx((r + 2.0).item(), abs=1e-6)  # mean over heads
+    penalised = evaluate_trajectories(wm, z, actions, PlannerConfig(horizon=1, uncertainty_coef=0.5))
+    assert penalised.item() == pytest.approx((r + 1.0 - 0.5 * 1.0).item(), abs=1e-6)  # std of {1,2,3} = 1
+    discounted = evaluate_trajectories(wm, z, actions, PlannerConfig(horizon=1, planning_discount=0.5))
+    expected = torch.sigmoid(torch.tensor(0.0)) + 0.5 * torch.sigmoid(torch.tensor(-1.0)) + 0.25 * 1.0
+    assert discounted.item() == pytest.approx(expected.item(), abs=1e-6)
+
+
+def test_plan_length_follows_the_score_form():
+    wm = QuadraticToy(torch.zeros(2))
+    _, mean = plan(wm, torch.zeros(3, 2), None, None, PlannerConfig(horizon=1, num_samples=8, num_elites=2))
+    assert mean.shape == (3, 2, 2)  # (B, H+1, A)
+    cfg = PlannerConfig(horizon=1, num_samples=8, num_elites=2, value_form="tdmpc2")
+    assert plan(wm, torch.zeros(3, 2), None, None, cfg)[1].shape == (3, 1, 2)
+    with pytest.raises(ValueError, match="shorter than the 2 planned"):
+        plan(wm, torch.zeros(1, 2), torch.zeros(1, 2, 1, 2), None, PlannerConfig(horizon=1, num_samples=8,
+                                                                                  num_elites=2))
+    with pytest.raises(ValueError, match="value_form"):
+        plan(wm, torch.zeros(1, 2), None, None, PlannerConfig(num_samples=8, num_elites=2, value_form="x"))
+
+
+class FarToy(QuadraticToy):
+    """Dynamics that throw the state to 100; the reward reads the state, so clipping changes J exactly."""
+
+    def next(self, z, a):
+        return z + 100.0
+
+    def reward(self, z, a):
+        return z.sum(-1)
+
+
+def test_state_clip_bounds_predicted_states():
+    wm = FarToy(torch.zeros(2))
+    z = torch.zeros(1, 1, 2)
+    actions = torch.zeros(1, 1, 2, 2)  # two steps: the second reward reads the predicted state
+    clipped = evaluate_trajectories(wm, z, actions, PlannerConfig(horizon=1, state_clip=5.0))
+    expected = torch.sigmoid(torch.tensor(0.0)) + torch.sigmoid(torch.tensor(10.0))  # state 5 + 5
+    assert clipped.item() == pytest.approx(expected.item(), abs=1e-6)
+
+
+def test_residual_samples_stay_next_to_the_proposals():
+    # Reward prefers +1 on every coordinate, so unconstrained MPPI would run to the bound; residual
+    # sampling with std 0.01 and 3 iterations can move at most a few std from an FM chunk.
+    wm = QuadraticToy(torch.ones(1, 1, 2))
+    proposals = torch.tensor([[[[-0.5, -0.5]], [[0.0, 0.0]]]])  # (1, K_pi=2, 1, 2)
+    cfg = PlannerConfig(horizon=0, num_samples=64, num_elites=8, iterations=3, sampling_init="residual",
+                        residual_std=0.01, action_selection="best")
+    action, _ = plan(wm, torch.zeros(1, 2), proposals, None, cfg, torch.Generator().manual_seed(0))
+    assert (action - proposals[0, 1, 0]).abs().max() < 0.2  # near the better proposal, not at +1
+    assert (action > 0).all()  # and refined towards the optimum
+    exact = PlannerConfig(horizon=0, num_samples=16, num_elites=4, sampling_init="residual", residual_std=0.0,
+                          action_selection="best")
+    a0, _ = plan(wm, torch.zeros(1, 2), proposals, None, exact, torch.Generator().manual_seed(0))
+    assert torch.equal(a0, proposals[:, 1, 0])  # zero residual: exactly the best proposal
+
+
+def test_residual_mppi_finds_the_optimum_near_a_proposal():
+    goal = torch.tensor([[0.4, -0.2]])
+    wm = QuadraticToy(goal[:, None])
+    proposals = torch.cat([(goal + 0.15)[:, None, None], torch.full((1, 5, 1, 2), -1.0)], 1)  # (1, 6, 1, 2)
+    cfg = PlannerConfig(horizon=0, num_samples=256, iterations=6, num_elites=16, temperature=50.0,
+                        sampling_init="residual", residual_std=0.05, action_selection="best")
+    action, _ = plan(wm, torch.zeros(1, 2), proposals, None, cfg, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(action, goal, atol=0.03, rtol=0)
+
+
+def test_trust_region_keeps_every_candidate_next_to_the_anchor():
+    # The optimum (+1, +1) lies outside the region around the anchor (0, 0): MPPI ends on the region's edge.
+    wm = QuadraticToy(torch.ones(1, 1, 2))
+    anchor = torch.zeros(1, 1, 1, 2)
+    far = torch.ones(1, 3, 1, 2)  # proposals at the optimum, clamped into the region too
+    cfg = PlannerConfig(horizon=0, num_samples=64, num_elites=8, iterations=3, trust_radius=0.25,
+                        action_selection="best")
+    action, mean = plan(wm, torch.zeros(1, 2), torch.cat([anchor, far], 1), None, cfg,
+                        torch.Generator().manual_seed(0))
+    torch.testing.assert_close(action, torch.full((1, 2), 0.25), atol=1e-6, rtol=0)
+    assert mean.abs().max() <= 0.25 + 1e-6
+    explored, _ = plan(wm, torch.zeros(1, 2), torch.cat([anchor, far], 1), None, cfg,
+                       torch.Generator().manual_seed(0), explore=True)
+    assert explored.abs().max() <= 0.25 + 1e-6  # exploration noise stays inside the region as well
+    zero = PlannerConfig(horizon=0, num_samples=16, num_elites=4, trust_radius=0.0)
+    a0, _ = plan(wm, torch.zeros(1, 2), torch.cat([anchor + 0.3, far], 1), None, zero,
+                 torch.Generator().manual_seed(0))
+    assert torch.equal(a0, torch.full((1, 2), 0.3))  # radius 0: the anchor's action exactly
+
+
+def test_anchor_margin_deviates_only_for_a_clear_gain():
+    goal = torch.tensor([[0.4, -0.2]])
+    wm = QuadraticToy(goal[:, None])
+    anchor = torch.zeros(1, 1, 1, 2)  # logit -0.2 -> J = sigmoid(-0.2)
+    best = goal[:, None, None]  # logit 0 -> J = 0.5, a gain of 0.5 - sigmoid(-0.2) = 0.0498
+    proposals = torch.cat([anchor, best], 1)  # (1, 2, 1, 2)
+    gain = 0.5 - torch.sigmoid(torch.tensor(-0.2)).item()
+    for margin, expected in ((gain - 1e-3, goal), (gain + 1e-3, torch.zeros(1, 2))):
+        cfg = PlannerConfig(horizon=0, num_samples=2, num_elites=2, iterations=1, anchor_margin=margin,
+                            action_selection="best")
+        action, _ = plan(wm, torch.zeros(1, 2), proposals, None, cfg, torch.Generator().manual_seed(0))
+        torch.testing.assert_close(action, expected, atol=1e-7, rtol=0)

@@ -22,11 +22,10 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
-from .planner import SAMPLING_INITS, PlannerConfig
+from .planner import ACTION_SELECTIONS, SAMPLING_INITS, VALUE_FORMS, PlannerConfig, plan_length
 
 WORLD_MODELS = ("state", "latent")
 MODES = ("flowmpc", "mppi", "fm_only", "rerank")
-ACTION_SELECTIONS = ("sample_elite", "mean")
 
 
 def load_fm_config_dict(fm_policy_path: str) -> dict[str, Any]:
@@ -109,7 +108,8 @@ class FlowMPCConfig(PreTrainedConfig):
     # proposals; fm_only: FM acts alone; rerank: the world model picks the best of the K_pi FM chunks and
     # its first n_action_steps (the FM's) are executed open-loop.
     mode: str = "flowmpc"
-    # Planning horizon H (paper: 1 PickCube, 3 PickSingleYCB); the latent variant also trains on H steps.
+    # Planning horizon H (paper: 1 PickCube, 3 PickSingleYCB); J plans H+1 actions (value_form="paper"),
+    # and the latent variant trains on H-step unrolls.
     horizon: int = 1
     # K, trajectories evaluated per MPPI iteration.
     num_samples: int = 512
@@ -125,18 +125,32 @@ class FlowMPCConfig(PreTrainedConfig):
     min_std: float = 0.05
     # Upper bound and initial value of the sampling std.
     max_std: float = 2.0
-    # Executed action: "sample_elite" (an elite drawn by MPPI weight, TD-MPC2 eval) or "mean".
+    # Executed action: "sample_elite" (an elite drawn by MPPI weight, TD-MPC2 eval), "best" (highest J)
+    # or "mean" (the MPPI mean).
     action_selection: str = "sample_elite"
     # Reward discount inside the planning score J (1.0: the paper's undiscounted sum).
     planning_discount: float = 1.0
-    # First MPPI sampling distribution: "zero" (TD-MPC2: warm-start mean, std max_std) or "proposals"
-    # (one MPPI update over the FM proposals first, so Gaussian samples start at their mean and spread).
+    # Gaussian samples: "zero" (TD-MPC2: warm-start mean, std max_std), "proposals" (one MPPI update over
+    # the FM proposals first) or "residual" (N(FM chunk, residual_std^2), then around the elites).
     sampling_init: str = "zero"
+    # Std of the residual samples around the FM chunks (sampling_init="residual"; normalized actions).
+    residual_std: float = 0.1
+    # Planning score: "paper" (sum of H+1 rewards + min over Q heads at x_{H+1}) or "tdmpc2" (H rewards +
+    # mean Q at x_H).
+    value_form: str = "paper"
+    # Penalty on Q-ensemble disagreement in J: J -= uncertainty_coef * std over heads (0: off).
+    uncertainty_coef: float = 0.0
+    # Trust region (mode flowmpc): every candidate stays within +-trust_radius (normalized actions) of the
+    # FM policy's own chunk, executed as the FM executes it; 0 = the FM policy exactly, null = off.
+    trust_radius: float | None = None
+    # Keep the FM's own action unless the planned sequence's J beats the FM plan's J by this margin
+    # (mode flowmpc; a conservative improvement step; null = off).
+    anchor_margin: float | None = None
     # Normalized model-state entries are clipped to [-state_clip, state_clip] (MIN_MAX maps the
     # demonstrations to [-1, 1]; off-data states, e.g. a tilted gripper, can reach 100s); 0 disables.
     state_clip: float = 5.0
-    # Rerank mode: actions of each FM chunk scored by J (world-model rollout); 0 = the FM's n_action_steps,
-    # i.e. exactly the part of the chunk that will be executed.
+    # Rerank mode: actions of each FM chunk rolled out and scored by J (then Q); 0 = the FM's
+    # n_action_steps, i.e. exactly the part of the chunk that will be executed.
     rerank_horizon: int = 1
     # Std of the Gaussian noise on executed actions in rerank mode during online collection.
     explore_std: float = 0.1
@@ -175,11 +189,20 @@ class FlowMPCConfig(PreTrainedConfig):
                 f"action_selection must be one of {ACTION_SELECTIONS}",
             ),
             (self.sampling_init in SAMPLING_INITS, f"sampling_init must be one of {SAMPLING_INITS}"),
+            (self.value_form in VALUE_FORMS, f"value_form must be one of {VALUE_FORMS}"),
+            (self.residual_std >= 0.0, "residual_std must be >= 0"),
+            (self.uncertainty_coef >= 0.0, "uncertainty_coef must be >= 0"),
+            (self.trust_radius is None or self.trust_radius >= 0.0, "trust_radius must be >= 0 or null (off)"),
+            (self.anchor_margin is None or self.anchor_margin >= 0.0, "anchor_margin must be >= 0 or null (off)"),
             (self.state_clip >= 0.0, "state_clip must be >= 0 (0 disables clipping)"),
             (self.explore_std >= 0.0, "explore_std must be >= 0"),
             (self.rerank_horizon >= 0, "rerank_horizon must be >= 0 (0: the FM's n_action_steps)"),
             (self.mode != "rerank" or self.num_fm_samples >= 1, "mode='rerank' needs num_fm_samples >= 1"),
-            (self.horizon >= 1, "horizon must be >= 1"),
+            (
+                self.horizon >= (0 if self.value_form == "paper" else 1),
+                "horizon must be >= 0 with value_form='paper' (H+1 actions planned), >= 1 with 'tdmpc2'",
+            ),
+            (self.world_model == "state" or self.horizon >= 1, "the latent world model needs horizon >= 1"),
             (self.hidden_dim >= 1 and self.num_layers >= 1, "hidden_dim and num_layers must be >= 1"),
             (self.num_q >= 1, "num_q must be >= 1"),
             (self.latent_dim % self.simnorm_dim == 0, "latent_dim must be divisible by simnorm_dim"),
@@ -195,6 +218,9 @@ class FlowMPCConfig(PreTrainedConfig):
         values = (
             f"world_model={self.world_model!r}, mode={self.mode!r}, "
             f"action_selection={self.action_selection!r}, sampling_init={self.sampling_init!r}, "
+            f"value_form={self.value_form!r}, residual_std={self.residual_std}, "
+            f"uncertainty_coef={self.uncertainty_coef}, trust_radius={self.trust_radius}, "
+            f"anchor_margin={self.anchor_margin}, "
             f"state_clip={self.state_clip}, explore_std={self.explore_std}, "
             f"rerank_horizon={self.rerank_horizon}, "
             f"horizon={self.horizon}, hidden_dim={self.hidden_dim}, num_layers={self.num_layers}, "
@@ -252,7 +278,19 @@ class FlowMPCConfig(PreTrainedConfig):
             action_selection=self.action_selection,
             planning_discount=self.planning_discount,
             sampling_init=self.sampling_init,
+            value_form=self.value_form,
+            uncertainty_coef=self.uncertainty_coef,
+            residual_std=self.residual_std,
+            trust_radius=self.trust_radius,
+            anchor_margin=self.anchor_margin,
+            # Predicted states are clipped like the real ones (state model; SimNorm latents are bounded).
+            state_clip=self.state_clip if self.world_model == "state" else 0.0,
         )
+
+    @property
+    def plan_length(self) -> int:
+        """Actions per planned sequence (H+1 with the paper's J); FM chunks must be at least this long."""
+        return plan_length(self.planner_config())
 
     def get_optimizer_preset(self) -> AdamConfig:
         return AdamConfig(

@@ -22,7 +22,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE, REWARD
 
 from .configuration_flowmpc import FlowMPCConfig, fm_config_from_dict
-from .planner import plan, rank_proposals
+from .planner import plan, plan_length, rank_proposals
 from .world_model import LatentWorldModel, StateWorldModel, WorldModelLossWeights
 
 DONE = "next.done"
@@ -76,10 +76,11 @@ class FlowMPCPolicy(PreTrainedPolicy):
         self.fm.requires_grad_(False)
         self.fm.eval()
         self.fm_config = fm_cfg
-        if fm_cfg.horizon < config.horizon and config.effective_num_fm_samples > 0:
+        if fm_cfg.horizon < config.plan_length and config.effective_num_fm_samples > 0:
             raise ValueError(
-                f"FM chunks have horizon {fm_cfg.horizon} < planning horizon {config.horizon}: lower "
-                "--policy.horizon or use an FM policy with longer chunks"
+                f"FM chunks have horizon {fm_cfg.horizon} < the {config.plan_length} planned actions "
+                f"(horizon={config.horizon}, value_form={config.value_form!r}): lower --policy.horizon or "
+                "use an FM policy with longer chunks"
             )
 
         self.state_dim = config.robot_state_feature.shape[0]
@@ -136,6 +137,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         self._prev_mean: Tensor | None = None
+        self._anchor: Tensor | None = None  # trust region: the FM chunk (B, Hf, A) the FM would execute
+        self._anchor_step = 0  # actions of the anchor chunk already executed
         self._queue: deque = deque()  # rerank mode: actions (B, A) of the chosen chunk still to execute
         self._history: deque = deque(maxlen=self.fm_config.n_obs_steps)
         self.fm.reset()
@@ -243,10 +246,15 @@ class FlowMPCPolicy(PreTrainedPolicy):
             proposals = self.fm.sample_action_chunks(
                 hist, k_pi, generator=gen, z_viz=hist_z
             )  # (B, K_pi, Hf, A)
+            anchored = self.config.trust_radius is not None or self.config.anchor_margin is not None
+            if anchored and self.config.mode == "flowmpc":
+                proposals = self._with_anchor(proposals)
         if self.config.mode == "rerank":
             n_exec = self.fm_config.n_action_steps
-            h = min(self.config.rerank_horizon or n_exec, proposals.shape[2])
-            cfg = replace(self.config.planner_config(), horizon=h)
+            cfg = self.config.planner_config()
+            n_scored = min(self.config.rerank_horizon or n_exec, proposals.shape[2])
+            extra = plan_length(cfg) - cfg.horizon  # 1 with the paper's J: H+1 actions for horizon H
+            cfg = replace(cfg, horizon=n_scored - extra)
             chunk, _ = rank_proposals(self.world_model, x, proposals, cfg)
             self._queue = deque(chunk[:, :n_exec].transpose(0, 1))  # n_exec x (B, A)
             return self._explore_noise(self._queue.popleft(), gen)
@@ -254,6 +262,19 @@ class FlowMPCPolicy(PreTrainedPolicy):
             self.world_model, x, proposals, self._prev_mean, self.config.planner_config(), gen, self.explore
         )
         return action
+
+    def _with_anchor(self, proposals: Tensor) -> Tensor:
+        """Put the FM policy's own plan first: its current chunk, advanced by the actions already executed and
+        resampled (from the fresh proposals) every n_action_steps, exactly as the FM executes its chunks."""
+        n_exec = self.fm_config.n_action_steps
+        if self._anchor is None or self._anchor_step >= n_exec or self._anchor.shape[0] != proposals.shape[0]:
+            self._anchor, self._anchor_step = proposals[:, 0], 0  # (B, Hf, A): a fresh FM chunk
+        step = self._anchor_step
+        rest = self._anchor[:, step:]  # (B, Hf - step, A)
+        anchored = proposals.clone()
+        anchored[:, 0] = torch.cat([rest, rest[:, -1:].expand(-1, step, -1)], 1)  # (B, Hf, A)
+        self._anchor_step += 1
+        return anchored
 
     def _explore_noise(self, action: Tensor, gen: torch.Generator) -> Tensor:
         """Rerank mode: N(0, explore_std^2) on the executed action while collecting online."""

@@ -4,25 +4,36 @@
 is drawn from the passed generator(s). Everything is batched over B environments.
 
 Choices (documented here, as the paper leaves them open):
-- Horizon: H actions a_0..a_{H-1} are planned (TD-MPC2's convention), scored by
-  J = sum_{h<H} r_hat_h + Q(z_H, pi_BC(z_H)) (the paper's J, indexed so that H=1 plans one action).
+- Score (``value_form``): ``"paper"`` is the paper's J = sum_{h=0..H} r_hat_{t+h} + Q_min(x_{t+H+1},
+  pi_BC(x_{t+H+1})): H+1 actions a_t..a_{t+H} are planned and Q is the minimum over the ensemble (the
+  pessimistic estimate the TD targets use). ``"tdmpc2"`` is TD-MPC2's J = sum_{h<H} r_hat_h + mean_i
+  Q_i(z_H, pi(z_H)) over H actions (the earlier form of this code).
 - r_hat_h = sigmoid(reward logit): the reward is binary, so the sigmoid is its expected value.
-- Q = mean over the online Q heads (TD-MPC2 plans with the average of two random heads; the mean of all heads
-  is that average's expectation, without the noise).
-- Samples: the K_pi proposals are fixed over the iterations (as TD-MPC2's policy trajectories); the other
-  K - K_pi are redrawn each iteration from N(mean, std) and clamped to the action bounds [-1, 1].
+- ``uncertainty_coef`` lambda subtracts lambda * std_i Q_i(x_{t+H+1}, pi_BC) (ensemble disagreement, as
+  SAILOR's uncertainty cost and TD-M(PC)^2's remedy for overestimated out-of-distribution actions).
+- ``state_clip`` clips predicted model states to [-c, c] at every step of the rollout, as the policy clips
+  the real states the model was trained on (0: off).
+- Samples: the K_pi proposals are fixed over the iterations (as TD-MPC2's policy trajectories). The other
+  K - K_pi depend on ``sampling_init``: ``"zero"`` (TD-MPC2) draws them from N(mean, std) with the warm-start
+  mean (zero at the new last step) and std = max_std; ``"proposals"`` first applies one MPPI update to the FM
+  proposals alone, so the Gaussian starts at their weighted mean and spread; ``"residual"`` draws them as
+  small residuals around the FM proposals (first iteration) and then around the previous iteration's
+  elites, N(centre, residual_std^2), so every sample stays next to an FM chunk (SAILOR's residual around the
+  base policy's plan). All samples are clamped to the action bounds [-1, 1].
+- ``trust_radius`` r (a policy constraint, as SAILOR's clipped residual around the base policy's plan):
+  proposals[:, 0] is the anchor, the FM chunk the FM policy itself would execute now, and every candidate
+  is clamped to [anchor - r, anchor + r]; r = 0 gives exactly the FM policy, None turns the constraint off.
+  ``anchor_margin`` m gates the deviation (a conservative improvement step): the planner executes the
+  anchor's action unless its chosen sequence scores at least m above the anchor's J.
 - MPPI update: softmax(temperature * (J_elite - max J)) weights over the ``num_elites`` best samples;
   std clamped to [min_std, max_std].
-- Initial sampling distribution: ``sampling_init="zero"`` (TD-MPC2) starts from the warm-start mean (zero
-  at the new last step) with std = max_std; ``sampling_init="proposals"`` first applies one MPPI update to
-  the FM proposals alone, so the Gaussian samples start at the FM policy's own mean and spread (a local
-  refinement of the proposals; the warm start is then not used).
 - ``rank_proposals`` (the policy's ``mode="rerank"``) scores whole FM chunks and returns the best one, for
   open-loop execution of its first actions like the FM policy's own chunking.
 - Executed action: ``action_selection="sample_elite"`` (TD-MPC2 at evaluation) draws one elite with
-  probability equal to its MPPI weight and executes its first action; ``"mean"`` executes the first action
-  of the MPPI mean. The returned mean is always the MPPI mean; the caller passes it back next step and the
-  planner shifts it by one step (warm start).
+  probability equal to its MPPI weight and executes its first action; ``"best"`` executes the first action of
+  the highest-scoring sample; ``"mean"`` executes the first action of the MPPI mean. The returned mean is
+  always the MPPI mean; the caller passes it back next step and the planner shifts it by one step (warm
+  start).
 """
 
 from __future__ import annotations
@@ -46,23 +57,62 @@ class PlannerWorldModel(Protocol):
 
 
 # First MPPI sampling distributions (see `PlannerConfig.sampling_init`).
-SAMPLING_INITS = ("zero", "proposals")
+SAMPLING_INITS = ("zero", "proposals", "residual")
+# Planning scores (see `PlannerConfig.value_form`).
+VALUE_FORMS = ("paper", "tdmpc2")
+# Executed actions (see `PlannerConfig.action_selection`).
+ACTION_SELECTIONS = ("sample_elite", "best", "mean")
 
 
 @dataclass
 class PlannerConfig:
     """The planner's settings (FlowMPCConfig carries the same field names)."""
 
-    horizon: int = 3  # H, actions planned per step
+    horizon: int = 3  # H; the paper's J plans H+1 actions (H >= 0), TD-MPC2's H (H >= 1)
     num_samples: int = 512  # K, trajectories per iteration (FM proposals included)
     iterations: int = 6  # MPPI iterations
     num_elites: int = 64  # elites used for the MPPI update
     temperature: float = 0.5  # MPPI weight temperature
     min_std: float = 0.05  # lower bound of the sampling std
     max_std: float = 2.0  # upper bound (and initial value) of the sampling std
-    action_selection: str = "sample_elite"  # "sample_elite" (TD-MPC2 eval) or "mean"
+    action_selection: str = "sample_elite"  # "sample_elite" (TD-MPC2 eval), "best" or "mean"
     planning_discount: float = 1.0  # reward discount inside J (1.0: the paper's undiscounted sum)
-    sampling_init: str = "zero"  # first sampling distribution: "zero" (TD-MPC2) or "proposals" (FM's)
+    sampling_init: str = "zero"  # Gaussian samples: "zero" (TD-MPC2), "proposals" or "residual"
+    value_form: str = "paper"  # "paper": H+1 rewards + min_i Q at x_{H+1}; "tdmpc2": H rewards + mean Q
+    uncertainty_coef: float = 0.0  # lambda: J -= lambda * std over the Q heads at the terminal state
+    residual_std: float = 0.1  # std of the residual samples around FM chunks (sampling_init="residual")
+    state_clip: float = 0.0  # predicted model states clipped to [-c, c] in the rollout (0: off)
+    trust_radius: float | None = None  # candidates within +-r of the anchor proposals[:, 0] (None: off)
+    anchor_margin: float | None = None  # keep the anchor's action unless J beats the anchor's by m (None: off)
+
+
+def plan_length(cfg: PlannerConfig) -> int:
+    """Actions per planned sequence: H+1 for the paper's J (sum over h = 0..H), H for TD-MPC2's."""
+    return cfg.horizon + 1 if cfg.value_form == "paper" else cfg.horizon
+
+
+def check_planner_config(cfg: PlannerConfig) -> None:
+    """Raise a one-line ValueError naming the bad planner setting."""
+    for name, value, allowed in (
+        ("sampling_init", cfg.sampling_init, SAMPLING_INITS),
+        ("value_form", cfg.value_form, VALUE_FORMS),
+        ("action_selection", cfg.action_selection, ACTION_SELECTIONS),
+    ):
+        if value not in allowed:
+            raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+    if cfg.horizon < (0 if cfg.value_form == "paper" else 1):
+        raise ValueError(f"horizon must be >= 0 (paper J) or >= 1 (tdmpc2), got {cfg.horizon}")
+    if cfg.num_elites > cfg.num_samples:
+        raise ValueError(f"num_elites={cfg.num_elites} exceeds num_samples={cfg.num_samples}")
+    if cfg.anchor_margin is not None and cfg.anchor_margin < 0:
+        raise ValueError(f"anchor_margin must be >= 0 or None (off), got {cfg.anchor_margin}")
+    if cfg.trust_radius is not None and cfg.trust_radius < 0:
+        raise ValueError(f"trust_radius must be >= 0 or None (off), got {cfg.trust_radius}")
+    if cfg.uncertainty_coef < 0 or cfg.residual_std < 0 or cfg.state_clip < 0:
+        raise ValueError(
+            f"uncertainty_coef, residual_std and state_clip must be >= 0, got {cfg.uncertainty_coef}, "
+            f"{cfg.residual_std}, {cfg.state_clip}"
+        )
 
 
 def _randn(shape: tuple[int, ...], generator: Generators, like: Tensor) -> Tensor:
@@ -85,37 +135,47 @@ def _categorical(probs: Tensor, generator: Generators) -> Tensor:
 
 
 @torch.no_grad()
-def evaluate_trajectories(world_model: PlannerWorldModel, z: Tensor, actions: Tensor, discount: float = 1.0):
-    """J = sum_h r_hat_h + Q(z_H, pi_BC(z_H)) (paper eq. for J^(k)).
+def evaluate_trajectories(
+    world_model: PlannerWorldModel, z: Tensor, actions: Tensor, cfg: PlannerConfig | None = None
+) -> Tensor:
+    """Score of each action sequence: sum_h r_hat_h over its L actions + the terminal Q term.
 
-    z (B, K, Z), actions (B, K, H, A) -> (B, K).
+    Paper form (L = H+1): J = sum_{h=0..H} r_hat_{t+h} + min_i Q_i(x_{t+H+1}, pi_BC(x_{t+H+1})) (paper eq. for
+    J^(k)); TD-MPC2 form: the mean over the heads. Minus ``uncertainty_coef`` * std_i Q_i when set.
+    z (B, K, Z), actions (B, K, L, A) -> (B, K).
     """
+    cfg = cfg or PlannerConfig()
     value = torch.zeros(z.shape[:-1], device=z.device, dtype=z.dtype)  # (B, K)
     w = 1.0
     for h in range(actions.shape[2]):
         a = actions[:, :, h]  # (B, K, A)
         value = value + w * torch.sigmoid(world_model.reward(z, a))  # expected binary reward
         z = world_model.next(z, a)  # (B, K, Z)
-        w *= discount
-    a_term = world_model.pi(z)  # (B, K, A) in-distribution terminal action
-    return value + w * world_model.q(z, a_term).mean(0)  # (B, K)
+        if cfg.state_clip > 0:
+            z = z.clamp(-cfg.state_clip, cfg.state_clip)
+        w *= cfg.planning_discount
+    q = world_model.q(z, world_model.pi(z))  # (num_q, B, K) at the in-distribution terminal action
+    terminal = q.min(0).values if cfg.value_form == "paper" else q.mean(0)  # (B, K)
+    if cfg.uncertainty_coef > 0 and q.shape[0] > 1:
+        terminal = terminal - cfg.uncertainty_coef * q.std(0)  # ensemble disagreement penalty
+    return value + w * terminal  # (B, K)
 
 
 @torch.no_grad()
 def rank_proposals(
     world_model: PlannerWorldModel, x: Tensor, proposals: Tensor, cfg: PlannerConfig
 ) -> tuple[Tensor, Tensor]:
-    """Score whole FM chunks with J over their first H actions and pick the best one per env.
+    """Score whole FM chunks with J over their first ``plan_length(cfg)`` actions; pick the best per env.
 
-    x (B, Dx), proposals (B, K_pi, H_p >= H, A) -> (best chunk (B, H_p, A), J (B, K_pi)). The caller executes
+    x (B, Dx), proposals (B, K_pi, H_p >= L, A) -> (best chunk (B, H_p, A), J (B, K_pi)). The caller executes
     the chunk's first actions open-loop, as the FM policy itself does; choosing a chunk at random would be
     exactly the FM policy, so the world model only has to rank its own proposals.
     """
+    check_planner_config(cfg)
     b, k = proposals.shape[:2]
     z = world_model.encode(x).unsqueeze(1).expand(b, k, -1)  # (B, K_pi, Z)
     chunks = proposals.clamp(-1.0, 1.0)  # (B, K_pi, H_p, A)
-    value = evaluate_trajectories(world_model, z, chunks[:, :, : cfg.horizon], cfg.planning_discount)
-    # value: (B, K_pi)
+    value = evaluate_trajectories(world_model, z, chunks[:, :, : plan_length(cfg)], cfg)  # (B, K_pi)
     best = torch.nan_to_num(value, nan=-torch.inf).argmax(1)  # (B,)
     return chunks[torch.arange(b, device=x.device), best], value  # (B, H_p, A)
 
@@ -132,62 +192,84 @@ def plan(
 ) -> tuple[Tensor, Tensor]:
     """One MPPI planning step for B environments.
 
-    x (B, Dx) model states; proposals (B, K_pi, H_p >= H, A) normalized FM action chunks or None;
-    prev_mean (B, H, A) the previous step's returned mean or None. ``generator``: one generator or one
-    per environment (then each env's result equals planning it alone with that generator).
-    ``explore`` adds N(0, std_0^2) noise to the executed action (TD-MPC2 training-time exploration).
-    Returns (action (B, A) in [-1, 1], new_mean (B, H, A)).
+    x (B, Dx) model states; proposals (B, K_pi, H_p >= L, A) normalized FM action chunks or None, with
+    L = ``plan_length(cfg)``; prev_mean (B, L, A) the previous step's returned mean or None. ``generator``:
+    one generator or one per environment (then each env's result equals planning it alone with that
+    generator). ``explore`` adds N(0, std_0^2) noise to the executed action (TD-MPC2 training-time
+    exploration; residual_std^2 with residual sampling).
+    Returns (action (B, A) in [-1, 1], new_mean (B, L, A)).
     """
-    b, horizon = x.shape[0], cfg.horizon
+    check_planner_config(cfg)
+    b, length = x.shape[0], plan_length(cfg)
     k_pi = 0 if proposals is None else proposals.shape[1]
     if k_pi > cfg.num_samples:
         raise ValueError(f"{k_pi} proposals exceed num_samples={cfg.num_samples}; lower num_fm_samples")
-    if cfg.num_elites > cfg.num_samples:
-        raise ValueError(f"num_elites={cfg.num_elites} exceeds num_samples={cfg.num_samples}")
-    if cfg.sampling_init not in SAMPLING_INITS:
-        raise ValueError(f"sampling_init must be 'zero' or 'proposals', got {cfg.sampling_init!r}")
+    if proposals is not None and proposals.shape[2] < length:
+        raise ValueError(f"FM chunks of {proposals.shape[2]} actions are shorter than the {length} planned")
+    residual = cfg.sampling_init == "residual" and k_pi > 0
     z = world_model.encode(x)  # (B, Z)
     a_dim = world_model.action_dim if hasattr(world_model, "action_dim") else proposals.shape[-1]
     z = z.unsqueeze(1).expand(b, cfg.num_samples, z.shape[-1])  # (B, K, Z)
 
-    mean = torch.zeros(b, horizon, a_dim, device=x.device, dtype=x.dtype)  # (B, H, A)
-    if prev_mean is not None:
+    mean = torch.zeros(b, length, a_dim, device=x.device, dtype=x.dtype)  # (B, L, A)
+    if prev_mean is not None and prev_mean.shape[1] == length:
         mean[:, :-1] = prev_mean[:, 1:]  # warm start: shift the previous mean by one step
-    std = torch.full_like(mean, cfg.max_std)  # (B, H, A)
-    fixed = None if proposals is None else proposals[:, :, :horizon].clamp(-1.0, 1.0)  # (B, K_pi, H, A)
+    std = torch.full_like(mean, cfg.max_std)  # (B, L, A)
+    fixed = None if proposals is None else proposals[:, :, :length].clamp(-1.0, 1.0)  # (B, K_pi, L, A)
+    low, high = -1.0, 1.0  # action bounds, narrowed to the trust region around the anchor
+    if cfg.trust_radius is not None and fixed is not None:
+        anchor = fixed[:, :1]  # (B, 1, L, A): the FM policy's own plan
+        low, high = (anchor - cfg.trust_radius).clamp_min(-1.0), (anchor + cfg.trust_radius).clamp_max(1.0)
+        fixed = torch.minimum(torch.maximum(fixed, low), high)  # (B, K_pi, L, A)
 
     def mppi_update(actions: Tensor, value: Tensor, n_elites: int) -> tuple[Tensor, ...]:
-        """Elites of (B, N, H, A) by value (B, N) -> (elite actions, weights, mean, std)."""
+        """Elites of (B, N, L, A) by value (B, N) -> (elite actions sorted best first, weights, mean, std)."""
         value = torch.nan_to_num(value, nan=-torch.inf)
-        elite_value, elite_idx = value.topk(n_elites, dim=1)  # (B, E)
-        idx = elite_idx[:, :, None, None].expand(-1, -1, horizon, a_dim)  # (B, E, H, A)
-        elites = torch.gather(actions, 1, idx)  # (B, E, H, A)
+        elite_value, elite_idx = value.topk(n_elites, dim=1)  # (B, E), best first
+        idx = elite_idx[:, :, None, None].expand(-1, -1, length, a_dim)  # (B, E, L, A)
+        elites = torch.gather(actions, 1, idx)  # (B, E, L, A)
         score = torch.exp(cfg.temperature * (elite_value - elite_value[:, :1]))  # (B, E), max first
         score = score / score.sum(1, keepdim=True)
-        new_mean = (score[:, :, None, None] * elites).sum(1)  # (B, H, A)
-        var = (score[:, :, None, None] * (elites - new_mean.unsqueeze(1)).pow(2)).sum(1)  # (B, H, A)
+        new_mean = (score[:, :, None, None] * elites).sum(1)  # (B, L, A)
+        var = (score[:, :, None, None] * (elites - new_mean.unsqueeze(1)).pow(2)).sum(1)  # (B, L, A)
         return elites, score, new_mean, var.sqrt().clamp(cfg.min_std, cfg.max_std)
 
     if cfg.sampling_init == "proposals" and fixed is not None:
-        value = evaluate_trajectories(world_model, z[:, :k_pi], fixed, cfg.planning_discount)  # (B, K_pi)
+        value = evaluate_trajectories(world_model, z[:, :k_pi], fixed, cfg)  # (B, K_pi)
         elite_actions, score, mean, std = mppi_update(fixed, value, min(cfg.num_elites, k_pi))
+    centres = fixed  # residual sampling: around the FM chunks first, then around the elites
     n_gauss = cfg.num_samples - k_pi
     for _ in range(cfg.iterations):
         parts = [] if fixed is None else [fixed]
         if n_gauss > 0:
-            eps = _randn((n_gauss, horizon, a_dim), generator, x)  # (B, K-K_pi, H, A)
-            parts.append((mean.unsqueeze(1) + std.unsqueeze(1) * eps).clamp(-1.0, 1.0))
-        actions = torch.cat(parts, 1)  # (B, K, H, A)
-        value = evaluate_trajectories(world_model, z, actions, cfg.planning_discount)  # (B, K)
+            eps = _randn((n_gauss, length, a_dim), generator, x)  # (B, K-K_pi, L, A)
+            if residual:
+                pick = torch.arange(n_gauss, device=x.device) % centres.shape[1]  # cycle over the centres
+                gauss = centres[:, pick] + cfg.residual_std * eps  # (B, K-K_pi, L, A)
+            else:
+                gauss = mean.unsqueeze(1) + std.unsqueeze(1) * eps  # (B, K-K_pi, L, A)
+            parts.append(torch.minimum(torch.maximum(gauss, low), high) if torch.is_tensor(low)
+                         else gauss.clamp(low, high))
+        actions = torch.cat(parts, 1)  # (B, K, L, A)
+        value = evaluate_trajectories(world_model, z, actions, cfg)  # (B, K)
         elite_actions, score, mean, std = mppi_update(actions, value, cfg.num_elites)
+        centres = elite_actions
 
+    anchor_value = value[:, 0] if fixed is not None else None  # (B,) J of the FM's own plan
+    rows = torch.arange(b, device=x.device)
     if cfg.action_selection == "sample_elite":
-        pick = _categorical(score, generator)  # (B,)
-        action = elite_actions[torch.arange(b, device=x.device), pick, 0]  # (B, A)
-    elif cfg.action_selection == "mean":
-        action = mean[:, 0]  # (B, A)
+        action = elite_actions[rows, _categorical(score, generator), 0]  # (B, A)
+    elif cfg.action_selection == "best":
+        action = elite_actions[:, 0, 0]  # (B, A): the highest J of the last iteration
     else:
-        raise ValueError(f"action_selection must be 'sample_elite' or 'mean', got {cfg.action_selection!r}")
+        action = mean[:, 0]  # (B, A)
+    if cfg.anchor_margin is not None and anchor_value is not None:
+        gain = torch.nan_to_num(value, nan=-torch.inf).max(1).values - anchor_value  # (B,)
+        keep = gain < cfg.anchor_margin  # (B,) not confidently better than the FM's own plan
+        action = torch.where(keep[:, None], fixed[:, 0, 0], action)  # (B, A)
     if explore:
-        action = action + std[:, 0] * _randn((a_dim,), generator, x)
+        noise_std = torch.full_like(std[:, 0], cfg.residual_std) if residual else std[:, 0]  # (B, A)
+        action = action + noise_std * _randn((a_dim,), generator, x)
+    if torch.is_tensor(low):
+        action = torch.minimum(torch.maximum(action, low[:, 0, 0]), high[:, 0, 0])  # (B, A)
     return action.clamp(-1.0, 1.0), mean
