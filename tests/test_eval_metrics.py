@@ -175,3 +175,20 @@ def test_real_evaluation_of_two_checkpoints_and_curves(tmp_path):
         write_outputs(out, {}, None, {})
     assert (out / "results.json").read_bytes() == before
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".eval.tmp")] == []
+
+
+def test_paired_sign_test_exact_values():
+    from lerobot_flowmpc.eval.metrics import paired_sign_test
+
+    a = [False] * 6 + [True] * 4
+    b = [True] * 6 + [True] * 4
+    t = paired_sign_test(a, b)  # 6 discordant pairs, all for b: p = 2 / 2^6
+    assert (t["only_a"], t["only_b"]) == (0, 6) and t["p_value"] == 2 / 64
+    t = paired_sign_test([True, True, False, False], [False, False, True, True])
+    assert (t["only_a"], t["only_b"], t["p_value"]) == (2, 2, 1.0)
+    # 3 vs 9 of 12 discordant: p = 2 * (1 + 12 + 66 + 220) / 4096
+    t = paired_sign_test([True] * 3 + [False] * 9, [False] * 3 + [True] * 9)
+    assert t["p_value"] == 2 * 299 / 4096
+    assert paired_sign_test([], [])["p_value"] == 1.0
+    with pytest.raises(ValueError, match="same episodes"):
+        paired_sign_test([True], [True, False])

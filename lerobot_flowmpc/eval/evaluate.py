@@ -54,6 +54,7 @@ from lerobot_flowmpc.eval.metrics import (
     episodes_from_rollout,
     episodes_to_json,
     markdown_table,
+    paired_table,
 )
 
 logger = logging.getLogger(__name__)
@@ -272,9 +273,13 @@ def write_outputs(
     tmp = Path(tempfile.mkdtemp(prefix=f".{output_dir.name}.tmp-", dir=output_dir.parent))
     tmp.chmod(0o755)
     try:
-        md = []
+        seeds = meta.get("seeds")
+        md = [f"Env seeds {seeds[0]}-{seeds[1]} ({meta.get('n_episodes')} episodes per policy).\n"] if seeds else []
         if results:
             md.append(markdown_table(results))
+            if len(results) > 1:
+                md.append("\nPaired on the same seeds (exact two-sided sign test on discordant episodes):\n")
+                md.append(paired_table(results, next(iter(results))))
             plot_comparison(results, tmp / "comparison.png")
         if curves:
             md.append("\nOver training checkpoints:\n")

@@ -136,3 +136,39 @@ def markdown_table(results: dict[str, dict]) -> str:
             f"| {agg['avg_sum_reward']:.2f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def paired_sign_test(a: Sequence[bool], b: Sequence[bool]) -> dict:
+    """Exact two-sided sign test on paired outcomes (same seeds): does ``b`` succeed more often than ``a``?
+
+    Only discordant pairs count: n_b = episodes where only b succeeds, n_a = only a. Under H0 each discordant
+    pair goes either way with probability 1/2, so p = min(1, 2 * P[Binomial(n_a + n_b, 1/2) <= min(n_a, n_b)]).
+    """
+    if len(a) != len(b):
+        raise ValueError(f"paired_sign_test needs outcomes on the same episodes, got {len(a)} and {len(b)}")
+    only_a = sum(bool(x) and not bool(y) for x, y in zip(a, b, strict=True))
+    only_b = sum(bool(y) and not bool(x) for x, y in zip(a, b, strict=True))
+    n, k = only_a + only_b, min(only_a, only_b)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n if n else 1.0
+    return {"only_a": only_a, "only_b": only_b, "p_value": min(1.0, 2.0 * tail)}
+
+
+def paired_table(results: dict[str, dict], baseline: str) -> str:
+    """Markdown table of every other variant against ``baseline`` on the same seeds (paired sign test)."""
+    base = results[baseline]
+    lines = [
+        f"| vs {baseline} | metric | difference (points) | only {baseline} | only this | sign-test p |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for label, res in results.items():
+        if label == baseline or res.get("seeds") != base.get("seeds"):
+            continue
+        for metric in ("end", "anytime"):
+            ours = [e[metric] for e in res["episodes"]]
+            theirs = [e[metric] for e in base["episodes"]]
+            t = paired_sign_test(theirs, ours)
+            diff = 100 * (res[metric]["rate"] - base[metric]["rate"])
+            lines.append(
+                f"| {label} | {metric} | {diff:+.1f} | {t['only_a']} | {t['only_b']} | {t['p_value']:.3g} |"
+            )
+    return "\n".join(lines) + "\n"
