@@ -1,10 +1,14 @@
-"""CPU-scale replication on PickCube-v1: FM alone vs FlowMPC, end and anytime success with 95% Wilson CIs.
+"""CPU-scale replication on PickCube-v1: FM alone vs the paper's planner (FlowMPC), paired on the same seeds.
 
-The demo pipeline (``lerobot_flowmpc.demo``) at a larger size: more demonstrations and training steps, and
-at least 200 evaluation episodes per policy on the same seeds. Prints the results table and the wall/CPU
-time of every stage; everything lands in ``--output_dir``. Takes about an hour on a 2-core CPU.
+The demo pipeline (``lerobot_flowmpc.demo``) with a longer online phase that collects with the paper's planner
+(``--policy.mode=flowmpc`` plus ``PLANNER_FLAGS``) and a success curve against online env steps (20 episodes
+on seeds 300000+ every 1000 steps, FM's level as a line), then evaluated on 400 held-out seeds (100000+):
+FM, FlowMPC, FlowMPC in ``rerank`` mode, and the ablations (first ``ablation_episodes`` of the same seeds):
+no FM proposals (``mppi``), no online data (the offline checkpoint), no constraint (trust region and gate
+off). ``results.md`` has the paired sign tests against FM; ``curve.png`` the online curve.
 
     python benchmarks/bench_fm_vs_flowmpc.py --output_dir outputs/bench_fm_vs_flowmpc
+    python benchmarks/bench_fm_vs_flowmpc.py --output_dir outputs/bench_rerank --flowmpc_mode=rerank
 """
 
 import argparse
@@ -13,7 +17,8 @@ from pathlib import Path
 
 from lerobot_flowmpc.demo import FULL, apply_overrides, run_demo
 
-BENCH = replace(FULL, episodes=100, fm_steps=3000, wm_steps=1000, online_steps=3000, eval_episodes=200)
+BENCH = replace(FULL, online_steps=4000, online_eval_freq=1000, online_eval_episodes=20, eval_episodes=400,
+                ablation_episodes=50)
 
 
 def main() -> None:
@@ -23,14 +28,15 @@ def main() -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a size field (see lerobot_flowmpc.demo.DemoSize)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--flowmpc_mode", choices=("rerank", "flowmpc"), default="rerank",
+    p.add_argument("--flowmpc_mode", choices=("flowmpc", "rerank"), default="flowmpc",
                    help="FlowMPC planner for collection and evaluation (see lerobot_flowmpc.demo)")
+    p.add_argument("--no_ablations", action="store_true", help="evaluate FM and FlowMPC only")
     args = p.parse_args()
     size = apply_overrides(BENCH, args.overrides)
     if size.eval_episodes < 200:
         raise SystemExit(f"the benchmark needs >= 200 eval episodes per policy, got {size.eval_episodes}")
     run_demo(args.output_dir, size, obs_mode=args.obs_mode, seed=args.seed, quiet=True,
-             flowmpc_mode=args.flowmpc_mode)
+             flowmpc_mode=args.flowmpc_mode, ablations=not args.no_ablations)
 
 
 if __name__ == "__main__":

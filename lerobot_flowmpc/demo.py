@@ -6,7 +6,7 @@ Stages (each prints its progress; heavy ones run LeRobot's own CLIs as subproces
 2. Flow Matching policy: ``lerobot-train --policy.type=flow_matching``;
 3. FlowMPC world model, offline: ``lerobot-train --policy.type=flowmpc --policy.fm_policy_path=<FM>``;
 4. short online phase: ``flowmpc-train-online`` (replay preloaded with the demonstrations; collection
-   in 10 parallel envs with the FlowMPC planner plus exploration noise, interleaved with updates);
+   in 10 parallel envs with the paper's planner and its exploration noise, interleaved with updates);
 5. evaluation of FM alone and FlowMPC on the same env seeds (``flowmpc-eval``): anytime and end success
    with 95% Wilson intervals -> ``results.md``, ``results.json``, ``comparison.png`` in the output folder.
 
@@ -15,9 +15,9 @@ ManiSkill's flat state, which includes the cube pose; ``--obs_mode=rgb`` uses th
 as in the paper, at several times the cost). ``--toy`` runs every stage at a tiny size (pipeline check; its
 numbers mean nothing).
 
-The FlowMPC planner defaults to ``rerank`` (the world model picks the best of the 24 FM chunks, executed
-open-loop like the FM policy); ``--flowmpc_mode=flowmpc`` uses the paper's MPPI over FM + Gaussian samples,
-which a world model trained on this little data scores unreliably (see the README's results).
+The FlowMPC planner is the paper's (``flowmpc``: MPPI over the FM proposals plus Gaussian samples, first
+action executed, replanned every step) with the constraint measured to keep it near the FM's support
+(``PLANNER_FLAGS``); ``--flowmpc_mode=rerank`` lets the world model pick the best of the 24 FM chunks instead.
 """
 
 from __future__ import annotations
@@ -62,7 +62,10 @@ class DemoSize:
     online_steps: int  # online env transitions
     online_batch: int  # online batch size
     online_envs: int  # parallel envs while collecting online
+    online_eval_freq: int  # evaluate the planner every this many online env steps (-1: never)
+    online_eval_episodes: int  # episodes per online evaluation (seeds 300000+)
     eval_episodes: int  # episodes per evaluated policy
+    ablation_episodes: int  # episodes per ablation variant (first seeds of the same range)
     eval_batch: int  # parallel eval envs
 
 
@@ -71,15 +74,28 @@ FULL = DemoSize(
     fm_n_action_steps=4, fm_inference_steps=10, fm_lr=1e-3, wm_steps=600, wm_batch=64, wm_hidden=256,
     num_q=5, num_samples=128, num_fm_samples=24, iterations=3, num_elites=16, num_workers=1,
     online_warmup=0, online_steps=1500,
-    online_batch=256, online_envs=10, eval_episodes=100, eval_batch=10,
+    online_batch=256, online_envs=10, online_eval_freq=-1, online_eval_episodes=20, eval_episodes=100,
+    ablation_episodes=50, eval_batch=10,
 )
 TOY = DemoSize(
     episodes=2, episode_length=6, fm_steps=2, fm_batch=4, fm_down_dims=(16, 32), fm_horizon=4,
     fm_n_action_steps=2, fm_inference_steps=2, fm_lr=1e-3, wm_steps=2, wm_batch=4, wm_hidden=32,
     num_q=2, num_samples=16, num_fm_samples=4, iterations=1, num_elites=4, num_workers=0,
     online_warmup=2, online_steps=6,
-    online_batch=4, online_envs=2, eval_episodes=2, eval_batch=2,
+    online_batch=4, online_envs=2, online_eval_freq=6, online_eval_episodes=2, eval_episodes=2,
+    ablation_episodes=2, eval_batch=2,
 )
+# The planner settings the demo trains its world model with (stored in the checkpoint's config): the paper's
+# MPPI with residual samples around the FM chunks, a trust region around the FM's own chunk whose radius is
+# the FM proposals' spread (at most 0.2), and a margin gate. Chosen on validation seeds (200000+, 300000+),
+# never on the reported ones (100000+); see the README.
+PLANNER_FLAGS = (
+    "--policy.sampling_init=residual", "--policy.residual_std=0.05", "--policy.trust_radius=0.2",
+    "--policy.trust_scale=1.0", "--policy.anchor_margin=0.5", "--policy.action_selection=best",
+)
+# Seeds: demonstrations seed .. seed + episodes - 1, online collection 10000+, online evaluation 300000+,
+# the reported evaluation 100000+.
+ONLINE_SEED, ONLINE_EVAL_SEED, EVAL_SEED = 10_000, 300_000, 100_000
 
 
 def _cpu_seconds() -> float:
@@ -130,9 +146,13 @@ def run_demo(
     obs_mode: str = "state",
     seed: int = 0,
     quiet: bool = False,
-    flowmpc_mode: str = "rerank",
+    flowmpc_mode: str = "flowmpc",
+    ablations: bool = False,
 ) -> dict:
-    """Run all stages into ``output_dir`` (must be new); returns the evaluation results."""
+    """Run all stages into ``output_dir`` (must be new); returns the evaluation results.
+
+    ``ablations`` also evaluates, on the same seeds, the online checkpoint in ``rerank`` and ``mppi`` mode,
+    without the trust region and gate, and the offline checkpoint (no online data)."""
     import lerobot_flowmpc  # noqa: F401
     from lerobot_flowmpc.datasets.collect import collect_demos
     from lerobot_flowmpc.datasets.common import quiet_writer_logs
@@ -194,7 +214,7 @@ def run_demo(
     planner = [
         f"--policy.num_samples={size.num_samples}", f"--policy.num_fm_samples={size.num_fm_samples}",
         f"--policy.iterations={size.iterations}", f"--policy.num_elites={size.num_elites}",
-        f"--policy.mode={flowmpc_mode}",
+        f"--policy.mode={flowmpc_mode}", *(PLANNER_FLAGS if flowmpc_mode == "flowmpc" else ()),
     ]
     wm_policy = [
         "--policy.type=flowmpc", f"--policy.fm_policy_path={fm_dir / CKPT}",
@@ -213,21 +233,41 @@ def run_demo(
           *_env_args(obs_mode, size), *cam, f"--online_steps={size.online_steps}",
           f"--warmup_updates={size.online_warmup}", f"--batch_size={size.online_batch}",
           f"--n_envs={size.online_envs}",
-          f"--save_freq={size.online_steps}", "--eval_freq=-1",
-          f"--seed={seed + 10_000}", f"--output_dir={online_dir}"], logs / "flowmpc_online.log", quiet)
+          f"--save_freq={size.online_steps}", f"--eval_freq={size.online_eval_freq}",
+          f"--eval_n_episodes={size.online_eval_episodes}", f"--eval_batch_size={size.eval_batch}",
+          f"--eval_seed={ONLINE_EVAL_SEED}", f"--seed={seed + ONLINE_SEED}", f"--output_dir={online_dir}"],
+         logs / "flowmpc_online.log", quiet)
     stage_done("flowmpc_online", t)
 
     _banner(5, n, f"evaluation: FM vs FlowMPC on the same {size.eval_episodes} seeds", t0)
     t = time.perf_counter()
     eval_dir = output_dir / "eval"
-    out = evaluate.main([
-        *_env_args(obs_mode, size), *cam, f"--policy.path={fm_dir / CKPT}", "--label=FM",
-        f"--policy.path={online_dir / CKPT}", "--label=FlowMPC", f"--n_episodes={size.eval_episodes}",
-        f"--batch_size={size.eval_batch}", "--seed=100000", f"--output_dir={eval_dir}",
-    ])
+    variants = [evaluate.Variant("FM", str(fm_dir / CKPT)), evaluate.Variant("FlowMPC", str(online_dir / CKPT))]
+    if flowmpc_mode == "flowmpc":  # the paper's planner and the chunk reranker from the same checkpoint
+        variants.append(evaluate.Variant("FlowMPC rerank", str(online_dir / CKPT), ["--mode=rerank"]))
+    ablation_variants = []
+    if ablations:
+        online, offline = str(online_dir / CKPT), str(wm_dir / CKPT)
+        unconstrained = ["--trust_radius=null", "--trust_scale=null", "--anchor_margin=null"]
+        ablation_variants = [
+            evaluate.Variant("mppi (no FM proposals)", online, ["--mode=mppi", *unconstrained]),
+            evaluate.Variant("no online data", offline),
+            evaluate.Variant("no constraint", online, unconstrained),
+        ]
+    env_cfg = evaluate.parse_env_config([*_env_args(obs_mode, size), *cam])
+    results = evaluate.evaluate_variants(variants, env_cfg, size.eval_episodes, size.eval_batch, EVAL_SEED)
+    if ablation_variants:
+        n_abl = min(size.ablation_episodes, size.eval_episodes)
+        results.update(evaluate.evaluate_variants(ablation_variants, env_cfg, n_abl, size.eval_batch, EVAL_SEED))
+    meta = {"env": evaluate.config_metadata(env_cfg), "n_episodes": size.eval_episodes,
+            "seeds": [EVAL_SEED, EVAL_SEED + size.eval_episodes - 1], "confidence": 0.95, "interval": "wilson"}
+    evaluate.write_outputs(eval_dir, results, None, meta)
+    out = {"results": results, "output_dir": str(eval_dir)}
     stage_done("eval", t)
     for name in ("results.md", "results.json", "comparison.png"):
         shutil.copy2(eval_dir / name, output_dir / name)
+    if (online_dir / "curve.png").is_file():
+        shutil.copy2(online_dir / "curve.png", output_dir / "curve.png")
     total = time.perf_counter() - t0
     summary = {"size": asdict(size), "obs_mode": obs_mode, "seed": seed, "flowmpc_mode": flowmpc_mode,
                "stage_seconds": stage_s,
@@ -276,9 +316,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="override any size field, e.g. --set fm_steps=300 --set fm_batch=32 (see DemoSize)")
     p.add_argument("--seed", type=int, default=0, help="seed of demonstrations and training")
-    p.add_argument("--flowmpc_mode", choices=("rerank", "flowmpc"), default="rerank",
-                   help="FlowMPC planner for collection and evaluation: rerank (world model picks the best FM "
-                   "chunk; default, see README) or flowmpc (the paper's MPPI over FM + Gaussian samples)")
+    p.add_argument("--flowmpc_mode", choices=("flowmpc", "rerank"), default="flowmpc",
+                   help="FlowMPC planner for collection and evaluation: flowmpc (the paper's MPPI over FM + "
+                   "Gaussian samples, with PLANNER_FLAGS) or rerank (the world model picks the best FM chunk)")
     p.add_argument("--quiet", action="store_true",
                    help="do not echo the training CLIs' output (logs/ keeps it)")
     args = p.parse_args(argv)

@@ -8,16 +8,24 @@ from lerobot_flowmpc.eval.metrics import wilson_interval
 
 def test_demo_toy_pipeline(tmp_path, capsys):
     out = tmp_path / "demo"
-    result = run_demo(out, TOY, quiet=True)
+    result = run_demo(out, TOY, quiet=True, ablations=True)
     printed = capsys.readouterr().out
     for stage in range(1, 6):
         assert f"=== [{stage}/5]" in printed  # progress through every stage
-    for name in ("results.md", "results.json", "comparison.png", "summary.json"):
+    for name in ("results.md", "results.json", "comparison.png", "summary.json", "curve.png"):
         assert (out / name).is_file()
     for ckpt in ("fm", "flowmpc_offline", "flowmpc_online"):
         assert (out / ckpt / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
     res = json.loads((out / "results.json").read_text())["results"]
-    assert list(res) == ["FM", "FlowMPC"]
+    assert list(res) == ["FM", "FlowMPC", "FlowMPC rerank", "mppi (no FM proposals)", "no online data",
+                         "no constraint"]
+    assert res["no constraint"]["overrides"] == ["--trust_radius=null", "--trust_scale=null", "--anchor_margin=null"]
+    online_cfg = json.loads((out / "flowmpc_online" / "checkpoints" / "last" / "pretrained_model" /
+                             "config.json").read_text())
+    assert (online_cfg["mode"], online_cfg["trust_scale"], online_cfg["anchor_margin"]) == ("flowmpc", 1.0, 0.5)
+    curve = json.loads((out / "flowmpc_online" / "curve.json").read_text())
+    one_round = TOY.online_envs * TOY.episode_length  # the first collection round passes online_steps
+    assert [p["env_steps"] for p in curve["points"]] == [0, one_round] and curve["fm"] is not None
     fm_seeds = [e["seed"] for e in res["FM"]["episodes"]]
     assert fm_seeds == [e["seed"] for e in res["FlowMPC"]["episodes"]]  # same seeds for both
     assert len(fm_seeds) == TOY.eval_episodes
@@ -26,6 +34,7 @@ def test_demo_toy_pipeline(tmp_path, capsys):
         assert (agg["end"]["ci_low"], agg["end"]["ci_high"]) == wilson_interval(k, TOY.eval_episodes)
     table = (out / "results.md").read_text()
     assert "| FM | 2 |" in table and "| FlowMPC | 2 |" in table and table in printed
+    assert table.startswith("Env seeds 100000-100001") and "| vs FM | paired episodes | metric |" in table
     summary = json.loads((out / "summary.json").read_text())
     stages = {"collect", "fm_train", "flowmpc_offline_train", "flowmpc_online", "eval"}
     assert set(summary["stage_seconds"]) == stages == set(summary["stage_cpu_seconds"])

@@ -109,7 +109,8 @@ def test_online_kill_resume_and_lerobot_eval(tiny, monkeypatch):
 
     # 2) Resume for one more episode: counters and replay continue from the checkpoint.
     target = state["env_steps"] + EPISODE_LENGTH
-    cmd = _train_cmd(tiny, out, "--resume=true", f"--online_steps={target}", "--save_rollouts=true")
+    cmd = _train_cmd(tiny, out, "--resume=true", f"--online_steps={target}", "--save_rollouts=true",
+                     f"--eval_freq={EPISODE_LENGTH}", "--eval_n_episodes=2", "--eval_batch_size=2", "--eval_seed=7")
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=200, env=SUBPROCESS_ENV)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
     assert (f"Resumed from {killed_at}: {state['env_steps']} env steps" in res.stdout)
@@ -119,6 +120,13 @@ def test_online_kill_resume_and_lerobot_eval(tiny, monkeypatch):
     assert _online_state(new_last)["env_steps"] == target
     assert _online_state(new_last)["updates"] == state["updates"] + EPISODE_LENGTH
     assert _replay_meta(new_last)["n_frames"] == meta["n_frames"] + EPISODE_LENGTH
+    # the success curve: FM alone once, then the planner at the resumed step count and after each eval_freq
+    curve = json.loads((out / "curve.json").read_text())
+    assert [pt["env_steps"] for pt in curve["points"]] == [state["env_steps"], target]
+    assert curve["meta"]["seeds"] == [7, 8] and curve["meta"]["n_episodes"] == 2
+    assert curve["fm"]["end"] == 0.0 and curve["fm"]["anytime"] == 0.0  # an untrained FM, 8-step episodes
+    assert (out / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert f"eval @ env_steps {target}" in res.stdout
     # online rollouts written as a LeRobotDataset
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -146,6 +154,9 @@ def test_online_kill_resume_and_lerobot_eval(tiny, monkeypatch):
     assert [r["overrides"] for r in modes["results"].values()] == [["--mode=flowmpc"], ["--mode=mppi"],
                                                                     ["--mode=fm_only"]]
     assert all(r["seeds"] == [3] for r in modes["results"].values())
+    md = (tiny["root"] / "modes" / "results.md").read_text()
+    assert md.startswith("Env seeds 3-3 (1 episodes per policy).")
+    assert "| online:fm_only | 1 | end | 0 | 0 | 0 | 0 | 1 |" in md  # paired against the first variant
 
 
 def test_bad_inputs(tiny, tmp_path):

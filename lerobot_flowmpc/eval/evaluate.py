@@ -251,7 +251,7 @@ def plot_curves(curves: dict[str, list[dict]], png_path: Path) -> None:
     plt.close(fig)
 
 
-def _encode(cfg) -> dict | str:
+def config_metadata(cfg) -> dict | str:
     try:
         return {"type": cfg.type, **draccus.encode(cfg)}
     except Exception:  # noqa: BLE001 - metadata only
@@ -485,7 +485,7 @@ def main(argv: list[str] | None = None) -> dict:
         pairs = zip(ckpts, ckpt_variants, strict=True)
         curves[name] = [{"step": step, **res[v.label]} for (step, _), v in pairs]
     meta = {
-        "env": _encode(env_cfg),
+        "env": config_metadata(env_cfg),
         "n_episodes": args.n_episodes,
         "seeds": [args.seed, args.seed + args.n_episodes - 1],
         "confidence": 0.95,

@@ -154,21 +154,23 @@ def paired_sign_test(a: Sequence[bool], b: Sequence[bool]) -> dict:
 
 
 def paired_table(results: dict[str, dict], baseline: str) -> str:
-    """Markdown table of every other variant against ``baseline`` on the same seeds (paired sign test)."""
-    base = results[baseline]
+    """Markdown table of every other variant against ``baseline`` on the seeds both ran (paired sign test)."""
+    base = {e["seed"]: e for e in results[baseline]["episodes"]}
     lines = [
-        f"| vs {baseline} | metric | difference (points) | only {baseline} | only this | sign-test p |",
-        "|---|---|---:|---:|---:|---:|",
+        f"| vs {baseline} | paired episodes | metric | {baseline} | this | only {baseline} | only this "
+        "| sign-test p |",
+        "|---|---:|---|---:|---:|---:|---:|---:|",
     ]
     for label, res in results.items():
-        if label == baseline or res.get("seeds") != base.get("seeds"):
+        common = [e for e in res["episodes"] if e["seed"] in base] if label != baseline else []
+        if not common:
             continue
         for metric in ("end", "anytime"):
-            ours = [e[metric] for e in res["episodes"]]
-            theirs = [e[metric] for e in base["episodes"]]
+            ours = [e[metric] for e in common]
+            theirs = [base[e["seed"]][metric] for e in common]
             t = paired_sign_test(theirs, ours)
-            diff = 100 * (res[metric]["rate"] - base[metric]["rate"])
             lines.append(
-                f"| {label} | {metric} | {diff:+.1f} | {t['only_a']} | {t['only_b']} | {t['p_value']:.3g} |"
+                f"| {label} | {len(common)} | {metric} | {sum(theirs)} | {sum(ours)} | {t['only_a']} "
+                f"| {t['only_b']} | {t['p_value']:.3g} |"
             )
     return "\n".join(lines) + "\n"

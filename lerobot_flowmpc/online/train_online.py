@@ -56,6 +56,7 @@ from lerobot.utils.random_utils import set_seed
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.eval.evaluate import evaluate_policy
 from lerobot_flowmpc.eval.metrics import aggregate
+from lerobot_flowmpc.online.curve import CURVE_JSON, write_curve
 from lerobot_flowmpc.online.replay import IMAGE_PREFIX, ReplayBuffer, replay_from_dataset
 
 DONE = "next.done"
@@ -112,6 +113,8 @@ class OnlineTrainConfig:
     eval_batch_size: int = 1
     # First seed of evaluation episodes (disjoint from collection seeds by default).
     eval_seed: int = 100_000
+    # Also evaluate the FM policy alone (mode fm_only) once on the same seeds: the curve's reference line.
+    eval_fm_baseline: bool = True
     # Save a checkpoint every this many collected env steps (a final one is always saved).
     save_freq: int = 500
     # Also write the online episodes as a LeRobotDataset in output_dir/online_rollouts at the end.
@@ -430,7 +433,8 @@ def train_online(cfg: OnlineTrainConfig) -> dict:
                     sums[k] = sums.get(k, 0.0) + float(v)
         return {k: v / max(1, n) for k, v in sums.items()}
 
-    def evaluate() -> dict:
+    def evaluate(mode: str | None = None) -> dict:
+        """Evaluate on the fixed eval seeds (FlowMPC: in ``mode`` when given, e.g. fm_only)."""
         nonlocal eval_envs
         if eval_envs is None:
             eval_envs = make_env(cfg.env, n_envs=min(cfg.eval_batch_size, cfg.eval_n_episodes))
@@ -438,12 +442,19 @@ def train_online(cfg: OnlineTrainConfig) -> dict:
         explore = getattr(policy, "explore", None)
         if explore is not None:
             policy.explore = False
+        own_mode = policy.config.mode if mode is not None else None
+        if mode is not None:
+            policy.config.mode = mode
         policy.eval()
-        eps = evaluate_policy(
-            policy, preprocessor, postprocessor, env_pre, env_post, ev, cfg.eval_n_episodes, cfg.eval_seed
-        )
-        if explore is not None:
-            policy.explore = explore
+        try:
+            eps = evaluate_policy(
+                policy, preprocessor, postprocessor, env_pre, env_post, ev, cfg.eval_n_episodes, cfg.eval_seed
+            )
+        finally:
+            if explore is not None:
+                policy.explore = explore
+            if own_mode is not None:
+                policy.config.mode = own_mode
         agg = aggregate(eps)
         return {"eval_end_success": agg["end"]["rate"], "eval_anytime_success": agg["anytime"]["rate"],
                 "eval_end_ci": [agg["end"]["ci_low"], agg["end"]["ci_high"]],
@@ -457,7 +468,31 @@ def train_online(cfg: OnlineTrainConfig) -> dict:
         tqdm.write(f"checkpoint {path} (replay {len(replay)} frames: {replay.n_expert_frames} expert + "
                    f"{replay.n_online_frames} online)")
 
+    curve_path = output_dir / CURVE_JSON
+    curve = json.loads(curve_path.read_text()) if cfg.resume and curve_path.is_file() else {}
+    curve_points: list[dict] = [p for p in curve.get("points", []) if p["env_steps"] <= counters["env_steps"]]
+    fm_level: dict | None = curve.get("fm")
+    curve_meta = {"label": f"FlowMPC ({getattr(policy.config, 'mode', policy.config.type)})",
+                  "n_episodes": cfg.eval_n_episodes,
+                  "seeds": [cfg.eval_seed, cfg.eval_seed + cfg.eval_n_episodes - 1]}
+
+    def add_curve_point(ev: dict) -> None:
+        curve_points.append({"env_steps": counters["env_steps"], "updates": counters["updates"],
+                             "end": ev["eval_end_success"], "anytime": ev["eval_anytime_success"],
+                             "end_ci": ev["eval_end_ci"], "anytime_ci": ev["eval_anytime_ci"]})
+        write_curve(output_dir, curve_points, fm_level, curve_meta)
+
     try:
+        if (cfg.eval_freq >= 0 and cfg.eval_fm_baseline and fm_level is None
+                and getattr(policy.config, "mode", None) not in (None, "fm_only")):
+            ev = evaluate(mode="fm_only")
+            fm_level = {"end": ev["eval_end_success"], "anytime": ev["eval_anytime_success"],
+                        "end_ci": ev["eval_end_ci"], "anytime_ci": ev["eval_anytime_ci"]}
+            tqdm.write(_fmt_row({"FM alone on the eval seeds": "", "end": fm_level["end"],
+                                 "anytime": fm_level["anytime"]}))
+            write_curve(output_dir, curve_points, fm_level, curve_meta)
+        if cfg.eval_freq > 0 and not curve_points:
+            add_curve_point(evaluate())  # the planner before any online data: the curve's first point
         if counters["updates"] == 0 and cfg.warmup_updates > 0:
             tqdm.write(f"warm-up: {cfg.warmup_updates} updates on the preloaded replay")
             metrics = do_updates(cfg.warmup_updates)
@@ -500,6 +535,7 @@ def train_online(cfg: OnlineTrainConfig) -> dict:
             done = counters["env_steps"] >= cfg.online_steps
             if _crossed(counters["env_steps"], prev_steps, cfg.eval_freq) or (done and cfg.eval_freq >= 0):
                 last_eval = evaluate()
+                add_curve_point(last_eval)
                 tqdm.write(_fmt_row({"eval @ env_steps": counters["env_steps"], **{
                     k: v for k, v in last_eval.items() if not isinstance(v, list)}}))
                 if wandb_logger is not None:

@@ -143,6 +143,9 @@ class FlowMPCConfig(PreTrainedConfig):
     # Trust region (mode flowmpc): every candidate stays within +-trust_radius (normalized actions) of the
     # FM policy's own chunk, executed as the FM executes it; 0 = the FM policy exactly, null = off.
     trust_radius: float | None = None
+    # Trust region from the FM's own uncertainty: radius = trust_scale * std of the K_pi proposals per step
+    # and coordinate (capped by trust_radius when set); null = off.
+    trust_scale: float | None = None
     # Keep the FM's own action unless the planned sequence's J beats the FM plan's J by this margin
     # (mode flowmpc; a conservative improvement step; null = off).
     anchor_margin: float | None = None
@@ -193,6 +196,7 @@ class FlowMPCConfig(PreTrainedConfig):
             (self.residual_std >= 0.0, "residual_std must be >= 0"),
             (self.uncertainty_coef >= 0.0, "uncertainty_coef must be >= 0"),
             (self.trust_radius is None or self.trust_radius >= 0.0, "trust_radius must be >= 0 or null (off)"),
+            (self.trust_scale is None or self.trust_scale >= 0.0, "trust_scale must be >= 0 or null (off)"),
             (self.anchor_margin is None or self.anchor_margin >= 0.0, "anchor_margin must be >= 0 or null (off)"),
             (self.state_clip >= 0.0, "state_clip must be >= 0 (0 disables clipping)"),
             (self.explore_std >= 0.0, "explore_std must be >= 0"),
@@ -220,7 +224,7 @@ class FlowMPCConfig(PreTrainedConfig):
             f"action_selection={self.action_selection!r}, sampling_init={self.sampling_init!r}, "
             f"value_form={self.value_form!r}, residual_std={self.residual_std}, "
             f"uncertainty_coef={self.uncertainty_coef}, trust_radius={self.trust_radius}, "
-            f"anchor_margin={self.anchor_margin}, "
+            f"trust_scale={self.trust_scale}, anchor_margin={self.anchor_margin}, "
             f"state_clip={self.state_clip}, explore_std={self.explore_std}, "
             f"rerank_horizon={self.rerank_horizon}, "
             f"horizon={self.horizon}, hidden_dim={self.hidden_dim}, num_layers={self.num_layers}, "
@@ -282,6 +286,7 @@ class FlowMPCConfig(PreTrainedConfig):
             uncertainty_coef=self.uncertainty_coef,
             residual_std=self.residual_std,
             trust_radius=self.trust_radius,
+            trust_scale=self.trust_scale,
             anchor_margin=self.anchor_margin,
             # Predicted states are clipped like the real ones (state model; SimNorm latents are bounded).
             state_clip=self.state_clip if self.world_model == "state" else 0.0,

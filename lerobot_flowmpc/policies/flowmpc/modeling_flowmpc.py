@@ -246,7 +246,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
             proposals = self.fm.sample_action_chunks(
                 hist, k_pi, generator=gen, z_viz=hist_z
             )  # (B, K_pi, Hf, A)
-            anchored = self.config.trust_radius is not None or self.config.anchor_margin is not None
+            cfg = self.config
+            anchored = any(v is not None for v in (cfg.trust_radius, cfg.trust_scale, cfg.anchor_margin))
             if anchored and self.config.mode == "flowmpc":
                 proposals = self._with_anchor(proposals)
         if self.config.mode == "rerank":

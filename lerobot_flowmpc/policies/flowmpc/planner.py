@@ -23,6 +23,9 @@ Choices (documented here, as the paper leaves them open):
 - ``trust_radius`` r (a policy constraint, as SAILOR's clipped residual around the base policy's plan):
   proposals[:, 0] is the anchor, the FM chunk the FM policy itself would execute now, and every candidate
   is clamped to [anchor - r, anchor + r]; r = 0 gives exactly the FM policy, None turns the constraint off.
+  ``trust_scale`` k makes the region the FM's own uncertainty: r = k * std over the proposals, per step and
+  action coordinate (capped by ``trust_radius`` when both are set), so the planner may move where the FM
+  proposals disagree and follows the FM where they agree (e.g. holding still at the goal).
   ``anchor_margin`` m gates the deviation (a conservative improvement step): the planner executes the
   anchor's action unless its chosen sequence scores at least m above the anchor's J.
 - MPPI update: softmax(temperature * (J_elite - max J)) weights over the ``num_elites`` best samples;
@@ -83,6 +86,7 @@ class PlannerConfig:
     residual_std: float = 0.1  # std of the residual samples around FM chunks (sampling_init="residual")
     state_clip: float = 0.0  # predicted model states clipped to [-c, c] in the rollout (0: off)
     trust_radius: float | None = None  # candidates within +-r of the anchor proposals[:, 0] (None: off)
+    trust_scale: float | None = None  # region radius = k * std of the proposals (None: fixed trust_radius)
     anchor_margin: float | None = None  # keep the anchor's action unless J beats the anchor's by m (None: off)
 
 
@@ -106,6 +110,8 @@ def check_planner_config(cfg: PlannerConfig) -> None:
         raise ValueError(f"num_elites={cfg.num_elites} exceeds num_samples={cfg.num_samples}")
     if cfg.anchor_margin is not None and cfg.anchor_margin < 0:
         raise ValueError(f"anchor_margin must be >= 0 or None (off), got {cfg.anchor_margin}")
+    if cfg.trust_scale is not None and cfg.trust_scale < 0:
+        raise ValueError(f"trust_scale must be >= 0 or None (off), got {cfg.trust_scale}")
     if cfg.trust_radius is not None and cfg.trust_radius < 0:
         raise ValueError(f"trust_radius must be >= 0 or None (off), got {cfg.trust_radius}")
     if cfg.uncertainty_coef < 0 or cfg.residual_std < 0 or cfg.state_clip < 0:
@@ -217,9 +223,13 @@ def plan(
     std = torch.full_like(mean, cfg.max_std)  # (B, L, A)
     fixed = None if proposals is None else proposals[:, :, :length].clamp(-1.0, 1.0)  # (B, K_pi, L, A)
     low, high = -1.0, 1.0  # action bounds, narrowed to the trust region around the anchor
-    if cfg.trust_radius is not None and fixed is not None:
+    if (cfg.trust_radius is not None or cfg.trust_scale is not None) and fixed is not None:
         anchor = fixed[:, :1]  # (B, 1, L, A): the FM policy's own plan
-        low, high = (anchor - cfg.trust_radius).clamp_min(-1.0), (anchor + cfg.trust_radius).clamp_max(1.0)
+        radius = torch.full_like(anchor, torch.inf if cfg.trust_radius is None else cfg.trust_radius)
+        if cfg.trust_scale is not None:
+            spread = fixed.std(1, keepdim=True) if k_pi > 1 else torch.zeros_like(anchor)  # (B, 1, L, A)
+            radius = torch.minimum(radius, cfg.trust_scale * spread)
+        low, high = (anchor - radius).clamp_min(-1.0), (anchor + radius).clamp_max(1.0)  # (B, 1, L, A)
         fixed = torch.minimum(torch.maximum(fixed, low), high)  # (B, K_pi, L, A)
 
     def mppi_update(actions: Tensor, value: Tensor, n_elites: int) -> tuple[Tensor, ...]:

@@ -1,0 +1,60 @@
+"""Success against online env steps (the paper's success curves): ``curve.json`` + ``curve.png``.
+
+``flowmpc-train-online`` appends one point per periodic evaluation and rewrites both files each time (via a
+temporary file and a rename, so a kill never leaves a half-written file). The FM policy's level on the
+same evaluation seeds is drawn as horizontal lines.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+CURVE_JSON = "curve.json"
+CURVE_PNG = "curve.png"
+
+
+def _replace_atomically(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_curve(output_dir: Path, points: list[dict], fm_level: dict | None, meta: dict) -> None:
+    """points: ``[{"env_steps", "end", "anytime", "end_ci", "anytime_ci"}]``; fm_level: ``{"end",
+    "anytime", ...}`` of the FM alone on the same seeds (or None)."""
+    output_dir = Path(output_dir)
+    payload = {"meta": meta, "fm": fm_level, "points": points}
+    _replace_atomically(output_dir / CURVE_JSON, lambda p: p.write_text(json.dumps(payload, indent=2)))
+    if points:
+        _replace_atomically(output_dir / CURVE_PNG, lambda p: _plot(points, fm_level, meta, p))
+
+
+def _plot(points: list[dict], fm_level: dict | None, meta: dict, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.0, 3.8))
+    steps = [p["env_steps"] for p in points]
+    for metric, style in (("end", "-"), ("anytime", "--")):
+        line = ax.plot(steps, [100 * p[metric] for p in points], style, marker="o",
+                       label=f"{meta.get('label', 'planner')} {metric}")[0]
+        ax.fill_between(steps, [100 * p[f"{metric}_ci"][0] for p in points],
+                        [100 * p[f"{metric}_ci"][1] for p in points], color=line.get_color(), alpha=0.15)
+        if fm_level is not None:
+            ax.axhline(100 * fm_level[metric], color="gray", linestyle=style, linewidth=1,
+                       label=f"FM alone {metric}")
+    ax.set_xlabel("online env steps")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8)
+    ax.set_title(f"Success vs online env steps ({meta.get('n_episodes')} episodes, 95% Wilson CIs)")
+    fig.tight_layout()
+    fig.savefig(png, format="png", dpi=120)
+    plt.close(fig)
