@@ -305,3 +305,20 @@ def test_anchor_margin_deviates_only_for_a_clear_gain():
                             action_selection="best")
         action, _ = plan(wm, torch.zeros(1, 2), proposals, None, cfg, torch.Generator().manual_seed(0))
         torch.testing.assert_close(action, expected, atol=1e-7, rtol=0)
+
+
+def test_trust_scale_follows_the_fm_where_its_proposals_agree():
+    # Coordinate 0: proposals agree (std 0) -> the anchor's value exactly; coordinate 1: they disagree
+    # (values 0 and 0.5, std 0.25 * sqrt(4/3)) -> MPPI may move within k * std towards the optimum +1.
+    wm = QuadraticToy(torch.ones(1, 1, 2))
+    proposals = torch.tensor([[[[0.2, 0.0]], [[0.2, 0.5]], [[0.2, 0.0]], [[0.2, 0.5]]]])  # (1, 4, 1, 2)
+    spread = proposals[0, :, 0, 1].std().item()
+    cfg = PlannerConfig(horizon=0, num_samples=64, num_elites=8, iterations=3, trust_scale=1.0,
+                        action_selection="best")
+    action, _ = plan(wm, torch.zeros(1, 2), proposals, None, cfg, torch.Generator().manual_seed(0))
+    assert action[0, 0].item() == pytest.approx(0.2, abs=1e-7)
+    assert action[0, 1].item() == pytest.approx(spread, abs=1e-6)  # the region's edge nearest +1
+    capped = PlannerConfig(horizon=0, num_samples=64, num_elites=8, iterations=3, trust_scale=1.0,
+                           trust_radius=0.1, action_selection="best")
+    action, _ = plan(wm, torch.zeros(1, 2), proposals, None, capped, torch.Generator().manual_seed(0))
+    assert action[0, 1].item() == pytest.approx(0.1, abs=1e-6)  # trust_radius caps the scaled radius
