@@ -173,3 +173,23 @@ def test_bad_inputs(tiny, tmp_path):
         draccus.parse(OnlineTrainConfig, args=[*args, "--expert_fraction=1.5"])
     assert "expert_fraction must be in [0, 1] or null, got 1.5" in str(err.value.__cause__)
     assert not (tmp_path / "none").exists()  # nothing written on bad input
+
+
+def test_env_must_match_the_recorded_dataset(tiny, tmp_path):
+    import shutil
+
+    import draccus
+
+    from lerobot_flowmpc.datasets.common import env_metadata, write_env_metadata
+    from lerobot_flowmpc.online.train_online import OnlineTrainConfig, train_online
+    from online_fixtures import env_config
+
+    root = tmp_path / "ds"
+    shutil.copytree(tiny["ds"].root, root)
+    write_env_metadata(root, env_metadata(env_config(), source="collect"))  # recorded with sparse reward
+    args = [f"--dataset.root={root}" if a.startswith("--dataset.root") else a
+            for a in _train_cmd(tiny, tmp_path / "run")[3:]]
+    cfg = draccus.parse(OnlineTrainConfig, args=[*args, "--env.reward_mode=dense"])
+    with pytest.raises(SystemExit, match="reward_mode: dataset 'sparse' vs env 'dense'"):
+        train_online(cfg)
+    assert not (tmp_path / "run").exists()  # stopped before anything was written

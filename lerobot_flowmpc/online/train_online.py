@@ -53,6 +53,7 @@ from lerobot.utils.constants import (
 )
 from lerobot.utils.random_utils import set_seed
 
+from lerobot_flowmpc.datasets import ENV_META_FILE, check_env_matches
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.eval.evaluate import evaluate_policy
 from lerobot_flowmpc.eval.metrics import aggregate
@@ -336,6 +337,11 @@ def train_online(cfg: OnlineTrainConfig) -> dict:
     torch.set_num_threads(max(1, torch.get_num_threads()))
 
     dataset = LeRobotDataset(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision)
+    if isinstance(cfg.env, ManiSkillEnvConfig) and (Path(dataset.root) / ENV_META_FILE).is_file():
+        try:  # the replay mixes expert and online frames: both must come from the same env settings
+            check_env_matches(dataset.meta, cfg.env)
+        except ValueError as e:
+            raise SystemExit(f"--dataset and --env disagree: {e}") from None
     keys = _replay_keys(cfg.policy, dataset.meta.features)
     policy = make_policy(cfg=cfg.policy, ds_meta=dataset.meta)
     _check_env_matches(policy.config, cfg.env)
