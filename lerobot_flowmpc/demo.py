@@ -151,8 +151,10 @@ def run_demo(
 ) -> dict:
     """Run all stages into ``output_dir`` (must be new); returns the evaluation results.
 
-    ``ablations`` also evaluates, on the same seeds, the online checkpoint in ``rerank`` and ``mppi`` mode,
-    without the trust region and gate, and the offline checkpoint (no online data)."""
+    With ``flowmpc_mode="flowmpc"`` the online checkpoint is also evaluated in ``rerank`` mode. ``ablations``
+    adds, on the first ``size.ablation_episodes`` of the same seeds: ``mppi`` (no FM proposals, no
+    constraint), the offline checkpoint (no online data) and the online one without the trust region and
+    gate (no constraint)."""
     import lerobot_flowmpc  # noqa: F401
     from lerobot_flowmpc.datasets.collect import collect_demos
     from lerobot_flowmpc.datasets.common import quiet_writer_logs
@@ -319,6 +321,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--flowmpc_mode", choices=("flowmpc", "rerank"), default="flowmpc",
                    help="FlowMPC planner for collection and evaluation: flowmpc (the paper's MPPI over FM + "
                    "Gaussian samples, with PLANNER_FLAGS) or rerank (the world model picks the best FM chunk)")
+    p.add_argument("--ablations", action="store_true",
+                   help="also evaluate mppi (no FM proposals), the offline world model and the planner without "
+                   "its constraint, on the first ablation_episodes seeds")
     p.add_argument("--quiet", action="store_true",
                    help="do not echo the training CLIs' output (logs/ keeps it)")
     args = p.parse_args(argv)
@@ -332,7 +337,7 @@ def main(argv: list[str] | None = None) -> None:
     size = apply_overrides(size, args.overrides)
     output_dir = args.output_dir or Path("outputs/demo") / time.strftime("%Y-%m-%d_%H-%M-%S")
     run_demo(output_dir, size, obs_mode=args.obs_mode, seed=args.seed, quiet=args.quiet,
-             flowmpc_mode=args.flowmpc_mode)
+             flowmpc_mode=args.flowmpc_mode, ablations=args.ablations)
 
 
 if __name__ == "__main__":

@@ -155,7 +155,7 @@ def test_online_kill_resume_and_lerobot_eval(tiny, monkeypatch):
                                                                     ["--mode=fm_only"]]
     assert all(r["seeds"] == [3] for r in modes["results"].values())
     md = (tiny["root"] / "modes" / "results.md").read_text()
-    assert md.startswith("Env seeds 3-3 (1 episodes per policy).")
+    assert md.startswith("Env seeds 3-3 (up to 1 episodes per policy")
     assert "| online:fm_only | 1 | end | 0 | 0 | 0 | 0 | 1 |" in md  # paired against the first variant
 
 

@@ -322,3 +322,31 @@ def test_trust_scale_follows_the_fm_where_its_proposals_agree():
                            trust_radius=0.1, action_selection="best")
     action, _ = plan(wm, torch.zeros(1, 2), proposals, None, capped, torch.Generator().manual_seed(0))
     assert action[0, 1].item() == pytest.approx(0.1, abs=1e-6)  # trust_radius caps the scaled radius
+
+
+@pytest.mark.parametrize("selection", ["sample_elite", "mean"])
+def test_anchor_margin_judges_the_executed_sequence(selection):
+    # Two candidates only: the anchor and a better one 0.0498 above it. Every selection executes one of
+    # them (mean: temperature so high that the mean is the better one), so the gate decides exactly.
+    goal = torch.tensor([[0.4, -0.2]])
+    wm = QuadraticToy(goal[:, None])
+    proposals = torch.cat([torch.zeros(1, 1, 1, 2), goal[:, None, None]], 1)  # (1, 2, 1, 2)
+    gain = 0.5 - torch.sigmoid(torch.tensor(-0.2)).item()
+    for margin, expected in ((gain - 1e-3, goal), (gain + 1e-3, torch.zeros(1, 2))):
+        cfg = PlannerConfig(horizon=0, num_samples=2, num_elites=2, iterations=1, anchor_margin=margin,
+                            temperature=1e6, action_selection=selection)
+        action, _ = plan(wm, torch.zeros(1, 2), proposals, None, cfg, torch.Generator().manual_seed(0))
+        torch.testing.assert_close(action, expected, atol=1e-6, rtol=0)
+
+
+class NaNToy(QuadraticToy):
+    def reward(self, z, a):
+        return torch.full(z.shape[:-1], float("nan"))
+
+
+def test_anchor_margin_keeps_the_fm_action_when_scores_are_nan():
+    wm = NaNToy(torch.zeros(2))
+    proposals = torch.tensor([[[[0.3, 0.1]], [[0.9, 0.9]]]])  # (1, 2, 1, 2); anchor first
+    cfg = PlannerConfig(horizon=0, num_samples=8, num_elites=2, anchor_margin=0.0, action_selection="best")
+    action, _ = plan(wm, torch.zeros(1, 2), proposals, None, cfg, torch.Generator().manual_seed(0))
+    assert torch.equal(action, proposals[:, 0, 0])

@@ -274,7 +274,8 @@ def write_outputs(
     tmp.chmod(0o755)
     try:
         seeds = meta.get("seeds")
-        md = [f"Env seeds {seeds[0]}-{seeds[1]} ({meta.get('n_episodes')} episodes per policy).\n"] if seeds else []
+        md = [f"Env seeds {seeds[0]}-{seeds[1]} (up to {meta.get('n_episodes')} episodes per policy: see "
+              "the episodes column).\n"] if seeds else []
         if results:
             md.append(markdown_table(results))
             if len(results) > 1:

@@ -266,7 +266,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
 
     def _with_anchor(self, proposals: Tensor) -> Tensor:
         """Put the FM policy's own plan first: its current chunk, advanced by the actions already executed and
-        resampled (from the fresh proposals) every n_action_steps, exactly as the FM executes its chunks."""
+        resampled (from the fresh proposals) every n_action_steps, as the FM executes its chunks (its first
+        action is exactly the FM's; planned steps past the executed part use the rest of the same chunk)."""
         n_exec = self.fm_config.n_action_steps
         if self._anchor is None or self._anchor_step >= n_exec or self._anchor.shape[0] != proposals.shape[0]:
             self._anchor, self._anchor_step = proposals[:, 0], 0  # (B, Hf, A): a fresh FM chunk

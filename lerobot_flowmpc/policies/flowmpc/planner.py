@@ -27,7 +27,8 @@ Choices (documented here, as the paper leaves them open):
   action coordinate (capped by ``trust_radius`` when both are set), so the planner may move where the FM
   proposals disagree and follows the FM where they agree (e.g. holding still at the goal).
   ``anchor_margin`` m gates the deviation (a conservative improvement step): the planner executes the
-  anchor's action unless its chosen sequence scores at least m above the anchor's J.
+  anchor's action unless the sequence it would execute (the chosen elite, or the MPPI mean) scores at least
+  m above the anchor's J; a NaN score keeps the anchor.
 - MPPI update: softmax(temperature * (J_elite - max J)) weights over the ``num_elites`` best samples;
   std clamped to [min_std, max_std].
 - ``rank_proposals`` (the policy's ``mode="rerank"``) scores whole FM chunks and returns the best one, for
@@ -233,7 +234,8 @@ def plan(
         fixed = torch.minimum(torch.maximum(fixed, low), high)  # (B, K_pi, L, A)
 
     def mppi_update(actions: Tensor, value: Tensor, n_elites: int) -> tuple[Tensor, ...]:
-        """Elites of (B, N, L, A) by value (B, N) -> (elite actions sorted best first, weights, mean, std)."""
+        """Elites of (B, N, L, A) by value (B, N) -> (elite actions sorted best first, their J, weights,
+        mean, std)."""
         value = torch.nan_to_num(value, nan=-torch.inf)
         elite_value, elite_idx = value.topk(n_elites, dim=1)  # (B, E), best first
         idx = elite_idx[:, :, None, None].expand(-1, -1, length, a_dim)  # (B, E, L, A)
@@ -242,11 +244,11 @@ def plan(
         score = score / score.sum(1, keepdim=True)
         new_mean = (score[:, :, None, None] * elites).sum(1)  # (B, L, A)
         var = (score[:, :, None, None] * (elites - new_mean.unsqueeze(1)).pow(2)).sum(1)  # (B, L, A)
-        return elites, score, new_mean, var.sqrt().clamp(cfg.min_std, cfg.max_std)
+        return elites, elite_value, score, new_mean, var.sqrt().clamp(cfg.min_std, cfg.max_std)
 
     if cfg.sampling_init == "proposals" and fixed is not None:
         value = evaluate_trajectories(world_model, z[:, :k_pi], fixed, cfg)  # (B, K_pi)
-        elite_actions, score, mean, std = mppi_update(fixed, value, min(cfg.num_elites, k_pi))
+        elite_actions, elite_value, score, mean, std = mppi_update(fixed, value, min(cfg.num_elites, k_pi))
     centres = fixed  # residual sampling: around the FM chunks first, then around the elites
     n_gauss = cfg.num_samples - k_pi
     for _ in range(cfg.iterations):
@@ -262,21 +264,24 @@ def plan(
                          else gauss.clamp(low, high))
         actions = torch.cat(parts, 1)  # (B, K, L, A)
         value = evaluate_trajectories(world_model, z, actions, cfg)  # (B, K)
-        elite_actions, score, mean, std = mppi_update(actions, value, cfg.num_elites)
+        elite_actions, elite_value, score, mean, std = mppi_update(actions, value, cfg.num_elites)
         centres = elite_actions
 
     anchor_value = value[:, 0] if fixed is not None else None  # (B,) J of the FM's own plan
     rows = torch.arange(b, device=x.device)
+    gated = cfg.anchor_margin is not None and anchor_value is not None
     if cfg.action_selection == "sample_elite":
-        action = elite_actions[rows, _categorical(score, generator), 0]  # (B, A)
+        pick = _categorical(score, generator)  # (B,)
+        action, chosen_value = elite_actions[rows, pick, 0], elite_value[rows, pick]  # (B, A), (B,)
     elif cfg.action_selection == "best":
-        action = elite_actions[:, 0, 0]  # (B, A): the highest J of the last iteration
+        action, chosen_value = elite_actions[:, 0, 0], elite_value[:, 0]  # the highest J of the last iteration
     else:
         action = mean[:, 0]  # (B, A)
-    if cfg.anchor_margin is not None and anchor_value is not None:
-        gain = torch.nan_to_num(value, nan=-torch.inf).max(1).values - anchor_value  # (B,)
-        keep = gain < cfg.anchor_margin  # (B,) not confidently better than the FM's own plan
-        action = torch.where(keep[:, None], fixed[:, 0, 0], action)  # (B, A)
+        chosen_value = evaluate_trajectories(world_model, z[:, :1], mean[:, None], cfg)[:, 0] if gated else None
+    if gated:
+        # Deviate only for a clear predicted gain of the executed sequence; NaN keeps the FM's action.
+        deviate = (chosen_value - anchor_value) >= cfg.anchor_margin  # (B,)
+        action = torch.where(deviate[:, None], action, fixed[:, 0, 0])  # (B, A)
     if explore:
         noise_std = torch.full_like(std[:, 0], cfg.residual_std) if residual else std[:, 0]  # (B, A)
         action = action + noise_std * _randn((a_dim,), generator, x)
