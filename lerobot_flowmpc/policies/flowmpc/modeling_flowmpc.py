@@ -246,9 +246,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
             proposals = self.fm.sample_action_chunks(
                 hist, k_pi, generator=gen, z_viz=hist_z
             )  # (B, K_pi, Hf, A)
-            cfg = self.config
-            anchored = any(v is not None for v in (cfg.trust_radius, cfg.trust_scale, cfg.anchor_margin))
-            if anchored and self.config.mode == "flowmpc":
+            constraint = (self.config.trust_radius, self.config.trust_scale, self.config.anchor_margin)
+            if self.config.mode == "flowmpc" and any(v is not None for v in constraint):
                 proposals = self._with_anchor(proposals)
         if self.config.mode == "rerank":
             n_exec = self.fm_config.n_action_steps

@@ -231,7 +231,7 @@ def plan(
             spread = fixed.std(1, keepdim=True) if k_pi > 1 else torch.zeros_like(anchor)  # (B, 1, L, A)
             radius = torch.minimum(radius, cfg.trust_scale * spread)
         low, high = (anchor - radius).clamp_min(-1.0), (anchor + radius).clamp_max(1.0)  # (B, 1, L, A)
-        fixed = torch.minimum(torch.maximum(fixed, low), high)  # (B, K_pi, L, A)
+        fixed = fixed.clamp(low, high)  # (B, K_pi, L, A)
 
     def mppi_update(actions: Tensor, value: Tensor, n_elites: int) -> tuple[Tensor, ...]:
         """Elites of (B, N, L, A) by value (B, N) -> (elite actions sorted best first, their J, weights,
@@ -260,8 +260,7 @@ def plan(
                 gauss = centres[:, pick] + cfg.residual_std * eps  # (B, K-K_pi, L, A)
             else:
                 gauss = mean.unsqueeze(1) + std.unsqueeze(1) * eps  # (B, K-K_pi, L, A)
-            parts.append(torch.minimum(torch.maximum(gauss, low), high) if torch.is_tensor(low)
-                         else gauss.clamp(low, high))
+            parts.append(gauss.clamp(low, high))  # action bounds or the trust region
         actions = torch.cat(parts, 1)  # (B, K, L, A)
         value = evaluate_trajectories(world_model, z, actions, cfg)  # (B, K)
         elite_actions, elite_value, score, mean, std = mppi_update(actions, value, cfg.num_elites)
@@ -286,5 +285,5 @@ def plan(
         noise_std = torch.full_like(std[:, 0], cfg.residual_std) if residual else std[:, 0]  # (B, A)
         action = action + noise_std * _randn((a_dim,), generator, x)
     if torch.is_tensor(low):
-        action = torch.minimum(torch.maximum(action, low[:, 0, 0]), high[:, 0, 0])  # (B, A)
+        action = action.clamp(low[:, 0, 0], high[:, 0, 0])  # (B, A): exploration stays in the region
     return action.clamp(-1.0, 1.0), mean
