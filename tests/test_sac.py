@@ -302,7 +302,7 @@ def test_failed_checkpoint_write_keeps_previous(trained_run: Path, tmp_path: Pat
     def boom(*args, **kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr(sac, "save_file", boom)
+    monkeypatch.setattr(sac.checkpoint, "save_file", boom)
     with pytest.raises(OSError, match="disk full"):
         sac.save_checkpoint(last, expert.agent, expert.env_info, {"env_steps": 1}, None, None)
     assert (last / sac.MODEL_FILE).read_bytes() == before
