@@ -17,12 +17,12 @@ from lerobot_flowmpc.experts import sac
 from lerobot_flowmpc.experts.sac import (
     CriticEnsemble,
     EnsembleLinear,
-    ReplayBuffer,
     RunningMeanStd,
     SACAgent,
     SACConfig,
     SACExpert,
     TanhGaussianActor,
+    TransitionBuffer,
     train,
 )
 
@@ -112,7 +112,7 @@ def test_running_mean_std_matches_numpy():
 
 
 def test_replay_buffer_wraps_and_round_trips():
-    buf = ReplayBuffer(5, 2, 1, torch.device("cpu"))
+    buf = TransitionBuffer(5, 2, 1, torch.device("cpu"))
     for start in (0, 3, 6):  # 9 transitions into capacity 5: keeps 4..8
         n = 3
         v = torch.arange(start, start + n, dtype=torch.float32)
@@ -121,7 +121,7 @@ def test_replay_buffer_wraps_and_round_trips():
     assert buf.size == 5
     st = buf.state_tensors()
     assert st["replay.reward"].tolist() == [4.0, 5.0, 6.0, 7.0, 8.0]  # oldest first
-    other = ReplayBuffer(5, 2, 1, torch.device("cpu"))
+    other = TransitionBuffer(5, 2, 1, torch.device("cpu"))
     other.load_state_tensors(st)
     assert other.size == 5 and other.pos == 0
     assert sorted(other.data["reward"].tolist()) == [4.0, 5.0, 6.0, 7.0, 8.0]
@@ -207,7 +207,7 @@ def test_expert_load_shapes_bounds_determinism(trained_run: Path):
 
 def test_expert_acts_on_real_maniskill_state(trained_run: Path):
     expert = SACExpert.load(trained_run / "checkpoints" / "last")
-    env = sac.make_maniskill_env("PickCube-v1", "pd_ee_delta_pos", "normalized_dense", "cpu", 1)
+    env = sac.make_sac_state_env("PickCube-v1", "pd_ee_delta_pos", "normalized_dense", "cpu", 1)
     try:
         obs, _ = env.reset(seed=0)
         action = expert.act(obs.numpy())
@@ -226,7 +226,7 @@ def test_expert_runs_inside_lerobot_maniskill_env_with_privileged_state(trained_
     cfg = ManiSkillEnvConfig(task="PickCube-v1", obs_mode="rgb", privileged_state=True, render=False,
                              camera_width=64, camera_height=64)
     lr_env = ManiSkillLeRobotEnv(cfg)
-    ms_env = sac.make_maniskill_env("PickCube-v1", "pd_ee_delta_pos", "normalized_dense", "cpu", 1)
+    ms_env = sac.make_sac_state_env("PickCube-v1", "pd_ee_delta_pos", "normalized_dense", "cpu", 1)
     try:
         obs, _ = lr_env.reset(seed=11)
         state, _ = ms_env.reset(seed=11)

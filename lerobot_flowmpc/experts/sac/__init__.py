@@ -13,7 +13,7 @@ One concern per module:
 """
 
 from .agent import SACAgent
-from .buffer import ReplayBuffer
+from .buffer import TransitionBuffer
 from .checkpoint import (
     CHECKPOINT_FORMAT,
     META_FILE,
@@ -23,7 +23,7 @@ from .checkpoint import (
     save_checkpoint,
 )
 from .config import IDENTITY_FIELDS, SACConfig
-from .env import StateVecEnv, make_maniskill_env
+from .env import StateVecEnv, make_sac_state_env
 from .evaluation import evaluate
 from .expert import SACExpert
 from .networks import CriticEnsemble, EnsembleLayerNorm, EnsembleLinear, RunningMeanStd, TanhGaussianActor
@@ -38,15 +38,15 @@ __all__ = [
     "CriticEnsemble",
     "EnsembleLayerNorm",
     "EnsembleLinear",
-    "ReplayBuffer",
     "RunningMeanStd",
     "SACAgent",
     "SACConfig",
     "SACExpert",
     "StateVecEnv",
     "TanhGaussianActor",
+    "TransitionBuffer",
     "evaluate",
-    "make_maniskill_env",
+    "make_sac_state_env",
     "read_checkpoint_meta",
     "save_checkpoint",
     "train",

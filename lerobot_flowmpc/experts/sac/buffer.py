@@ -6,8 +6,9 @@ import torch
 from torch import Tensor
 
 
-class ReplayBuffer:
-    """Circular buffer of transitions (obs, action, reward, next_obs, stop_bootstrap) as torch tensors."""
+class TransitionBuffer:
+    """Circular buffer of SAC transitions (obs, action, reward, next_obs, stop_bootstrap) as torch tensors on
+    the training device (the online FlowMPC replay of whole episodes is `online.replay.ReplayBuffer`)."""
 
     def __init__(self, capacity: int, obs_dim: int, action_dim: int, device: torch.device):
         self.capacity = capacity

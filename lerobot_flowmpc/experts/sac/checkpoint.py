@@ -20,7 +20,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from .agent import SACAgent
-from .buffer import ReplayBuffer
+from .buffer import TransitionBuffer
 from .config import SACConfig, config_to_json
 
 CHECKPOINT_FORMAT = "lerobot_flowmpc.sac/1"
@@ -49,7 +49,7 @@ def _atomic_write_dir(final: Path, write: Callable[[Path], None]) -> None:
 
 
 def save_checkpoint(path: Path, agent: SACAgent, env_info: dict[str, Any], counters: dict[str, Any],
-                    buffer: ReplayBuffer | None, generator: torch.Generator | None) -> None:
+                    buffer: TransitionBuffer | None, generator: torch.Generator | None) -> None:
     """Write model + training state + json metadata into folder `path` atomically."""
 
     def write(tmp: Path) -> None:

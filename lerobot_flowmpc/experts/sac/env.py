@@ -18,8 +18,9 @@ def _check_env_id(env_id: str) -> None:
         )
 
 
-def make_maniskill_env(env_id: str, control_mode: str, reward_mode: str, sim_backend: str, num_envs: int):
-    """One ManiSkill env in privileged state mode (num_envs must be 1 for the CPU backend)."""
+def make_sac_state_env(env_id: str, control_mode: str, reward_mode: str, sim_backend: str, num_envs: int):
+    """One raw ManiSkill env (`gym.make`) in privileged flat-state mode with the given reward mode, as SAC
+    trains on (num_envs must be 1 for the CPU backend; the GPU backend batches num_envs sub-scenes)."""
     import gymnasium as gym
 
     _check_env_id(env_id)
@@ -46,12 +47,13 @@ class StateVecEnv:
         self.sim_backend = sim_backend
         self._rng = np.random.default_rng(seed)
         if sim_backend == "cpu":
-            self.envs = [make_maniskill_env(env_id, control_mode, reward_mode, "cpu", 1) for _ in range(num_envs)]
+            self.envs = [make_sac_state_env(env_id, control_mode, reward_mode, "cpu", 1)
+                         for _ in range(num_envs)]
             base = self.envs[0].unwrapped
         else:
             from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
-            raw = make_maniskill_env(env_id, control_mode, reward_mode, "gpu", num_envs)
+            raw = make_sac_state_env(env_id, control_mode, reward_mode, "gpu", num_envs)
             self.vec = ManiSkillVectorEnv(raw, num_envs, ignore_terminations=True, record_metrics=False)
             base = self.vec.base_env
         from mani_skill.utils import gym_utils
@@ -73,7 +75,8 @@ class StateVecEnv:
         seeds = seeds if seeds is not None else [self._seed() for _ in range(self.num_envs)]
         self.elapsed[:] = 0
         if self.sim_backend == "cpu":
-            return torch.cat([env.reset(seed=s)[0].float().cpu() for env, s in zip(self.envs, seeds, strict=True)])
+            return torch.cat([env.reset(seed=s)[0].float().cpu()
+                              for env, s in zip(self.envs, seeds, strict=True)])  # N x (1, D) -> (N, D)
         return self.vec.reset(seed=seeds)[0].float()
 
     def step(self, action: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:

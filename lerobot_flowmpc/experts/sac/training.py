@@ -12,7 +12,7 @@ import torch
 from safetensors.torch import load_file
 from tqdm import tqdm
 
-from .buffer import ReplayBuffer
+from .buffer import TransitionBuffer
 from .checkpoint import (
     META_FILE,
     TRAIN_STATE_FILE,
@@ -71,7 +71,7 @@ def train(cfg: SACConfig) -> dict[str, Any]:
                 "action_low": envs.action_low.tolist(), "action_high": envs.action_high.tolist(),
                 "max_episode_steps": envs.max_episode_steps}
     agent = build_agent(cfg, env_info, device)
-    buffer = ReplayBuffer(cfg.buffer_size, envs.obs_dim, envs.action_dim, device)
+    buffer = TransitionBuffer(cfg.buffer_size, envs.obs_dim, envs.action_dim, device)
     if cfg.resume:
         if meta["env"]["obs_dim"] != envs.obs_dim or meta["env"]["action_dim"] != envs.action_dim:
             raise ValueError(f"checkpoint dims (obs {meta['env']['obs_dim']}, action {meta['env']['action_dim']})"
