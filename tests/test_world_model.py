@@ -3,11 +3,11 @@
 import pytest
 import torch
 
+from lerobot_flowmpc.layers import mlp
 from lerobot_flowmpc.policies.flowmpc.world_model import (
     LatentWorldModel,
     QEnsemble,
     StateWorldModel,
-    mlp,
 )
 
 KW = dict(num_q=3, gamma=0.9, tau=0.1, rho=0.5)
@@ -15,7 +15,7 @@ KW = dict(num_q=3, gamma=0.9, tau=0.1, rho=0.5)
 
 def test_q_ensemble_vectorised_equals_loop():
     torch.manual_seed(0)
-    nets = [mlp(7, 16, 1, num_layers=2) for _ in range(4)]
+    nets = [mlp(7, [16, 16], 1, torch.nn.Mish, layer_norm=True) for _ in range(4)]
     for net in nets:  # non-trivial LayerNorm affine parameters
         for m in net:
             if isinstance(m, torch.nn.LayerNorm):

@@ -8,14 +8,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-
-def _mlp(in_dim: int, hidden_dims: tuple[int, ...], out_dim: int) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for h in hidden_dims:
-        layers += [nn.Linear(in_dim, h), nn.ReLU()]
-        in_dim = h
-    layers.append(nn.Linear(in_dim, out_dim))
-    return nn.Sequential(*layers)
+from lerobot_flowmpc.layers import mlp
 
 
 class EnsembleLinear(nn.Module):
@@ -77,7 +70,7 @@ class TanhGaussianActor(nn.Module):
     def __init__(self, obs_dim: int, action_dim: int, hidden_dims: tuple[int, ...], log_std_min: float,
                  log_std_max: float, action_low: np.ndarray, action_high: np.ndarray):
         super().__init__()
-        self.net = _mlp(obs_dim, hidden_dims, 2 * action_dim)
+        self.net = mlp(obs_dim, hidden_dims, 2 * action_dim)  # Linear -> ReLU per width
         self.action_dim = action_dim
         self.log_std_min = log_std_min
         self.log_std_max = log_std_max

@@ -22,6 +22,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
+from lerobot_flowmpc.layers import mlp
+
 
 class SimNorm(nn.Module):
     """Simplicial normalization (TD-MPC2): softmax over consecutive groups of ``group`` features."""
@@ -36,26 +38,10 @@ class SimNorm(nn.Module):
         return F.softmax(x, dim=-1).reshape(shape)  # (..., L)
 
 
-def mlp(
-    in_dim: int, hidden_dim: int, out_dim: int, num_layers: int = 2, out_act: nn.Module | None = None
-) -> nn.Sequential:
-    """``num_layers`` x (Linear -> LayerNorm -> Mish), then a Linear to ``out_dim`` (and ``out_act``)."""
-    if num_layers < 1:
-        raise ValueError(f"mlp needs num_layers >= 1, got {num_layers}")
-    layers: list[nn.Module] = []
-    d = in_dim
-    for _ in range(num_layers):
-        layers += [nn.Linear(d, hidden_dim), nn.LayerNorm(hidden_dim), nn.Mish()]
-        d = hidden_dim
-    layers.append(nn.Linear(d, out_dim))
-    if out_act is not None:
-        layers.append(out_act)
-    return nn.Sequential(*layers)
-
-
 class QEnsemble(nn.Module):
-    """``num_q`` MLPs with the architecture of ``mlp(in_dim, hidden_dim, 1, num_layers)``, evaluated in one
-    batched matmul per layer (weights stacked along a leading head dimension)."""
+    """``num_q`` MLPs with the architecture of ``mlp(in_dim, [hidden_dim] * num_layers, 1, nn.Mish,
+    layer_norm=True)``, evaluated in one batched matmul per layer (weights stacked along a leading head
+    dimension)."""
 
     def __init__(self, num_q: int, in_dim: int, hidden_dim: int, num_layers: int = 2):
         super().__init__()
@@ -75,7 +61,8 @@ class QEnsemble(nn.Module):
 
     @classmethod
     def from_mlps(cls, mlps: list[nn.Sequential]) -> QEnsemble:
-        """Stack the weights of independent ``mlp(in, hidden, 1, L)`` modules into one ensemble."""
+        """Stack the weights of independent ``mlp(in, [hidden] * L, 1, nn.Mish, layer_norm=True)`` modules
+        into one ensemble."""
         linears = [[m for m in net if isinstance(m, nn.Linear)] for net in mlps]
         norms = [[m for m in net if isinstance(m, nn.LayerNorm)] for net in mlps]
         ens = cls(len(mlps), linears[0][0].in_features, linears[0][0].out_features, len(norms[0]))
@@ -137,8 +124,9 @@ class _WorldModelBase(nn.Module):
         self.z_dim, self.action_dim = z_dim, action_dim
         self.gamma, self.tau, self.rho = gamma, tau, rho
         self.loss_weights = loss_weights or WorldModelLossWeights()
-        self._reward = mlp(z_dim + action_dim, hidden_dim, 1, num_layers)
-        self._pi = mlp(z_dim, hidden_dim, action_dim, num_layers)
+        hidden = [hidden_dim] * num_layers
+        self._reward = mlp(z_dim + action_dim, hidden, 1, nn.Mish, layer_norm=True)
+        self._pi = mlp(z_dim, hidden, action_dim, nn.Mish, layer_norm=True)
         self._q = QEnsemble(num_q, z_dim + action_dim, hidden_dim, num_layers)
         self._q_target = copy.deepcopy(self._q).requires_grad_(False)
         self.num_q = num_q
@@ -259,7 +247,7 @@ class StateWorldModel(_WorldModelBase):
     def __init__(self, x_dim: int, action_dim: int, hidden_dim: int = 512, num_layers: int = 2, **kw):
         super().__init__(x_dim, action_dim, hidden_dim, num_layers, **kw)
         self.x_dim = x_dim
-        self._dynamics = mlp(x_dim + action_dim, hidden_dim, x_dim, num_layers)
+        self._dynamics = mlp(x_dim + action_dim, [hidden_dim] * num_layers, x_dim, nn.Mish, layer_norm=True)
 
     def encode(self, x: Tensor) -> Tensor:
         return x
@@ -294,10 +282,13 @@ class LatentWorldModel(_WorldModelBase):
             raise ValueError(f"latent_dim={latent_dim} must be divisible by simnorm_dim={simnorm_dim}")
         super().__init__(latent_dim, action_dim, hidden_dim, num_layers, **kw)
         self.x_dim = x_dim
-        self._encoder = mlp(x_dim, hidden_dim, latent_dim, num_layers, out_act=SimNorm(simnorm_dim))
+        hidden = [hidden_dim] * num_layers
+        self._encoder = mlp(
+            x_dim, hidden, latent_dim, nn.Mish, layer_norm=True, out_act=SimNorm(simnorm_dim)
+        )
         self._encoder_target = copy.deepcopy(self._encoder).requires_grad_(False)
         self._dynamics = mlp(
-            latent_dim + action_dim, hidden_dim, latent_dim, num_layers, SimNorm(simnorm_dim)
+            latent_dim + action_dim, hidden, latent_dim, nn.Mish, layer_norm=True, out_act=SimNorm(simnorm_dim)
         )
 
     def _target_pairs(self) -> list[tuple[nn.Module, nn.Module]]:
