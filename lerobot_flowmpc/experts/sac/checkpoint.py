@@ -9,15 +9,14 @@ Layout (written to a temporary folder, then renamed into place):
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
+
+from lerobot_flowmpc.atomic import atomic_dir
 
 from .agent import SACAgent
 from .buffer import TransitionBuffer
@@ -29,30 +28,11 @@ TRAIN_STATE_FILE = "training_state.safetensors"
 META_FILE = "sac.json"
 
 
-def _atomic_write_dir(final: Path, write: Callable[[Path], None]) -> None:
-    """Write a folder through `write(tmp)` then swap it into `final` (the old one survives any failure)."""
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp", dir=final.parent))
-    try:
-        write(tmp)
-        old = final.parent / f".{final.name}.old"
-        if old.exists():
-            shutil.rmtree(old)
-        if final.exists():
-            os.replace(final, old)
-        os.replace(tmp, final)
-        if old.exists():
-            shutil.rmtree(old)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
 def save_checkpoint(path: Path, agent: SACAgent, env_info: dict[str, Any], counters: dict[str, Any],
                     buffer: TransitionBuffer | None, generator: torch.Generator | None) -> None:
-    """Write model + training state + json metadata into folder `path` atomically."""
-
-    def write(tmp: Path) -> None:
+    """Write model + training state + json metadata into folder `path` atomically (an existing checkpoint
+    there is replaced only once the new one is complete)."""
+    with atomic_dir(path, replace=True) as tmp:
         model = {f"agent.{k}": v.detach().cpu().contiguous() for k, v in agent.state_dict().items()}
         save_file(model, str(tmp / MODEL_FILE))
         train = agent.optimizer_tensors()
@@ -64,8 +44,6 @@ def save_checkpoint(path: Path, agent: SACAgent, env_info: dict[str, Any], count
         meta = {"format": CHECKPOINT_FORMAT, "config": config_to_json(agent.cfg), "env": env_info,
                 "counters": {**counters, "num_updates": agent.num_updates}}
         (tmp / META_FILE).write_text(json.dumps(meta, indent=2))
-
-    _atomic_write_dir(path, write)
 
 
 def read_checkpoint_meta(path: str | Path) -> tuple[Path, dict[str, Any]]:

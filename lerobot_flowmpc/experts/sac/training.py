@@ -18,12 +18,13 @@ import torch
 from safetensors.torch import load_file
 from tqdm import tqdm
 
+from lerobot_flowmpc.atomic import atomic_dir
+
 from .agent import SACAgent
 from .buffer import TransitionBuffer
 from .checkpoint import (
     META_FILE,
     TRAIN_STATE_FILE,
-    _atomic_write_dir,
     build_agent,
     load_model_weights,
     read_checkpoint_meta,
@@ -139,8 +140,8 @@ def _setup(cfg: SACConfig, resumed: tuple[Path, dict[str, Any]] | None) -> _Run:
     if resumed is not None:
         _restore(run, *resumed)
     run.out_dir.mkdir(parents=True, exist_ok=True)
-    _atomic_write_dir(run.out_dir / "config", lambda tmp: (tmp / "sac_config.json").write_text(
-        json.dumps(config_to_json(cfg), indent=2)))
+    with atomic_dir(run.out_dir / "config", replace=True) as tmp:
+        (tmp / "sac_config.json").write_text(json.dumps(config_to_json(cfg), indent=2))
     return run
 
 
