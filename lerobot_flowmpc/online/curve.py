@@ -8,20 +8,12 @@ same evaluation seeds is drawn as horizontal lines.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
+
+from lerobot_flowmpc.atomic import atomic_file
 
 CURVE_JSON = "curve.json"
 CURVE_PNG = "curve.png"
-
-
-def _replace_atomically(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def write_curve(output_dir: Path, points: list[dict], fm_level: dict | None, meta: dict) -> None:
@@ -29,9 +21,11 @@ def write_curve(output_dir: Path, points: list[dict], fm_level: dict | None, met
     "anytime", ...}`` of the FM alone on the same seeds (or None)."""
     output_dir = Path(output_dir)
     payload = {"meta": meta, "fm": fm_level, "points": points}
-    _replace_atomically(output_dir / CURVE_JSON, lambda p: p.write_text(json.dumps(payload, indent=2)))
+    with atomic_file(output_dir / CURVE_JSON) as tmp:
+        tmp.write_text(json.dumps(payload, indent=2))
     if points:
-        _replace_atomically(output_dir / CURVE_PNG, lambda p: _plot(points, fm_level, meta, p))
+        with atomic_file(output_dir / CURVE_PNG) as tmp:
+            _plot(points, fm_level, meta, tmp)
 
 
 def _plot(points: list[dict], fm_level: dict | None, meta: dict, png: Path) -> None:

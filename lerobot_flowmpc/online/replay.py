@@ -11,7 +11,6 @@ CHW in [0, 1], as the dataset returns decoded frames.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,8 @@ import torch
 from tqdm import tqdm
 
 from lerobot.utils.constants import ACTION, OBS_PREFIX, REWARD
+
+from lerobot_flowmpc.atomic import atomic_file
 
 IMAGE_PREFIX = "observation.images."
 
@@ -146,9 +147,8 @@ class ReplayBuffer:
         directory.mkdir(parents=True, exist_ok=True)
         arrays = {f"col{i}": self.column(k) for i, k in enumerate(self.keys)}
         arrays["episode_bounds"] = np.asarray(self.episode_bounds, dtype=np.int64).reshape(-1, 2)
-        tmp = directory / "replay.tmp.npz"
-        np.savez(tmp, **arrays)
-        os.replace(tmp, directory / "replay.npz")
+        with atomic_file(directory / "replay.npz") as tmp:  # its name ends in .npz: np.savez keeps it
+            np.savez(tmp, **arrays)
         meta = {"keys": self.keys, "n_expert_frames": self.n_expert_frames,
                 "n_expert_episodes": self.n_expert_episodes, "n_frames": len(self)}
         (directory / "replay.json").write_text(json.dumps(meta, indent=2))
