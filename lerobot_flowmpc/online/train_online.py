@@ -19,9 +19,7 @@ import dataclasses
 import json
 import logging
 import math
-import os
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,6 +51,7 @@ from lerobot.utils.constants import (
 )
 from lerobot.utils.random_utils import set_seed
 
+from lerobot_flowmpc.atomic import atomic_dir, atomic_symlink
 from lerobot_flowmpc.datasets import ENV_META_FILE, check_env_matches
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.eval.evaluate import evaluate_policy
@@ -159,14 +158,6 @@ class OnlineTrainConfig:
 
 
 # ---- utilities -------------------------------------------------------------------------------------
-def _atomic_symlink(target_name: str, link: Path) -> None:
-    tmp = link.parent / f".{link.name}.tmp-{os.getpid()}"
-    if tmp.is_symlink() or tmp.exists():
-        tmp.unlink()
-    tmp.symlink_to(target_name)
-    os.replace(tmp, link)
-
-
 def _replay_keys(policy_cfg: PreTrainedConfig, ds_features: dict) -> list[str]:
     keys = [k for k in policy_cfg.input_features if k.startswith(OBS_PREFIX)]
     keys += [ACTION, REWARD, DONE]
@@ -246,9 +237,7 @@ def save_online_checkpoint(
     root = Path(cfg.output_dir) / CHECKPOINTS_DIR
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"{counters['env_steps']:06d}"
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=root))
-    tmp.chmod(0o755)
-    try:
+    with atomic_dir(final, replace=True) as tmp:
         pretrained = tmp / PRETRAINED_MODEL_DIR
         policy.save_pretrained(pretrained)
         preprocessor.save_pretrained(pretrained)
@@ -260,13 +249,7 @@ def save_online_checkpoint(
         replay.save(state_dir)
         save_file({k: g.get_state() for k, g in generators.items()}, str(state_dir / GENERATOR_STATE))
         (state_dir / ONLINE_STATE).write_text(json.dumps(counters, indent=2))
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    _atomic_symlink(final.name, root / LAST_CHECKPOINT_LINK)
+    atomic_symlink(final.name, root / LAST_CHECKPOINT_LINK)
     return final
 
 
@@ -275,15 +258,14 @@ def write_rollouts_dataset(cfg: OnlineTrainConfig, replay: ReplayBuffer, ds_meta
     if replay.n_online_frames == 0:
         return None
     out = Path(cfg.output_dir) / "online_rollouts"
-    tmp_parent = Path(tempfile.mkdtemp(prefix=".online_rollouts.tmp-", dir=cfg.output_dir))
     features = {}
     for key in replay.keys:
         ft = dict(ds_meta.features[key])
         features[key] = {"dtype": ft["dtype"], "shape": tuple(ft["shape"]), "names": ft.get("names")}
-    try:
+    with atomic_dir(out, replace=True, create=False) as tmp:
         ds = LeRobotDataset.create(
             repo_id=f"{cfg.dataset.repo_id}_online", fps=ds_meta.fps, features=features,
-            root=tmp_parent / "ds", use_videos=any(ft["dtype"] == "video" for ft in features.values()),
+            root=tmp, use_videos=any(ft["dtype"] == "video" for ft in features.values()),
         )
         task = getattr(cfg.env, "task_description", None) or str(cfg.env.task)
         for start, end in replay.episode_bounds[replay.n_expert_episodes:]:
@@ -297,11 +279,6 @@ def write_rollouts_dataset(cfg: OnlineTrainConfig, replay: ReplayBuffer, ds_meta
                 ds.add_frame(frame)
             ds.save_episode()
         ds.finalize()
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp_parent / "ds", out)
-    finally:
-        shutil.rmtree(tmp_parent, ignore_errors=True)
     return out
 
 
