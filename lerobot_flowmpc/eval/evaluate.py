@@ -25,10 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import shutil
 import sys
-import tempfile
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass, field
@@ -48,6 +45,7 @@ from lerobot.utils.constants import CHECKPOINTS_DIR, PRETRAINED_MODEL_DIR
 from lerobot.utils.import_utils import register_third_party_plugins
 from lerobot.utils.random_utils import set_seed
 
+from lerobot_flowmpc.atomic import atomic_dir
 from lerobot_flowmpc.eval.metrics import (
     EpisodeResult,
     aggregate,
@@ -269,10 +267,7 @@ def write_outputs(
     output_dir = Path(output_dir)
     if output_dir.exists() and any(output_dir.iterdir()):
         raise SystemExit(f"output_dir {output_dir} exists and is not empty: pass a new --output_dir")
-    output_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{output_dir.name}.tmp-", dir=output_dir.parent))
-    tmp.chmod(0o755)
-    try:
+    with atomic_dir(output_dir) as tmp:
         seeds = meta.get("seeds")
         md = [f"Env seeds {seeds[0]}-{seeds[1]} (up to {meta.get('n_episodes')} episodes per policy: see "
               "the episodes column).\n"] if seeds else []
@@ -292,12 +287,6 @@ def write_outputs(
             )
         (tmp / "results.md").write_text("\n".join(md))
         (tmp / "results.json").write_text(json.dumps({"meta": meta, "results": results}, indent=2))
-        if output_dir.exists():
-            output_dir.rmdir()
-        os.replace(tmp, output_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 # ---- --config_path: a JSON file holding the same settings as the flags -------------------------------
