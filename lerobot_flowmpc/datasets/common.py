@@ -21,8 +21,6 @@ import contextlib
 import dataclasses
 import json
 import logging
-import shutil
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -30,6 +28,7 @@ from typing import Any
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
+from lerobot_flowmpc.atomic import atomic_dir
 from lerobot_flowmpc.datasets.fast_writer import FastWriteDataset
 
 logger = logging.getLogger(__name__)
@@ -310,18 +309,9 @@ def atomic_output_dir(final: str | Path) -> Iterator[Path]:
         raise FileExistsError(
             f"Output folder {final} already exists; pick another --root or remove it first."
         )
-    final.parent.mkdir(parents=True, exist_ok=True)
-    holder = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
-    tmp = holder / final.name  # LeRobot creates the dataset root itself (it must not exist yet)
-    try:
+    # LeRobot creates the dataset root itself (it must not exist yet).
+    with atomic_dir(final, create=False) as tmp:
         yield tmp
-        if final.exists():
-            raise FileExistsError(
-                f"Output folder {final} appeared while writing; kept the new data out of it."
-            )
-        tmp.rename(final)
-    finally:
-        shutil.rmtree(holder, ignore_errors=True)
 
 
 def abandon_dataset(ds: Any) -> None:
