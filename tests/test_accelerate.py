@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 
 import torch
-from flowmpc_fixtures import write_dataset
 from safetensors.torch import load_file
 
 from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
@@ -51,7 +50,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def accelerate_train(tmp_path: Path, out: Path, *policy_args: str, script: list[str] | None = None) -> str:
+def accelerate_train(
+    tmp_path: Path, data: Path, out: Path, *policy_args: str, script: list[str] | None = None
+) -> str:
     """``accelerate launch --multi_gpu --num_processes=2 -m lerobot.scripts.lerobot_train ...`` on the CPU.
 
     Without GPUs, accelerate's multi-GPU launcher (torchrun) still starts two processes;
@@ -68,7 +69,7 @@ def accelerate_train(tmp_path: Path, out: Path, *policy_args: str, script: list[
         *(script or ["-m", "lerobot.scripts.lerobot_train"]),
         *policy_args,
         "--policy.device=cpu", "--policy.push_to_hub=false",
-        "--dataset.repo_id=local/flowmpc_tiny", f"--dataset.root={tmp_path / 'data'}",
+        "--dataset.repo_id=local/flowmpc_tiny", f"--dataset.root={data}",
         f"--steps={STEPS}", f"--save_freq={STEPS // 2}", "--batch_size=4", "--num_workers=0", "--log_freq=1",
         "--wandb.enable=false", f"--output_dir={out}",
     ]  # fmt: skip
@@ -98,12 +99,12 @@ def check_two_process_run(log: str, out: Path) -> tuple[dict, dict]:
     return first, last
 
 
-def test_accelerate_launch_two_cpu_processes(tmp_path):
-    write_dataset(tmp_path / "data", state_dim=STATE_DIM, with_camera=True, n_episodes=2, episode_len=10)
+def test_accelerate_launch_two_cpu_processes(tmp_path, tiny_dataset):
+    data = tiny_dataset(state_dim=STATE_DIM, with_camera=True, n_episodes=2, episode_len=10).root
 
     # --- flow_matching: every trainable weight group moves, the checkpoint loads with finite weights
     fm_out = tmp_path / "fm"
-    fm_first, fm_last = check_two_process_run(accelerate_train(tmp_path, fm_out, *FM_ARGS), fm_out)
+    fm_first, fm_last = check_two_process_run(accelerate_train(tmp_path, data, fm_out, *FM_ARGS), fm_out)
     assert not any(k.startswith("module.") for k in fm_last)  # saved through accelerator.unwrap_model
     for prefix in ("unet.", "rgb_encoder."):
         keys = [k for k in fm_last if k.startswith(prefix)]
@@ -116,7 +117,7 @@ def test_accelerate_launch_two_cpu_processes(tmp_path):
     # --- flowmpc on that FM checkpoint: the FM stays frozen, the world model trains, targets follow by EMA
     mpc_out = tmp_path / "flowmpc"
     # same lerobot-train main(), plus a per-rank digest of the trained weights at the end
-    log = accelerate_train(tmp_path, mpc_out, *FLOWMPC_ARGS, f"--policy.fm_policy_path={fm_ckpt}",
+    log = accelerate_train(tmp_path, data, mpc_out, *FLOWMPC_ARGS, f"--policy.fm_policy_path={fm_ckpt}",
                            script=[str(Path(__file__).with_name("ddp_rank_digest.py"))])
     mpc_first, mpc_last = check_two_process_run(log, mpc_out)
     digests = sorted(line.split(" ", 2)[1:] for line in log.splitlines() if line.startswith("RANK_DIGEST"))

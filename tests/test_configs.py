@@ -7,7 +7,6 @@ import sys
 from pathlib import Path
 
 import pytest
-from flowmpc_fixtures import save_fm_checkpoint
 
 from lerobot.configs import parser
 from lerobot.configs.train import TrainPipelineConfig
@@ -94,22 +93,20 @@ def parse_online(monkeypatch, path: Path, *flags: str) -> OnlineTrainConfig:
     return _parse_online()
 
 
-def tiny_flowmpc_checkpoint(where: Path, tmp_path: Path) -> Path:
-    state_dim = ManiSkillEnvConfig(obs_mode="state").agent_pos_dim
-    fm_dir = save_fm_checkpoint(tmp_path / "fm_ckpt", state_dim=state_dim, with_camera=False)
+def tiny_flowmpc_checkpoint(where: Path, fm_dir: Path) -> None:
     cfg = FlowMPCConfig(fm_policy_path=str(fm_dir), hidden_dim=16, num_q=2, num_samples=256, device="cpu",
                         push_to_hub=False)
     cfg.save_pretrained(where)
-    return fm_dir
 
 
 @pytest.mark.parametrize("name", ONLINE)
-def test_online_config(name, monkeypatch, tmp_path):
+def test_online_config(name, monkeypatch, tmp_path, fm_checkpoint):
     path = CONFIGS / name
     data = json.loads(path.read_text())
     setting = paper_setting(name)
     if "path" in data["policy"]:  # continues from a checkpoint: make one where the file points
-        tiny_flowmpc_checkpoint(Path(data["policy"]["path"]), tmp_path)
+        state_dim = ManiSkillEnvConfig(obs_mode="state").agent_pos_dim
+        tiny_flowmpc_checkpoint(Path(data["policy"]["path"]), fm_checkpoint(state_dim=state_dim))
     cfg = parse_online(monkeypatch, path)
     assert isinstance(cfg.env, ManiSkillEnvConfig) and cfg.env.reward_mode == "sparse"
     assert cfg.env.episode_length == 50 and cfg.dataset.root and cfg.output_dir
@@ -120,7 +117,7 @@ def test_online_config(name, monkeypatch, tmp_path):
         assert cfg.use_lr_schedule  # cosine over the online updates
         assert cfg.policy.fm_policy_path is None
         # the documented command adds the FM checkpoint; the file's paper values stay
-        fm_dir = save_fm_checkpoint(tmp_path / "fm", state_dim=7, with_camera=True)
+        fm_dir = fm_checkpoint(state_dim=7, with_camera=True)
         cfg = parse_online(monkeypatch, path, f"--policy.fm_policy_path={fm_dir}", "--online_steps=10")
         check_flowmpc_paper(cfg.policy, name)
         assert cfg.policy.fm_config["type"] == "flow_matching" and cfg.online_steps == 10

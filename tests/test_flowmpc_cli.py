@@ -7,8 +7,6 @@ import subprocess
 import sys
 import time
 
-from flowmpc_fixtures import save_fm_checkpoint, write_dataset
-
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 
 
@@ -23,10 +21,10 @@ def _run(args, cwd):
     return proc.stdout + proc.stderr
 
 
-def test_lerobot_train_then_lerobot_eval(tmp_path):
+def test_lerobot_train_then_lerobot_eval(tmp_path, tiny_dataset, fm_checkpoint):
     state_dim = ManiSkillEnvConfig(obs_mode="state").agent_pos_dim  # PickCube-v1 obs_mode="state"
-    ds = write_dataset(tmp_path / "data", state_dim=state_dim, with_camera=False)
-    fm_dir = save_fm_checkpoint(tmp_path / "fm", state_dim, with_camera=False, stats=ds.meta.stats)
+    ds = tiny_dataset(state_dim=state_dim)
+    fm_dir = shutil.copytree(fm_checkpoint(dataset=ds), tmp_path / "fm")  # deleted below
     out = tmp_path / "train"
     _run(
         [
@@ -45,8 +43,8 @@ def test_lerobot_train_then_lerobot_eval(tmp_path):
             "--policy.iterations=2",
             "--policy.device=cpu",
             "--policy.push_to_hub=false",
-            "--dataset.repo_id=local/flowmpc_tiny",
-            f"--dataset.root={tmp_path / 'data'}",
+            f"--dataset.repo_id={ds.repo_id}",
+            f"--dataset.root={ds.root}",
             "--steps=3",
             "--batch_size=4",
             "--num_workers=0",

@@ -1,27 +1,29 @@
 """FlowMPC policy: losses via forward, frozen FM, planner modes, self-contained checkpoints, processors."""
 
+import json
 import shutil
 
 import pytest
 import torch
 
 from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
 from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy, check_dataset_features
 from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors
 
-from flowmpc_fixtures import ACT, ACTION_DIM, CAM, IMG, STATE, fake_stats, save_fm_checkpoint
-
+STATE, ACT, CAM = OBS_STATE, ACTION, f"{OBS_IMAGES}.base_camera"
 D_S, B = 7, 4
+ACTION_DIM, IMG = 4, 32  # of the tiny FM checkpoints (tests/conftest.py), checked in fm_dirs
 
 
 @pytest.fixture(scope="module")
-def fm_dirs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("fm")
-    return {
-        True: save_fm_checkpoint(root / "cam", D_S, with_camera=True),
-        False: save_fm_checkpoint(root / "state", D_S, with_camera=False),
-    }
+def fm_dirs(fm_checkpoint):
+    dirs = {cam: fm_checkpoint(state_dim=D_S, with_camera=cam) for cam in (True, False)}
+    cfg = json.loads((dirs[True] / "config.json").read_text())
+    assert cfg["output_features"][ACT]["shape"] == [ACTION_DIM]
+    assert cfg["input_features"][CAM]["shape"] == [3, IMG, IMG]
+    return dirs
 
 
 def small_cfg(fm_dir, **kw) -> FlowMPCConfig:
@@ -176,10 +178,10 @@ def test_self_contained_checkpoint_round_trip(fm_dirs, tmp_path, variant):
 
     pre2 = PolicyProcessorPipeline.from_pretrained(ckpt, config_filename="policy_preprocessor.json")
     norm = next(s for s in pre2.steps if type(s).__name__ == "NormalizerProcessorStep")
-    torch.testing.assert_close(torch.as_tensor(norm.stats[STATE]["max"]), fake_stats(D_S, True)[STATE]["max"])
+    torch.testing.assert_close(torch.as_tensor(norm.stats[STATE]["max"]), torch.ones(D_S))  # FM stats: max 1
 
 
-def test_processor_uses_fm_stats_not_dataset_stats(fm_dirs):
+def test_processor_uses_fm_stats_not_dataset_stats(fm_dirs, fake_stats):
     cfg = small_cfg(fm_dirs[True])
     pre, post = make_flowmpc_pre_post_processors(cfg, dataset_stats=fake_stats(D_S, True, offset=3.0))
     names = [s.__class__.__name__ for s in pre.steps]

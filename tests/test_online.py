@@ -12,21 +12,29 @@ import numpy as np
 import pytest
 import torch
 
-from online_fixtures import EPISODE_LENGTH, TINY_FLOWMPC, make_env_dataset, make_fm_checkpoint
-
+from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.online.replay import ReplayBuffer, replay_from_dataset
 
+EPISODE_LENGTH = 8
 ENV_ARGS = ["--env.type=maniskill", "--env.obs_mode=state", f"--env.episode_length={EPISODE_LENGTH}",
             "--env.sim_backend=cpu", "--env.render=false"]
+TINY_FLOWMPC = [
+    "--policy.type=flowmpc", "--policy.hidden_dim=32", "--policy.num_q=2", "--policy.num_samples=16",
+    "--policy.num_fm_samples=4", "--policy.iterations=1", "--policy.num_elites=4", "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+]
 SUBPROCESS_ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
+def env_config(**kw) -> ManiSkillEnvConfig:
+    return ManiSkillEnvConfig(obs_mode="state", episode_length=EPISODE_LENGTH, sim_backend="cpu", **kw)
+
+
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("online")
-    ds = make_env_dataset(root / "ds", n_episodes=2)
-    fm = make_fm_checkpoint(root / "fm", ds)
-    return {"root": root, "ds": ds, "fm": fm}
+def tiny(tmp_path_factory, tiny_dataset, fm_checkpoint):
+    """Random-action PickCube episodes (a real env) and an untrained FM on their statistics; runs go to root."""
+    ds = tiny_dataset(env=env_config(), n_episodes=2, episode_len=EPISODE_LENGTH, repo_id="local/online_tiny")
+    return {"root": tmp_path_factory.mktemp("online"), "ds": ds, "fm": fm_checkpoint(dataset=ds)}
 
 
 def test_replay_samples_like_lerobot_dataset(tiny):
@@ -182,7 +190,6 @@ def test_env_must_match_the_recorded_dataset(tiny, tmp_path):
 
     from lerobot_flowmpc.datasets.common import env_metadata, write_env_metadata
     from lerobot_flowmpc.online.train_online import OnlineTrainConfig, train_online
-    from online_fixtures import env_config
 
     root = tmp_path / "ds"
     shutil.copytree(tiny["ds"].root, root)
