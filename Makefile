@@ -2,13 +2,17 @@
 PY := .venv/bin/python
 PYTEST_ARGS ?=
 
-.PHONY: setup test demo clean
+.PHONY: setup test test-fast demo clean
 
 setup:
 	./setup.sh
 
 test: setup
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+# Without the end-to-end CLI runs (tests marked slow): for quick iterations; `make test` runs everything.
+test-fast: setup
+	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
 demo: setup
 	$(PY) -m lerobot_flowmpc.demo

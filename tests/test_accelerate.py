@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import torch
 from safetensors.torch import load_file
 
@@ -99,6 +100,7 @@ def check_two_process_run(log: str, out: Path) -> tuple[dict, dict]:
     return first, last
 
 
+@pytest.mark.slow
 def test_accelerate_launch_two_cpu_processes(tmp_path, tiny_dataset):
     data = tiny_dataset(state_dim=STATE_DIM, with_camera=True, n_episodes=2, episode_len=10).root
 

@@ -2,10 +2,13 @@
 
 import json
 
+import pytest
+
 from lerobot_flowmpc.demo import TOY, run_demo
 from lerobot_flowmpc.eval.metrics import wilson_interval
 
 
+@pytest.mark.slow
 def test_demo_toy_pipeline(tmp_path, capsys):
     out = tmp_path / "demo"
     result = run_demo(out, TOY, quiet=True, ablations=True)

@@ -118,6 +118,7 @@ def _save_random_act_checkpoint(out_dir, env_cfg, seed):
         obj.save_pretrained(out_dir)
 
 
+@pytest.mark.slow
 def test_real_evaluation_of_two_checkpoints_and_curves(tmp_path):
     """flowmpc-eval on real ManiSkill (CPU): two checkpoints + a checkpoints/ curve -> JSON, table, PNGs."""
     import json

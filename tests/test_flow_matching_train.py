@@ -74,6 +74,7 @@ def training_step(out: Path) -> int:
     return json.loads(state.read_text())["step"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("obs_mode", ["state", "rgb"])
 def test_lerobot_train_resume_and_eval(tmp_path, obs_mode):
     with_camera = obs_mode == "rgb"

@@ -7,6 +7,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 
 
@@ -21,6 +23,7 @@ def _run(args, cwd):
     return proc.stdout + proc.stderr
 
 
+@pytest.mark.slow
 def test_lerobot_train_then_lerobot_eval(tmp_path, tiny_dataset, fm_checkpoint):
     state_dim = ManiSkillEnvConfig(obs_mode="state").agent_pos_dim  # PickCube-v1 obs_mode="state"
     ds = tiny_dataset(state_dim=state_dim)

@@ -91,6 +91,7 @@ def _replay_meta(ckpt: Path) -> dict:
     return json.loads((ckpt / "training_state" / "replay.json").read_text())
 
 
+@pytest.mark.slow
 def test_online_kill_resume_and_lerobot_eval(tiny, monkeypatch):
     out = tiny["root"] / "run"
     last = out / "checkpoints" / "last"

@@ -75,6 +75,7 @@ def test_eval_cli_rejects_unknown_task_with_clear_error():
     assert "PickCube-v1" in str(err.value.__cause__)
 
 
+@pytest.mark.slow
 def test_lerobot_eval_runs_maniskill_end_to_end(tmp_path):
     """Real `lerobot-eval` subprocess: a saved test policy, 2 short maniskill episodes, eval_info.json."""
     sys.path.insert(0, str(Path(__file__).parent))
