@@ -343,7 +343,7 @@ def test_validate_features_errors_name_the_problem():
         FlowMatchingPolicy(make_config(True, camera_names=["hand_camera"]))
     with pytest.raises(ValueError, match="crop_shape"):
         FlowMatchingPolicy(make_config(True, crop_shape=(30, 30)))
-    FlowMatchingPolicy(make_config(True, camera_names=["base_camera"]))  # matching names are accepted
+    assert FlowMatchingPolicy(make_config(True, camera_names=["base_camera"])).image_keys == [CAM]  # accepted
 
 
 def test_processor_step_names_match_lerobot_defaults(tmp_path):

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -83,7 +84,9 @@ def test_lerobot_train_resume_and_eval(tmp_path, obs_mode):
     out = tmp_path / "train"
     proc = train(root, out, 2)
     check(proc)
-    assert "fm_loss" in proc.stdout + proc.stderr
+    # one log row per step; the policy's fm_loss (its info dict) is the loss lerobot-train optimised
+    rows = re.findall(r" step:(\d+) .* loss:(\S+) .* fm_loss:(\S+)", proc.stdout + proc.stderr)
+    assert [int(step) for step, _, _ in rows] == [1, 2] and all(loss == fm for _, loss, fm in rows), rows
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     config = json.loads((ckpt / "config.json").read_text())
     assert config["type"] == "flow_matching"
@@ -100,8 +103,11 @@ def test_lerobot_train_resume_and_eval(tmp_path, obs_mode):
         assert (out / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors").is_file()
 
     info = evaluate(ckpt, tmp_path / "eval", obs_mode)
-    assert info["overall"]["n_episodes"] == 1
-    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    # 5-step episodes are too short to lift the cube (the scripted expert needs 9 steps or more): no success,
+    # and the sparse reward (1 on success steps only) sums to 0
+    metrics = info["per_task"][0]["metrics"]
+    assert (metrics["successes"], metrics["sum_rewards"]) == ([False], [0.0])
+    assert (info["overall"]["n_episodes"], info["overall"]["pc_success"]) == (1, 0.0)
 
 
 def test_feature_mismatch_fails_before_training(tmp_path):
@@ -118,7 +124,7 @@ def test_feature_mismatch_fails_before_training(tmp_path):
     with pytest.raises(ValueError, match="Camera mismatch.*hand_camera.*base_camera"):
         make_policy(FlowMatchingConfig(device="cpu", camera_names=["hand_camera"]), ds_meta=meta)
     ok = FlowMatchingConfig(device="cpu", camera_names=["base_camera"], down_dims=(16, 32))
-    make_policy(ok, ds_meta=meta)
+    assert make_policy(ok, ds_meta=meta).image_keys == ["observation.images.base_camera"]
     cases = (("action", "needs an 'action' feature"), ("observation.state", "observation.state"))
     for missing, message in cases:
         feats = {k: v for k, v in features.items() if k != missing}

@@ -65,7 +65,7 @@ def test_lerobot_train_then_lerobot_eval(tmp_path, tiny_dataset, fm_checkpoint):
     }
     shutil.rmtree(fm_dir)  # evaluation must work from the FlowMPC checkpoint alone
 
-    log = _run(
+    _run(
         [
             "lerobot.scripts.lerobot_eval",
             f"--policy.path={ckpt}",
@@ -81,4 +81,7 @@ def test_lerobot_train_then_lerobot_eval(tmp_path, tiny_dataset, fm_checkpoint):
         cwd=tmp_path,
     )
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
-    assert "overall" in info or "per_task" in info, log[-2000:]
+    # 3-step episodes cannot lift the cube (the scripted expert needs 9 steps or more): no success, no reward
+    metrics = info["per_task"][0]["metrics"]
+    assert (metrics["successes"], metrics["sum_rewards"]) == ([False], [0.0])
+    assert (info["overall"]["n_episodes"], info["overall"]["pc_success"]) == (1, 0.0)

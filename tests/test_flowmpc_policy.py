@@ -212,7 +212,8 @@ def test_config_validation_delta_indices_and_presets(fm_dirs):
     cfg = small_cfg(fm_dirs[False], world_model="state", horizon=3)
     assert cfg.observation_delta_indices == [0, 1] and cfg.action_delta_indices == [0]
     assert cfg.input_features == {STATE: PolicyFeature(FeatureType.STATE, (D_S,))}
-    assert isinstance(cfg.get_scheduler_preset().peak_lr, float)
+    sched = cfg.get_scheduler_preset()
+    assert (sched.peak_lr, sched.decay_lr, sched.num_decay_steps) == (3e-4, 1e-5, 100_000)  # the defaults
     pc, ycb = FlowMPCConfig.pickcube(device="cpu"), FlowMPCConfig.picksingleycb(device="cpu")
     assert (pc.world_model, pc.horizon, pc.hidden_dim, pc.num_layers) == ("state", 1, 512, 2)
     assert (ycb.world_model, ycb.horizon, ycb.hidden_dim, ycb.num_layers) == ("latent", 3, 384, 2)

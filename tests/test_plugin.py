@@ -115,9 +115,10 @@ def test_lerobot_eval_runs_maniskill_end_to_end(tmp_path):
     info = json.loads((out_dir / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2, info["overall"]
     task = info["per_task"][0]
-    assert task["task_group"] == "maniskill" and len(task["metrics"]["successes"]) == 2
-    # sparse reward: 0/1 per step, so an 8-step episode returns between 0 and 8
-    assert all(0.0 <= r <= 8.0 for r in task["metrics"]["sum_rewards"])
-    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    assert task["task_group"] == "maniskill"
+    # 8-step episodes are too short to lift the cube (the scripted expert needs 9 steps or more): no success,
+    # and the sparse reward (1 on success steps only) sums to 0
+    assert (task["metrics"]["successes"], task["metrics"]["sum_rewards"]) == ([False, False], [0.0, 0.0])
+    assert info["overall"]["pc_success"] == 0.0
     videos = info["overall"]["video_paths"]  # rendered through the env's render() (render camera)
     assert len(videos) == 2 and all(Path(v).stat().st_size > 0 for v in videos), videos

@@ -182,7 +182,13 @@ def test_smoke_run_writes_checkpoint(trained_run: Path):
     records = [json.loads(line) for line in (trained_run / "metrics.jsonl").read_text().splitlines()]
     evals = [r for r in records if r["type"] == "eval"]
     assert evals and evals[-1]["env_steps"] == 200 and evals[-1]["episodes"] == 2
-    assert 0.0 <= evals[-1]["success_once"] <= 1.0
+    # the logged evaluation is that of the saved policy: re-running it on the same seeds gives the same
+    # numbers (deterministic actions, CPU physics)
+    again = sac.evaluate(SACExpert.load(trained_run).act, "PickCube-v1", "pd_ee_delta_pos",
+                         seeds=[1_000_000, 1_000_001], num_envs=2)  # as in training
+    assert evals[-1]["success_once"] == float(again["success_once"].mean())
+    assert evals[-1]["success_at_end"] == float(again["success_at_end"].mean())
+    assert evals[-1]["return"] == float(again["return"].mean())
     assert (trained_run / "checkpoints" / f"{200:09d}" / sac.MODEL_FILE).is_file()
 
 
@@ -212,7 +218,8 @@ def test_expert_acts_on_real_maniskill_state(trained_run: Path):
         obs, _ = env.reset(seed=0)
         action = expert.act(obs.numpy())
         assert action.shape == (1, ACT_DIM)
-        env.step(torch.as_tensor(action))  # accepted by the env's action space
+        next_obs, *_ = env.step(torch.as_tensor(action))  # accepted by the env's action space
+        assert next_obs.shape == (1, OBS_DIM) and not torch.equal(next_obs, obs)  # and the arm moved
     finally:
         env.close()
 

@@ -56,7 +56,10 @@ def test_td_target_uses_target_nets_and_pi_bc_and_stops_at_episode_end(cls):
     assert not torch.allclose(q_online, q_targ)  # the target nets, not the online ones, were used
     # A missing next observation (episode end inside the slice) also stops bootstrapping in the loss.
     nv = torch.tensor([[True], [True], [False]])
-    wm.loss(x, a, r, done, next_valid=nv)  # runs with the mask
+    _, masked = wm.loss(x, a, r, done, next_valid=nv)
+    _, as_done = wm.loss(x, a, r, done | ~nv)  # the same TD targets as marking sample 2 done
+    _, bootstrapped = wm.loss(x, a, r, done)
+    assert masked["value_loss"] == as_done["value_loss"] != bootstrapped["value_loss"]
     y_masked = wm.td_target(x[:, 1], r[:, 0], done[:, 0] | ~nv[:, 0])
     assert y_masked[2] == r[2, 0]
 
