@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from lerobot.configs import FeatureType, PolicyFeature
+
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
 from lerobot_flowmpc.policies.flowmpc.planner import PlannerConfig, plan
@@ -152,15 +153,19 @@ def main() -> None:
                 ),
             }
             z_viz = fm.encode_observations(obs)  # (B, T, viz)
+            # (loop values bound as defaults: timeit calls each lambda at once, in this iteration)
             t_enc = timeit(
-                lambda: fm.encode_observations({k: v[:, -1:] for k, v in obs.items()}), device, args.reps
+                lambda obs=obs: fm.encode_observations({k: v[:, -1:] for k, v in obs.items()}), device,
+                args.reps,
             )
             t_fm24 = t_enc + timeit(
-                lambda: fm.sample_action_chunks(obs, k_pi, generator=gen, z_viz=z_viz), device, args.reps
+                lambda obs=obs, z=z_viz: fm.sample_action_chunks(obs, k_pi, generator=gen, z_viz=z), device,
+                args.reps,
             )
             # FM alone: one chunk per n_action_steps env steps (its action queue), encoding every step.
             t_chunk = timeit(
-                lambda: fm.sample_action_chunks(obs, 1, generator=gen, z_viz=z_viz), device, args.reps
+                lambda obs=obs, z=z_viz: fm.sample_action_chunks(obs, 1, generator=gen, z_viz=z), device,
+                args.reps,
             )
             t_fm_only = t_enc + t_chunk / fm_cfg.n_action_steps
             for variant in ("state", "latent"):
@@ -173,7 +178,10 @@ def main() -> None:
                     props = (
                         torch.rand(b, k_pi, fm_cfg.horizon, a_dim, device=device) * 2 - 1 if k_pi else None
                     )
-                    t_plan = timeit(lambda: plan(wm, x, props, None, cfg, gen), device, args.reps)
+                    t_plan = timeit(
+                        lambda wm=wm, x=x, props=props, cfg=cfg: plan(wm, x, props, None, cfg, gen), device,
+                        args.reps,
+                    )
                     flops = plan_flops(wm, cfg)
                     achieved = flops * b / t_plan / 1e9
                     t_total = t_plan + (t_fm24 if k_pi else t_enc)

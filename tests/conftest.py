@@ -80,7 +80,7 @@ def write_dataset(
 
     if env is None:
         if state_dim is None or state_dim < ACTION_DIM:
-            raise ValueError(f"write_dataset needs state_dim >= {ACTION_DIM} for the toy system, got {state_dim}")
+            raise ValueError(f"the toy system needs state_dim >= {ACTION_DIM}, got {state_dim} (or pass env)")
         action_dim, fps, task = ACTION_DIM, TOY_FPS, TOY_TASK
     else:
         if with_camera or env.obs_mode != "state" or state_dim not in (None, env.agent_pos_dim):
@@ -127,7 +127,7 @@ def write_dataset(
     return ds
 
 
-# ------------------------------------------------------------------------------------------------ FM checkpoint
+# ---------------------------------------------------------------------------------------------- FM checkpoint
 def fm_config(state_dim: int | None = None, with_camera: bool = False, **overrides):
     """The tiny FM config (U-Net 16/32, chunks of 4 executing 2, 2 Euler steps, small_conv encoder).
 
@@ -161,8 +161,8 @@ def fake_stats(state_dim: int, with_camera: bool, offset: float = 0.0) -> dict[s
     """Normalizer statistics: state in [-1, 1], action in [-2, 2], camera mean 0.5 / std 0.25, each
     min/max/mean moved by ``offset`` (tells two sets apart)."""
     stats = {
-        STATE: {"min": torch.full((state_dim,), -1.0 - offset), "max": torch.full((state_dim,), 1.0 + offset)},
-        ACT: {"min": torch.full((ACTION_DIM,), -2.0 - offset), "max": torch.full((ACTION_DIM,), 2.0 + offset)},
+        STATE: {"min": torch.full((state_dim,), -1 - offset), "max": torch.full((state_dim,), 1 + offset)},
+        ACT: {"min": torch.full((ACTION_DIM,), -2 - offset), "max": torch.full((ACTION_DIM,), 2 + offset)},
     }
     if with_camera:
         stats[CAM] = {"mean": torch.full((3, 1, 1), 0.5 + offset), "std": torch.full((3, 1, 1), 0.25)}

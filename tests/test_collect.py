@@ -9,6 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_flowmpc.datasets import check_env_matches, read_env_metadata

@@ -11,6 +11,7 @@ import pytest
 from lerobot.configs import parser
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.eval import evaluate
 from lerobot_flowmpc.online.train_online import OnlineTrainConfig

@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_flowmpc.datasets import check_env_matches, read_env_metadata
@@ -210,7 +211,6 @@ def test_writer_options_errors_and_cli_flags():
     with pytest.raises(ValueError, match="video_file_mb=0"):
         WriterOptions(video_file_mb=0)
     from datasets_scripts.convert_maniskill import parse_args
-
     from lerobot_flowmpc.datasets.common import writer_options_from_args
 
     args = parse_args(["x.h5", "--root", "out", "--vcodec", "libsvtav1", "--preset", "8", "--crf", "35"])

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
 from lerobot.envs.utils import env_to_policy_features, preprocess_observation
 
 from lerobot_flowmpc.envs.configuration_maniskill import PROPRIO_KEYS, ManiSkillEnvConfig
@@ -164,7 +165,7 @@ def test_gpu_adapter_logic_on_a_cpu_batched_env():
         assert env.call("_max_episode_steps") == (5,) and env.metadata["render_fps"] == 20
         assert env.call("render")[0].shape == (cfg.camera_height, cfg.camera_width, 3)
         up = np.array([[0.0, 0.0, 1.0, 1.0]], np.float32)
-        for t in range(5):
+        for _ in range(5):
             obs, reward, terminated, truncated, info = env.step(up)
             assert reward.shape == (1,) and not terminated.any()
         assert truncated.tolist() == [True]
@@ -173,7 +174,7 @@ def test_gpu_adapter_logic_on_a_cpu_batched_env():
         # same-step autoreset: the arm moved up during the episode, the returned obs is a fresh start
         z = state_layout("PickCube-v1")["extra/tcp_pose"].start + 2
         assert info["final_obs"]["agent_pos"][0, z] > obs["agent_pos"][0, z] + 0.05
-        for t in range(5):
+        for _ in range(5):
             obs, _, _, truncated, info = env.step(up)
         assert truncated.tolist() == [True]  # the episode counter restarted at the autoreset
     finally:

@@ -1,6 +1,5 @@
 """Paper metrics (anytime/end success, Wilson CIs) on hand-made episodes, and a short real evaluation."""
 
-import math
 from statistics import NormalDist
 
 import pytest

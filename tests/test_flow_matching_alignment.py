@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from lerobot.configs import FeatureType, PolicyFeature
+
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
 from lerobot_flowmpc.policies.flow_matching.processor_flow_matching import (

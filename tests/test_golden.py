@@ -1,4 +1,4 @@
-"""Golden checkpoints of both policies, committed in tests/artifacts/ (made by tests/artifacts/make_golden.py).
+"""Golden checkpoints of both policies in tests/artifacts/, written by tests/artifacts/make_golden.py.
 
 Format: a policy built from the committed ``config.json`` has exactly the committed ``model.safetensors``
 state_dict (names, shapes, dtypes), and the config the code writes back is the committed one field by field.
@@ -21,6 +21,7 @@ import torch
 from safetensors.torch import load_file
 
 from lerobot.configs import PreTrainedConfig
+
 from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
 from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
 

@@ -32,7 +32,7 @@ def env_config(**kw) -> ManiSkillEnvConfig:
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory, tiny_dataset, fm_checkpoint):
-    """Random-action PickCube episodes (a real env) and an untrained FM on their statistics; runs go to root."""
+    """Random-action episodes of the real env and an untrained FM on their statistics; runs go to root."""
     ds = tiny_dataset(env=env_config(), n_episodes=2, episode_len=EPISODE_LENGTH, repo_id="local/online_tiny")
     return {"root": tmp_path_factory.mktemp("online"), "ds": ds, "fm": fm_checkpoint(dataset=ds)}
 

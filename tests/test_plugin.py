@@ -79,12 +79,12 @@ def test_eval_cli_rejects_unknown_task_with_clear_error():
 def test_lerobot_eval_runs_maniskill_end_to_end(tmp_path):
     """Real `lerobot-eval` subprocess: a saved test policy, 2 short maniskill episodes, eval_info.json."""
     sys.path.insert(0, str(Path(__file__).parent))
-    from eval_test_policy.configuration_linear_test import LinearTestConfig
-    from eval_test_policy.modeling_linear_test import LinearTestPolicy
-    from eval_test_policy.processor_linear_test import make_linear_test_pre_post_processors
     from lerobot.configs import FeatureType
     from lerobot.envs.utils import env_to_policy_features
 
+    from eval_test_policy.configuration_linear_test import LinearTestConfig
+    from eval_test_policy.modeling_linear_test import LinearTestPolicy
+    from eval_test_policy.processor_linear_test import make_linear_test_pre_post_processors
     from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 
     env_args = dict(camera_width=32, camera_height=32, render_size=64, episode_length=8)

@@ -25,8 +25,9 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from tqdm import tqdm
+
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_flowmpc.datasets.common import (
     DONE,

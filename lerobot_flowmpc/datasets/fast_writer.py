@@ -49,6 +49,7 @@ import numpy as np
 from datasets import arrow_dataset
 from datasets.features.features import require_storage_embed
 from datasets.fingerprint import generate_random_fingerprint
+
 from lerobot.configs.video import RGBEncoderConfig, rgb_encoder_defaults
 from lerobot.datasets import dataset_writer
 from lerobot.datasets.compute_stats import DEFAULT_QUANTILES

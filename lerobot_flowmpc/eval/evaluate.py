@@ -38,7 +38,6 @@ import draccus
 import torch
 from tqdm import tqdm
 
-import lerobot_flowmpc  # noqa: F401  (registers --env.type=maniskill and the policy types)
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs import close_envs, make_env, make_env_pre_post_processors
 from lerobot.envs.configs import EnvConfig
@@ -48,6 +47,7 @@ from lerobot.utils.constants import CHECKPOINTS_DIR, PRETRAINED_MODEL_DIR
 from lerobot.utils.import_utils import register_third_party_plugins
 from lerobot.utils.random_utils import set_seed
 
+import lerobot_flowmpc  # noqa: F401  (registers --env.type=maniskill and the policy types)
 from lerobot_flowmpc.eval.metrics import (
     EpisodeResult,
     aggregate,

@@ -15,7 +15,6 @@ Example::
 """
 
 
-import dataclasses
 import json
 import logging
 import math
@@ -32,7 +31,6 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-import lerobot_flowmpc  # noqa: F401  (registers maniskill + policy types)
 from lerobot.common.train_utils import load_training_state, save_training_state
 from lerobot.configs import parser
 from lerobot.configs.default import DatasetConfig, WandBConfig
@@ -53,6 +51,7 @@ from lerobot.utils.constants import (
 )
 from lerobot.utils.random_utils import set_seed
 
+import lerobot_flowmpc  # noqa: F401  (registers maniskill + policy types)
 from lerobot_flowmpc.datasets import ENV_META_FILE, check_env_matches
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.eval.evaluate import evaluate_policy
@@ -318,7 +317,6 @@ def _fmt_row(values: dict) -> str:
 def train_online(cfg: OnlineTrainConfig) -> dict:
     """Run (or resume) online training; returns the final counters and last metrics."""
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    log = logging.getLogger("flowmpc-train-online")
     output_dir = Path(cfg.output_dir)
     last_ckpt = output_dir / CHECKPOINTS_DIR / LAST_CHECKPOINT_LINK
     if cfg.resume:

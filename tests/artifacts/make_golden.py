@@ -3,8 +3,8 @@
     python tests/artifacts/make_golden.py
 
 rewrites ``tests/artifacts/flow_matching/`` and ``tests/artifacts/flowmpc/``, each holding what
-``save_pretrained`` writes (``config.json``, ``model.safetensors``) for a tiny policy built with fixed seeds on
-the CPU, and ``golden.safetensors``: the fixed inputs (``input.*``) and what the policy computes from them
+``save_pretrained`` writes (``config.json``, ``model.safetensors``) for a tiny policy built with fixed seeds
+on the CPU, and ``golden.safetensors``: the fixed inputs (``input.*``) and what the policy computes from them
 (``output.*``). ``tests/test_golden.py`` loads the checkpoints with ``from_pretrained`` and checks both the
 format and the outputs. Regenerate only when a change of the checkpoint format or of the numbers is meant,
 and say which and why in the commit message.
@@ -90,7 +90,7 @@ def _images(g: torch.Generator, *shape: int) -> torch.Tensor:
 
 
 def fm_inputs() -> dict[str, torch.Tensor]:
-    """A normalized training batch: 2 observation frames, 4-step action chunks (the last 2 of sample 1 padded)."""
+    """A normalized training batch: 2 observation frames, 4-step action chunks (sample 1: last 2 padded)."""
     g = torch.Generator().manual_seed(INPUT_SEED)
     pad = torch.zeros(B, 4, dtype=torch.bool)
     pad[1, 2:] = True

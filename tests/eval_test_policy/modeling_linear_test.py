@@ -5,8 +5,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from eval_test_policy.configuration_linear_test import LinearTestConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
+
+from eval_test_policy.configuration_linear_test import LinearTestConfig
 
 
 class LinearTestPolicy(PreTrainedPolicy):
