@@ -2,16 +2,20 @@
 PY := .venv/bin/python
 PYTEST_ARGS ?=
 
-.PHONY: setup test test-fast demo clean
+.PHONY: setup lint test test-fast demo clean
 
 setup:
 	./setup.sh
 
-test: setup
+# Lint (rules in pyproject.toml); both test targets run it first.
+lint: setup
+	$(PY) -m ruff check .
+
+test: lint
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 # Without the end-to-end CLI runs (tests marked slow): for quick iterations; `make test` runs everything.
-test-fast: setup
+test-fast: lint
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
 demo: setup
