@@ -13,6 +13,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
 from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
 from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
 
@@ -52,7 +54,7 @@ def free_port() -> int:
 
 
 def accelerate_train(
-    tmp_path: Path, data: Path, out: Path, *policy_args: str, script: list[str] | None = None
+    tmp_path: Path, data: LeRobotDataset, out: Path, *policy_args: str, script: list[str] | None = None
 ) -> str:
     """``accelerate launch --multi_gpu --num_processes=2 -m lerobot.scripts.lerobot_train ...`` on the CPU.
 
@@ -70,7 +72,7 @@ def accelerate_train(
         *(script or ["-m", "lerobot.scripts.lerobot_train"]),
         *policy_args,
         "--policy.device=cpu", "--policy.push_to_hub=false",
-        "--dataset.repo_id=local/flowmpc_tiny", f"--dataset.root={data}",
+        f"--dataset.repo_id={data.repo_id}", f"--dataset.root={data.root}",
         f"--steps={STEPS}", f"--save_freq={STEPS // 2}", "--batch_size=4", "--num_workers=0", "--log_freq=1",
         "--wandb.enable=false", f"--output_dir={out}",
     ]  # fmt: skip
@@ -102,7 +104,7 @@ def check_two_process_run(log: str, out: Path) -> tuple[dict, dict]:
 
 @pytest.mark.slow
 def test_accelerate_launch_two_cpu_processes(tmp_path, tiny_dataset):
-    data = tiny_dataset(state_dim=STATE_DIM, with_camera=True, n_episodes=2, episode_len=10).root
+    data = tiny_dataset(state_dim=STATE_DIM, with_camera=True, n_episodes=2, episode_len=10)
 
     # --- flow_matching: every trainable weight group moves, the checkpoint loads with finite weights
     fm_out = tmp_path / "fm"
