@@ -88,4 +88,5 @@ def test_outputs_equal_the_golden_ones(name, one_thread):
         )
     # the fixed inputs are what make_golden.py builds (so regenerating keeps the same batch)
     fresh = make_golden.fm_inputs() if name == "flow_matching" else make_golden.flowmpc_inputs()
-    assert fresh.keys() == inputs.keys() and all(torch.equal(fresh[k], inputs[k]) for k in inputs)
+    same = fresh.keys() == inputs.keys() and all(torch.equal(fresh[k], inputs[k]) for k in inputs)
+    assert same, f"{name}: make_golden.py no longer builds the committed input batch: {FIX}"
