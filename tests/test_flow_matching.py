@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from lerobot.configs import FeatureType, PolicyFeature
+
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
 from lerobot_flowmpc.policies.flow_matching.processor_flow_matching import (
@@ -343,7 +344,7 @@ def test_validate_features_errors_name_the_problem():
         FlowMatchingPolicy(make_config(True, camera_names=["hand_camera"]))
     with pytest.raises(ValueError, match="crop_shape"):
         FlowMatchingPolicy(make_config(True, crop_shape=(30, 30)))
-    FlowMatchingPolicy(make_config(True, camera_names=["base_camera"]))  # matching names are accepted
+    assert FlowMatchingPolicy(make_config(True, camera_names=["base_camera"])).image_keys == [CAM]  # accepted
 
 
 def test_processor_step_names_match_lerobot_defaults(tmp_path):

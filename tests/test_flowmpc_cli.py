@@ -7,7 +7,7 @@ import subprocess
 import sys
 import time
 
-from flowmpc_fixtures import save_fm_checkpoint, write_dataset
+import pytest
 
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 
@@ -23,10 +23,11 @@ def _run(args, cwd):
     return proc.stdout + proc.stderr
 
 
-def test_lerobot_train_then_lerobot_eval(tmp_path):
+@pytest.mark.slow
+def test_lerobot_train_then_lerobot_eval(tmp_path, tiny_dataset, fm_checkpoint):
     state_dim = ManiSkillEnvConfig(obs_mode="state").agent_pos_dim  # PickCube-v1 obs_mode="state"
-    ds = write_dataset(tmp_path / "data", state_dim=state_dim, with_camera=False)
-    fm_dir = save_fm_checkpoint(tmp_path / "fm", state_dim, with_camera=False, stats=ds.meta.stats)
+    ds = tiny_dataset(state_dim=state_dim)
+    fm_dir = shutil.copytree(fm_checkpoint(dataset=ds), tmp_path / "fm")  # deleted below
     out = tmp_path / "train"
     _run(
         [
@@ -45,8 +46,8 @@ def test_lerobot_train_then_lerobot_eval(tmp_path):
             "--policy.iterations=2",
             "--policy.device=cpu",
             "--policy.push_to_hub=false",
-            "--dataset.repo_id=local/flowmpc_tiny",
-            f"--dataset.root={tmp_path / 'data'}",
+            f"--dataset.repo_id={ds.repo_id}",
+            f"--dataset.root={ds.root}",
             "--steps=3",
             "--batch_size=4",
             "--num_workers=0",
@@ -64,7 +65,7 @@ def test_lerobot_train_then_lerobot_eval(tmp_path):
     }
     shutil.rmtree(fm_dir)  # evaluation must work from the FlowMPC checkpoint alone
 
-    log = _run(
+    _run(
         [
             "lerobot.scripts.lerobot_eval",
             f"--policy.path={ckpt}",
@@ -80,4 +81,7 @@ def test_lerobot_train_then_lerobot_eval(tmp_path):
         cwd=tmp_path,
     )
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
-    assert "overall" in info or "per_task" in info, log[-2000:]
+    # 3-step episodes cannot lift the cube (the scripted expert needs 9 steps or more): no success, no reward
+    metrics = info["per_task"][0]["metrics"]
+    assert (metrics["successes"], metrics["sum_rewards"]) == ([False], [0.0])
+    assert (info["overall"]["n_episodes"], info["overall"]["pc_success"]) == (1, 0.0)

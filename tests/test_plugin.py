@@ -75,15 +75,16 @@ def test_eval_cli_rejects_unknown_task_with_clear_error():
     assert "PickCube-v1" in str(err.value.__cause__)
 
 
+@pytest.mark.slow
 def test_lerobot_eval_runs_maniskill_end_to_end(tmp_path):
     """Real `lerobot-eval` subprocess: a saved test policy, 2 short maniskill episodes, eval_info.json."""
     sys.path.insert(0, str(Path(__file__).parent))
-    from eval_test_policy.configuration_linear_test import LinearTestConfig
-    from eval_test_policy.modeling_linear_test import LinearTestPolicy
-    from eval_test_policy.processor_linear_test import make_linear_test_pre_post_processors
     from lerobot.configs import FeatureType
     from lerobot.envs.utils import env_to_policy_features
 
+    from eval_test_policy.configuration_linear_test import LinearTestConfig
+    from eval_test_policy.modeling_linear_test import LinearTestPolicy
+    from eval_test_policy.processor_linear_test import make_linear_test_pre_post_processors
     from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 
     env_args = dict(camera_width=32, camera_height=32, render_size=64, episode_length=8)
@@ -114,9 +115,10 @@ def test_lerobot_eval_runs_maniskill_end_to_end(tmp_path):
     info = json.loads((out_dir / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2, info["overall"]
     task = info["per_task"][0]
-    assert task["task_group"] == "maniskill" and len(task["metrics"]["successes"]) == 2
-    # sparse reward: 0/1 per step, so an 8-step episode returns between 0 and 8
-    assert all(0.0 <= r <= 8.0 for r in task["metrics"]["sum_rewards"])
-    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    assert task["task_group"] == "maniskill"
+    # 8-step episodes are too short to lift the cube (the scripted expert needs 9 steps or more): no success,
+    # and the sparse reward (1 on success steps only) sums to 0
+    assert (task["metrics"]["successes"], task["metrics"]["sum_rewards"]) == ([False, False], [0.0, 0.0])
+    assert info["overall"]["pc_success"] == 0.0
     videos = info["overall"]["video_paths"]  # rendered through the env's render() (render camera)
     assert len(videos) == 2 and all(Path(v).stat().st_size > 0 for v in videos), videos
