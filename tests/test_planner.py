@@ -350,3 +350,20 @@ def test_anchor_margin_keeps_the_fm_action_when_scores_are_nan():
     cfg = PlannerConfig(horizon=0, num_samples=8, num_elites=2, anchor_margin=0.0, action_selection="best")
     action, _ = plan(wm, torch.zeros(1, 2), proposals, None, cfg, torch.Generator().manual_seed(0))
     assert torch.equal(action, proposals[:, 0, 0])
+
+
+def test_hold_reward_keeps_the_fm_action_where_it_already_earns_reward():
+    # Env 0's anchor [0.2, 0] earns logit -0.08, r = sigmoid(-0.08) = 0.4800; env 1's anchor [-0.4, 0.4] earns
+    # logit -0.72. Without the hold, "best" executes the optimum (the goal, r = 0.5) in both envs.
+    goal = torch.tensor([[0.4, -0.2], [0.4, -0.2]])
+    wm = QuadraticToy(goal[:, None])
+    anchors = torch.tensor([[0.2, 0.0], [-0.4, 0.4]])[:, None, None]  # (2, 1, 1, 2)
+    proposals = torch.cat([anchors, goal[:, None, None]], 1)  # (2, 2, 1, 2)
+    r0 = torch.sigmoid(torch.tensor(-0.08)).item()
+    for hold, expected in ((None, goal), (r0 + 1e-4, goal), (r0 - 1e-4, torch.stack([anchors[0, 0, 0], goal[1]]))):
+        cfg = PlannerConfig(horizon=0, num_samples=2, num_elites=2, iterations=1, hold_reward=hold,
+                            action_selection="best")
+        action, _ = plan(wm, torch.zeros(2, 2), proposals, None, cfg, torch.Generator().manual_seed(0))
+        torch.testing.assert_close(action, expected, atol=1e-7, rtol=0)
+    with pytest.raises(ValueError, match="hold_reward must be in"):
+        plan(wm, torch.zeros(2, 2), proposals, None, PlannerConfig(hold_reward=1.5))

@@ -149,6 +149,9 @@ class FlowMPCConfig(PreTrainedConfig):
     # Keep the FM's own action unless the planned sequence's J beats the FM plan's J by this margin
     # (mode flowmpc; a conservative improvement step; null = off).
     anchor_margin: float | None = None
+    # Hold a success the FM already has: execute the FM's own action where the model predicts its reward
+    # r_hat(x_t, a_t) >= hold_reward (mode flowmpc; null = off).
+    hold_reward: float | None = None
     # Normalized model-state entries are clipped to [-state_clip, state_clip] (MIN_MAX maps the
     # demonstrations to [-1, 1]; off-data states, e.g. a tilted gripper, can reach 100s); 0 disables.
     state_clip: float = 5.0
@@ -198,6 +201,10 @@ class FlowMPCConfig(PreTrainedConfig):
             (self.trust_radius is None or self.trust_radius >= 0.0, "trust_radius must be >= 0 or null (off)"),
             (self.trust_scale is None or self.trust_scale >= 0.0, "trust_scale must be >= 0 or null (off)"),
             (self.anchor_margin is None or self.anchor_margin >= 0.0, "anchor_margin must be >= 0 or null (off)"),
+            (
+                self.hold_reward is None or 0.0 <= self.hold_reward <= 1.0,
+                "hold_reward must be in [0, 1] or null (off)",
+            ),
             (self.state_clip >= 0.0, "state_clip must be >= 0 (0 disables clipping)"),
             (self.explore_std >= 0.0, "explore_std must be >= 0"),
             (self.rerank_horizon >= 0, "rerank_horizon must be >= 0 (0: the FM's n_action_steps)"),
@@ -225,6 +232,7 @@ class FlowMPCConfig(PreTrainedConfig):
             f"value_form={self.value_form!r}, residual_std={self.residual_std}, "
             f"uncertainty_coef={self.uncertainty_coef}, trust_radius={self.trust_radius}, "
             f"trust_scale={self.trust_scale}, anchor_margin={self.anchor_margin}, "
+            f"hold_reward={self.hold_reward}, "
             f"state_clip={self.state_clip}, explore_std={self.explore_std}, "
             f"rerank_horizon={self.rerank_horizon}, "
             f"horizon={self.horizon}, hidden_dim={self.hidden_dim}, num_layers={self.num_layers}, "
@@ -288,6 +296,7 @@ class FlowMPCConfig(PreTrainedConfig):
             trust_radius=self.trust_radius,
             trust_scale=self.trust_scale,
             anchor_margin=self.anchor_margin,
+            hold_reward=self.hold_reward,
             # Predicted states are clipped like the real ones (state model; SimNorm latents are bounded).
             state_clip=self.state_clip if self.world_model == "state" else 0.0,
         )

@@ -246,7 +246,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
             proposals = self.fm.sample_action_chunks(
                 hist, k_pi, generator=gen, z_viz=hist_z
             )  # (B, K_pi, Hf, A)
-            constraint = (self.config.trust_radius, self.config.trust_scale, self.config.anchor_margin)
+            constraint = (self.config.trust_radius, self.config.trust_scale, self.config.anchor_margin,
+                          self.config.hold_reward)
             if self.config.mode == "flowmpc" and any(v is not None for v in constraint):
                 proposals = self._with_anchor(proposals)
         if self.config.mode == "rerank":

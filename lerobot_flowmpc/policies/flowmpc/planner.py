@@ -29,6 +29,10 @@ Choices (documented here, as the paper leaves them open):
   ``anchor_margin`` m gates the deviation (a conservative improvement step): the planner executes the
   anchor's action unless the sequence it would execute (the chosen elite, or the MPPI mean) scores at least
   m above the anchor's J; a NaN score keeps the anchor.
+  ``hold_reward`` rho holds a success the FM already has: where the model predicts the anchor's own next
+  action reaches reward r_hat(x_t, a_t^FM) >= rho, the anchor's action is executed whatever J says (at the
+  goal every candidate earns r ~ 1, J differences are terminal-Q noise and "best" picks a moving one;
+  PickCube's success also needs the arm at rest).
 - MPPI update: softmax(temperature * (J_elite - max J)) weights over the ``num_elites`` best samples;
   std clamped to [min_std, max_std].
 - ``rank_proposals`` (the policy's ``mode="rerank"``) scores whole FM chunks and returns the best one, for
@@ -89,6 +93,7 @@ class PlannerConfig:
     trust_radius: float | None = None  # candidates within +-r of the anchor proposals[:, 0] (None: off)
     trust_scale: float | None = None  # region radius = k * std of the proposals (None: fixed trust_radius)
     anchor_margin: float | None = None  # keep the anchor's action unless J beats the anchor's by m (None: off)
+    hold_reward: float | None = None  # keep the anchor's action where its predicted reward >= this (None: off)
 
 
 def plan_length(cfg: PlannerConfig) -> int:
@@ -113,6 +118,8 @@ def check_planner_config(cfg: PlannerConfig) -> None:
         raise ValueError(f"anchor_margin must be >= 0 or None (off), got {cfg.anchor_margin}")
     if cfg.trust_scale is not None and cfg.trust_scale < 0:
         raise ValueError(f"trust_scale must be >= 0 or None (off), got {cfg.trust_scale}")
+    if cfg.hold_reward is not None and not 0.0 <= cfg.hold_reward <= 1.0:
+        raise ValueError(f"hold_reward must be in [0, 1] or None (off), got {cfg.hold_reward}")
     if cfg.trust_radius is not None and cfg.trust_radius < 0:
         raise ValueError(f"trust_radius must be >= 0 or None (off), got {cfg.trust_radius}")
     if cfg.uncertainty_coef < 0 or cfg.residual_std < 0 or cfg.state_clip < 0:
@@ -281,6 +288,9 @@ def plan(
         # Deviate only for a clear predicted gain of the executed sequence; NaN keeps the FM's action.
         deviate = (chosen_value - anchor_value) >= cfg.anchor_margin  # (B,)
         action = torch.where(deviate[:, None], action, fixed[:, 0, 0])  # (B, A)
+    if cfg.hold_reward is not None and fixed is not None:
+        r_fm = torch.sigmoid(world_model.reward(z[:, :1], fixed[:, :1, 0]))[:, 0]  # (B,) r_hat(x_t, a_t^FM)
+        action = torch.where((r_fm >= cfg.hold_reward)[:, None], fixed[:, 0, 0], action)  # (B, A); NaN: no hold
     if explore:
         noise_std = torch.full_like(std[:, 0], cfg.residual_std) if residual else std[:, 0]  # (B, A)
         action = action + noise_std * _randn((a_dim,), generator, x)
