@@ -94,7 +94,7 @@ def train_cmd(kind: str, a: argparse.Namespace, out: Path) -> list[str]:
 
 def eval_cmd(ckpt: Path, label: str, a: argparse.Namespace, out: Path) -> list[str]:
     """``flowmpc-eval`` of one checkpoint; the env carries environment_state (diffusion needs it, FM ignores it)."""
-    return [sys.executable, "-m", "lerobot_flowmpc.eval.evaluate", "--env.type=maniskill", "--env.obs_mode=state",
+    return [sys.executable, "-m", "lerobot_flowmpc.eval.cli", "--env.type=maniskill", "--env.obs_mode=state",
             f"--env.episode_length={a.episode_length}", "--env.sim_backend=cpu", "--env.render=false",
             "--env.privileged_state=true", f"--policy.path={ckpt}", f"--label={label}",
             f"--n_episodes={a.n_episodes}", f"--batch_size={a.eval_batch}", f"--seed={a.eval_seed}",

@@ -13,7 +13,7 @@ from lerobot.configs.train import TrainPipelineConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
-from lerobot_flowmpc.eval import evaluate
+from lerobot_flowmpc.eval import cli as eval_cli
 from lerobot_flowmpc.online.train_online import OnlineTrainConfig
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
@@ -138,7 +138,7 @@ def test_online_config(name, monkeypatch, tmp_path, fm_checkpoint):
 @pytest.mark.parametrize("name", EVAL)
 def test_eval_config(name):
     data = json.loads((CONFIGS / name).read_text())
-    args, env_cfg, overrides = evaluate.parse_args([f"--config_path={CONFIGS / name}"])
+    args, env_cfg, overrides = eval_cli.parse_args([f"--config_path={CONFIGS / name}"])
     assert isinstance(env_cfg, ManiSkillEnvConfig) and env_cfg.episode_length == 50
     assert args.paths == [p["path"] for p in data["policies"]] and args.labels == ["FM", "FlowMPC"]
     keys = ("n_episodes", "batch_size", "seed")
@@ -154,7 +154,7 @@ def test_eval_config(name):
 
 def test_eval_config_path_overrides_and_errors(tmp_path):
     path = CONFIGS / "eval_pickcube_cpu.json"
-    args, env_cfg, overrides = evaluate.parse_args([
+    args, env_cfg, overrides = eval_cli.parse_args([
         f"--config_path={path}", "--policy.path=a/pretrained_model", "--n_episodes=5",
         "--env.camera_width=64", "--policy.num_samples=32",
     ])
@@ -165,15 +165,15 @@ def test_eval_config_path_overrides_and_errors(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"n_episode": 3}))
     with pytest.raises(SystemExit, match=r"unknown key\(s\) \['n_episode'\]"):
-        evaluate.parse_args([f"--config_path={bad}"])
+        eval_cli.parse_args([f"--config_path={bad}"])
     bad.write_text(json.dumps({"policies": [{"path": "x", "label": "a"}, {"path": "y"}]}))
     with pytest.raises(SystemExit, match="every 'policies' entry a \"label\", or none"):
-        evaluate.parse_args([f"--config_path={bad}"])
+        eval_cli.parse_args([f"--config_path={bad}"])
     with pytest.raises(SystemExit, match="cannot read --config_path"):
-        evaluate.parse_args([f"--config_path={tmp_path / 'missing.json'}"])
+        eval_cli.parse_args([f"--config_path={tmp_path / 'missing.json'}"])
     shutil.copy(path, tmp_path / "copy.json")
     copy = str(tmp_path / "copy.json")
-    args, _, _ = evaluate.parse_args(["--config_path", copy, "--label=x", "--policy.path=p"])
+    args, _, _ = eval_cli.parse_args(["--config_path", copy, "--label=x", "--policy.path=p"])
     assert (args.paths, args.labels) == (["p"], ["x"])
 
 

@@ -138,7 +138,7 @@ def test_real_evaluation_of_two_checkpoints_and_curves(tmp_path):
     os.symlink("000200", train / "checkpoints" / "last")  # lerobot-train's link must be skipped
     out = tmp_path / "eval"
     cmd = [
-        sys.executable, "-m", "lerobot_flowmpc.eval.evaluate",
+        sys.executable, "-m", "lerobot_flowmpc.eval.cli",
         "--env.type=maniskill", "--env.obs_mode=state", "--env.privileged_state=true",
         "--env.episode_length=8", "--env.sim_backend=cpu",
         f"--policy.path={a}", "--label=A", f"--policy.path={b}", "--label=B",
@@ -168,7 +168,7 @@ def test_real_evaluation_of_two_checkpoints_and_curves(tmp_path):
     curves = json.loads((out / "curves.json").read_text())
     assert [p["step"] for p in curves["train_run"]] == [100, 200]
     # Refuses to overwrite results it already wrote, and leaves them intact.
-    from lerobot_flowmpc.eval.evaluate import write_outputs
+    from lerobot_flowmpc.eval.outputs import write_outputs
 
     before = (out / "results.json").read_bytes()
     with pytest.raises(SystemExit, match="not empty"):
@@ -192,3 +192,42 @@ def test_paired_sign_test_exact_values():
     assert paired_sign_test([], [])["p_value"] == 1.0
     with pytest.raises(ValueError, match="same episodes"):
         paired_sign_test([True], [True, False])
+
+
+def test_evaluate_namespace_console_script_and_library_imports():
+    """``eval.evaluate`` re-exports each name from the one module defining it; ``flowmpc-eval`` runs the CLI's
+    ``cli``; online training reaches evaluation through the library modules only, never the CLI."""
+    import ast
+    import importlib
+    import tomllib
+    from pathlib import Path
+
+    from lerobot_flowmpc.eval import cli, evaluate
+
+    homes = {
+        "rollouts": ["Variant", "evaluate_policy", "evaluate_variants", "find_checkpoints", "load_policy",
+                     "parse_env_config"],
+        "outputs": ["config_metadata", "write_outputs"],
+        "plots": ["plot_comparison", "plot_curves"],
+        "config_file": ["CONFIG_KEYS", "config_file_argv", "expand_config_path"],
+        "cli": ["PLANNER_MODES", "build_parser", "build_variants", "cli", "main", "parse_args"],
+    }
+    assert sorted(n for names in homes.values() for n in names) == sorted(evaluate.__all__)
+    for module, names in homes.items():
+        home = importlib.import_module(f"lerobot_flowmpc.eval.{module}")
+        assert all(getattr(evaluate, n) is getattr(home, n) for n in names), module
+
+    repo = Path(__file__).resolve().parents[1]
+    scripts = tomllib.loads((repo / "pyproject.toml").read_text())["project"]["scripts"]
+    module, attr = scripts["flowmpc-eval"].split(":")
+    assert getattr(importlib.import_module(module), attr) is cli.cli
+
+    def eval_imports(path: Path) -> set[str]:
+        tree = ast.parse(path.read_text())
+        found = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+        found |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        return {m for m in found if m.startswith("lerobot_flowmpc.eval")}
+
+    library = {"lerobot_flowmpc.eval.rollouts", "lerobot_flowmpc.eval.metrics"}
+    for path in [*(repo / "lerobot_flowmpc" / "online").glob("*.py"), repo / "lerobot_flowmpc/eval/rollouts.py"]:
+        assert eval_imports(path) <= library, path.name

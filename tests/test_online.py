@@ -154,9 +154,9 @@ def test_online_kill_resume_and_lerobot_eval(tiny, monkeypatch):
     assert info["overall"]["n_episodes"] == 1
 
     # 4) flowmpc-eval compares the planner modes of this one checkpoint on the same seeds.
-    from lerobot_flowmpc.eval import evaluate
+    from lerobot_flowmpc.eval import cli
 
-    modes = evaluate.main([*ENV_ARGS, f"--policy.path={new_last / 'pretrained_model'}", "--label=online",
+    modes = cli.main([*ENV_ARGS, f"--policy.path={new_last / 'pretrained_model'}", "--label=online",
                            "--modes=flowmpc,mppi,fm_only", "--n_episodes=1", "--seed=3",
                            f"--output_dir={tiny['root'] / 'modes'}"])
     assert list(modes["results"]) == ["online:flowmpc", "online:mppi", "online:fm_only"]

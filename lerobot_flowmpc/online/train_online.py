@@ -53,8 +53,8 @@ import lerobot_flowmpc  # noqa: F401  (registers maniskill + policy types)
 from lerobot_flowmpc.atomic import atomic_dir, atomic_symlink
 from lerobot_flowmpc.datasets import ENV_META_FILE, check_env_matches
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
-from lerobot_flowmpc.eval.evaluate import evaluate_policy
 from lerobot_flowmpc.eval.metrics import aggregate
+from lerobot_flowmpc.eval.rollouts import evaluate_policy
 from lerobot_flowmpc.online.curve import CURVE_JSON, write_curve
 from lerobot_flowmpc.online.replay import IMAGE_PREFIX, ReplayBuffer, replay_from_dataset
 
