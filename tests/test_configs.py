@@ -14,7 +14,7 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.eval import cli as eval_cli
-from lerobot_flowmpc.online.train_online import OnlineTrainConfig
+from lerobot_flowmpc.online.config import OnlineTrainConfig
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
 
@@ -178,7 +178,7 @@ def test_eval_config_path_overrides_and_errors(tmp_path):
 
 
 def test_online_config_path_errors(tmp_path):
-    from lerobot_flowmpc.online.train_online import check_config_path
+    from lerobot_flowmpc.online.config import check_config_path
 
     with pytest.raises(SystemExit, match="cannot read --config_path=.*missing.json"):
         check_config_path(str(tmp_path / "missing.json"))

@@ -171,7 +171,8 @@ def test_online_kill_resume_and_lerobot_eval(tiny, monkeypatch):
 def test_bad_inputs(tiny, tmp_path):
     import draccus
 
-    from lerobot_flowmpc.online.train_online import OnlineTrainConfig, train_online
+    from lerobot_flowmpc.online.config import OnlineTrainConfig
+    from lerobot_flowmpc.online.train_online import train_online
 
     cmd = _train_cmd(tiny, tmp_path / "none", "--resume=true")[3:]
     args = [a for a in cmd if not a.startswith("--policy.")]
@@ -190,7 +191,8 @@ def test_env_must_match_the_recorded_dataset(tiny, tmp_path):
     import draccus
 
     from lerobot_flowmpc.datasets.common import env_metadata, write_env_metadata
-    from lerobot_flowmpc.online.train_online import OnlineTrainConfig, train_online
+    from lerobot_flowmpc.online.config import OnlineTrainConfig
+    from lerobot_flowmpc.online.train_online import train_online
 
     root = tmp_path / "ds"
     shutil.copytree(tiny["ds"].root, root)

@@ -52,3 +52,29 @@ def _plot(points: list[dict], fm_level: dict | None, meta: dict, png: Path) -> N
     fig.tight_layout()
     fig.savefig(png, format="png", dpi=120)
     plt.close(fig)
+
+
+class SuccessCurve:
+    """One run's curve: its points and the FM's level, both files rewritten (``write_curve``) on each change.
+
+    A resumed run keeps the points of its ``curve.json`` up to ``env_steps`` (its checkpoint's) and the FM
+    level; evaluations (``ev``) are ``online.evaluation.evaluate_planner`` results.
+    """
+
+    def __init__(self, output_dir: Path, meta: dict, resume: bool = False, env_steps: int = 0):
+        self.output_dir, self.meta = Path(output_dir), meta
+        path = self.output_dir / CURVE_JSON
+        curve = json.loads(path.read_text()) if resume and path.is_file() else {}
+        self.points: list[dict] = [p for p in curve.get("points", []) if p["env_steps"] <= env_steps]
+        self.fm_level: dict | None = curve.get("fm")
+
+    def add_point(self, env_steps: int, updates: int, ev: dict) -> None:
+        self.points.append({"env_steps": env_steps, "updates": updates,
+                            "end": ev["eval_end_success"], "anytime": ev["eval_anytime_success"],
+                            "end_ci": ev["eval_end_ci"], "anytime_ci": ev["eval_anytime_ci"]})
+        write_curve(self.output_dir, self.points, self.fm_level, self.meta)
+
+    def set_fm_level(self, ev: dict) -> None:
+        self.fm_level = {"end": ev["eval_end_success"], "anytime": ev["eval_anytime_success"],
+                         "end_ci": ev["eval_end_ci"], "anytime_ci": ev["eval_anytime_ci"]}
+        write_curve(self.output_dir, self.points, self.fm_level, self.meta)
