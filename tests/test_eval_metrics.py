@@ -203,6 +203,7 @@ def test_evaluate_namespace_console_script_and_library_imports():
     from pathlib import Path
 
     from lerobot_flowmpc.eval import cli, evaluate
+    from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import MODES
 
     homes = {
         "rollouts": ["Variant", "evaluate_policy", "evaluate_variants", "find_checkpoints", "load_policy",
@@ -216,6 +217,7 @@ def test_evaluate_namespace_console_script_and_library_imports():
     for module, names in homes.items():
         home = importlib.import_module(f"lerobot_flowmpc.eval.{module}")
         assert all(getattr(evaluate, n) is getattr(home, n) for n in names), module
+    assert evaluate.PLANNER_MODES is MODES  # the policy config's list of modes, not a copy
 
     repo = Path(__file__).resolve().parents[1]
     scripts = tomllib.loads((repo / "pyproject.toml").read_text())["project"]["scripts"]

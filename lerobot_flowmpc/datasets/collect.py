@@ -28,11 +28,9 @@ import numpy as np
 from tqdm import tqdm
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import DONE, REWARD, SUCCESS
 
 from lerobot_flowmpc.datasets.common import (
-    DONE,
-    REWARD,
-    SUCCESS,
     WriterOptions,
     abandon_dataset,
     atomic_output_dir,

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+from lerobot.utils.constants import ACTION, DONE, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE, REWARD, SUCCESS
 
 from lerobot_flowmpc.atomic import atomic_dir
 from lerobot_flowmpc.datasets.fast_writer import FastWriteDataset
@@ -36,9 +36,6 @@ logger = logging.getLogger(__name__)
 ENV_META_FILE = "meta/maniskill_env.json"
 # Keys of the sidecar that must agree between a dataset and an env.
 MATCH_KEYS: tuple[str, ...] = ("env_id", "obs_mode", "control_mode", "reward_mode", "camera_size")
-REWARD = "next.reward"
-DONE = "next.done"
-SUCCESS = "next.success"
 
 
 def env_metadata(env_cfg: Any, source: str, **extra: Any) -> dict[str, Any]:

@@ -39,10 +39,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from lerobot.utils.constants import DONE, REWARD, SUCCESS
+
 from lerobot_flowmpc.datasets.common import (
-    DONE,
-    REWARD,
-    SUCCESS,
     WriterOptions,
     abandon_dataset,
     atomic_output_dir,

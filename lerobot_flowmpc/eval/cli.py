@@ -33,8 +33,7 @@ from lerobot_flowmpc.eval.config_file import CONFIG_KEYS, expand_config_path
 from lerobot_flowmpc.eval.metrics import markdown_table
 from lerobot_flowmpc.eval.outputs import config_metadata, write_outputs
 from lerobot_flowmpc.eval.rollouts import Variant, evaluate_variants, find_checkpoints, parse_env_config
-
-PLANNER_MODES = ("flowmpc", "mppi", "fm_only", "rerank")
+from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import MODES as PLANNER_MODES
 
 
 def build_parser() -> argparse.ArgumentParser:

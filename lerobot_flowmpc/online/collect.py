@@ -6,12 +6,9 @@ import torch
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, OBS_PREFIX, REWARD
+from lerobot.utils.constants import ACTION, DONE, OBS_PREFIX, REWARD, SUCCESS
 
 from lerobot_flowmpc.online.replay import IMAGE_PREFIX
-
-DONE = "next.done"
-SUCCESS = "next.success"
 
 
 def replay_keys(policy_cfg: PreTrainedConfig, ds_features: dict) -> list[str]:

@@ -33,7 +33,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.envs import close_envs, make_env, make_env_pre_post_processors
 from lerobot.policies import make_policy, make_pre_post_processors
 from lerobot.scripts.lerobot_eval import rollout
-from lerobot.utils.constants import ACTION, CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK, REWARD
+from lerobot.utils.constants import ACTION, CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK, REWARD, SUCCESS
 from lerobot.utils.random_utils import set_seed
 
 from lerobot_flowmpc.datasets import ENV_META_FILE, check_env_matches
@@ -45,7 +45,6 @@ from lerobot_flowmpc.online.checkpoint import (
     write_rollouts_dataset,
 )
 from lerobot_flowmpc.online.collect import (
-    SUCCESS,
     NoisyPostprocessor,
     check_env_features,
     episodes_from_collection,

@@ -19,13 +19,12 @@ import torch
 from torch import Tensor
 
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, OBS_STATE, REWARD
+from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD
 
 from .configuration_flowmpc import FlowMPCConfig, fm_config_from_dict
 from .planner import plan, plan_length, rank_proposals
 from .world_model import LatentWorldModel, StateWorldModel, WorldModelLossWeights
 
-DONE = "next.done"
 COLLECT_HINT = (
     "record them with datasets_scripts/collect_demos.py (it writes next.reward, next.done and next.success)"
 )
