@@ -138,6 +138,13 @@ def test_success_metrics_on_succeeding_and_failing_runs(state_env, state_cfg):
     assert good["success_once"].tolist() == [True, True]
     assert good["success_at_end"].tolist() == [True, True]
     assert good["is_success"].tolist() == [True, True]
+    # Each sub-env keeps ManiSkill's per-step task flags of its finished episode (reset in the same step).
+    for sub in state_env.envs:
+        flags = sub.finished_task_flags
+        assert len(flags) == state_cfg.episode_length and sub.task_flags == []
+        assert {"success", "is_grasped", "is_obj_placed", "is_robot_static"} <= set(flags[-1])
+        assert flags[-1]["success"] and flags[-1]["is_grasped"] and flags[-1]["is_obj_placed"]
+        assert not flags[0]["success"] and not flags[0]["is_grasped"]
 
     # Succeed, then open the gripper and move up: success once, but not at the end.
     expert.reset()

@@ -204,11 +204,17 @@ class ManiSkillLeRobotEnv(gym.Env):
         self.task_description = cfg.task_description
         self._success_once = False
         self._last_obs: dict[str, Any] | None = None
+        # ManiSkill's boolean task flags after each step of the current episode (e.g. PickCube's is_grasped,
+        # is_obj_placed, is_robot_static), and those of the last finished one (vector envs reset a finished
+        # sub-env in the same step), for failure analysis (benchmarks/failure_modes.py).
+        self.task_flags: list[dict[str, bool]] = []
+        self.finished_task_flags: list[dict[str, bool]] = []
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         ms_obs, ms_info = self.ms_env.reset(seed=seed, options=_ms_reset_options(options))
         self._success_once = False
+        self.task_flags = []
         self._last_obs = _index(map_observation(ms_obs, self.cfg), 0)
         return self._last_obs, {"is_success": bool(ms_info["success"][0])}
 
@@ -217,10 +223,14 @@ class ManiSkillLeRobotEnv(gym.Env):
         ms_obs, reward, _terminated, truncated, ms_info = self.ms_env.step(action)
         success = bool(ms_info["success"][0])
         self._success_once |= success
+        self.task_flags.append(
+            {k: bool(v[0]) for k, v in ms_info.items() if torch.is_tensor(v) and v.dtype == torch.bool}
+        )
         self._last_obs = _index(map_observation(ms_obs, self.cfg), 0)
         truncated = bool(_to_numpy(truncated).reshape(-1)[0])
         info: dict[str, Any] = {"is_success": success}
         if truncated:
+            self.finished_task_flags = self.task_flags
             info["success_once"] = self._success_once
             info["success_at_end"] = success
         return self._last_obs, float(_to_numpy(reward).reshape(-1)[0]), False, truncated, info

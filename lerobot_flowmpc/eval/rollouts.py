@@ -13,6 +13,7 @@ Every variant runs on the same env seeds ``seed, seed + 1, ...``.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -81,9 +82,13 @@ def load_policy(variant: Variant, env_cfg: EnvConfig, device: str | None = None)
 
 
 def evaluate_policy(
-    policy, preprocessor, postprocessor, env_pre, env_post, vec_env, n_episodes: int, start_seed: int
+    policy, preprocessor, postprocessor, env_pre, env_post, vec_env, n_episodes: int, start_seed: int,
+    on_batch: Callable[[dict, list[int]], None] | None = None,
 ) -> list[EpisodeResult]:
-    """``n_episodes`` episodes on seeds ``start_seed ..``, batched over ``vec_env.num_envs``."""
+    """``n_episodes`` episodes on seeds ``start_seed ..``, batched over ``vec_env.num_envs``.
+
+    ``on_batch(rollout_data, seeds)`` is called after each batch, while ``vec_env`` still holds its episodes
+    (e.g. to read per-step env records)."""
     episodes: list[EpisodeResult] = []
     n_batches = -(-n_episodes // vec_env.num_envs)
     use_amp = bool(getattr(policy.config, "use_amp", False))
@@ -101,6 +106,8 @@ def evaluate_policy(
                 seeds=seeds,
             )
         episodes.extend(episodes_from_rollout(data, seeds))
+        if on_batch is not None:
+            on_batch(data, seeds)
     return episodes[:n_episodes]
 
 
