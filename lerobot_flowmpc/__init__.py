@@ -6,6 +6,8 @@ Importing this package registers, with LeRobot's config registries:
 - the ``flowmpc`` policy (``--policy.type=flowmpc``).
 """
 
+# First: checks the installed LeRobot, datasets and ManiSkill versions before anything imports them.
+from lerobot_flowmpc import compat  # noqa: F401
 from lerobot_flowmpc.datasets import check_env_matches
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
