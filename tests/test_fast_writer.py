@@ -1,11 +1,14 @@
-"""The faster writer (`fast_writer`): exact 8-bit image stats, the streaming encoder, and files identical to
-LeRobot's own writer wherever the content does not depend on the encoder."""
+"""The faster writer (`fast_writer`): exact 8-bit image stats, the streaming encoder (`video_encoder`, no
+LeRobot in it), and files identical to LeRobot's own writer wherever the content does not depend on the
+encoder."""
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import signal
+import sys
 import time
 from pathlib import Path
 
@@ -16,9 +19,18 @@ import pyarrow.parquet as pq
 import pytest
 
 from lerobot.configs.video import RGBEncoderConfig
+from lerobot.datasets.compute_stats import DEFAULT_QUANTILES
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_flowmpc.datasets.fast_writer import EpisodeVideoEncoder, FastWriteDataset, uint8_channel_stats
+from lerobot_flowmpc import compat
+from lerobot_flowmpc.datasets import video_encoder
+from lerobot_flowmpc.datasets.fast_writer import (
+    EpisodeVideoEncoder,
+    FastWriteDataset,
+    uint8_channel_stats,
+    video_codec,
+)
+from lerobot_flowmpc.datasets.video_encoder import VideoCodec
 
 H, W = 24, 32
 CAM = "observation.images.cam"
@@ -64,6 +76,22 @@ def test_uint8_channel_stats_equal_numpy():
         uint8_channel_stats(np.zeros((3, 255)), 1)
     with pytest.raises(ValueError, match="no pixel"):
         uint8_channel_stats(np.zeros((3, 256)), 1)
+
+
+def test_video_encoder_imports_no_lerobot_and_the_adapter_is_lerobots_encoder():
+    tree = ast.parse(Path(video_encoder.__file__).read_text())
+    imported = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    imported |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    assert imported - set(sys.stdlib_module_names) == {"av", "numpy"}
+    # what LeRobot's writer calls on its streaming encoder (compat checks LeRobot's side), LeRobot's quantiles
+    assert compat.streaming_encoder_methods(EpisodeVideoEncoder) == compat.STREAMING_ENCODER_METHODS
+    assert video_encoder.QUANTILES == tuple(DEFAULT_QUANTILES)
+    enc = EpisodeVideoEncoder(fps=20, rgb_encoder=RGBEncoderConfig(vcodec="h264", crf=23, g=2, preset="ultrafast"),
+                              encoder_threads=1)  # fmt: skip
+    assert enc.quantiles == tuple(DEFAULT_QUANTILES)
+    assert enc.codec == VideoCodec("h264", "yuv420p", {"g": "2", "crf": "23", "preset": "ultrafast", "threads": "1"})
+    assert video_codec(enc.rgb_encoder) == VideoCodec("h264", "yuv420p", {"g": "2", "crf": "23", "preset": "ultrafast"})
+    enc.close()
 
 
 def _decode(path: Path) -> np.ndarray:
