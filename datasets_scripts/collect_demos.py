@@ -14,7 +14,8 @@ import argparse
 import sys
 
 from lerobot_flowmpc.datasets.collect import EXPERTS, SUCCESS_CRITERIA, collect_demos, push_dataset
-from lerobot_flowmpc.datasets.common import add_writer_args, quiet_writer_logs, writer_options_from_args
+from lerobot_flowmpc.datasets.writer_options import add_writer_args, writer_options_from_args
+from lerobot_flowmpc.datasets.writing import quiet_writer_logs
 from lerobot_flowmpc.envs.configuration_maniskill import (
     CONTROL_MODE_ACTION_DIM,
     OBS_MODES,

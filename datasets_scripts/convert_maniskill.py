@@ -12,8 +12,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from lerobot_flowmpc.datasets.common import add_writer_args, quiet_writer_logs, writer_options_from_args
 from lerobot_flowmpc.datasets.convert import convert_maniskill
+from lerobot_flowmpc.datasets.writer_options import add_writer_args, writer_options_from_args
+from lerobot_flowmpc.datasets.writing import quiet_writer_logs
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

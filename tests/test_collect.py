@@ -14,7 +14,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_flowmpc.datasets import check_env_matches, read_env_metadata
 from lerobot_flowmpc.datasets.collect import collect_demos, make_expert
-from lerobot_flowmpc.datasets.common import ENV_META_FILE
+from lerobot_flowmpc.datasets.env_metadata import ENV_META_FILE
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.envs.maniskill import ManiSkillLeRobotEnv
 

@@ -22,8 +22,8 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_flowmpc.datasets import check_env_matches, read_env_metadata
 from lerobot_flowmpc.datasets import convert as convert_mod
-from lerobot_flowmpc.datasets.common import WriterOptions
 from lerobot_flowmpc.datasets.convert import ConversionError, convert_maniskill
+from lerobot_flowmpc.datasets.writer_options import WriterOptions
 from lerobot_flowmpc.envs.configuration_maniskill import PROPRIO_KEYS, ManiSkillEnvConfig
 from lerobot_flowmpc.envs.maniskill import state_layout
 from lerobot_flowmpc.experts.scripted import ScriptedPickExpert
@@ -211,7 +211,7 @@ def test_writer_options_errors_and_cli_flags():
     with pytest.raises(ValueError, match="video_file_mb=0"):
         WriterOptions(video_file_mb=0)
     from datasets_scripts.convert_maniskill import parse_args
-    from lerobot_flowmpc.datasets.common import writer_options_from_args
+    from lerobot_flowmpc.datasets.writer_options import writer_options_from_args
 
     args = parse_args(["x.h5", "--root", "out", "--vcodec", "libsvtav1", "--preset", "8", "--crf", "35"])
     opts = writer_options_from_args(args)

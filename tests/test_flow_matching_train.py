@@ -115,7 +115,7 @@ def test_feature_mismatch_fails_before_training(tmp_path):
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy
 
-    from lerobot_flowmpc.datasets.common import lerobot_features
+    from lerobot_flowmpc.datasets.features import lerobot_features
     from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 
     env_cfg = ManiSkillEnvConfig(obs_mode="rgb", camera_width=IMG, camera_height=IMG)

@@ -189,7 +189,7 @@ def test_env_must_match_the_recorded_dataset(tiny, tmp_path):
 
     import draccus
 
-    from lerobot_flowmpc.datasets.common import env_metadata, write_env_metadata
+    from lerobot_flowmpc.datasets.env_metadata import env_metadata, write_env_metadata
     from lerobot_flowmpc.online.train_online import OnlineTrainConfig, train_online
 
     root = tmp_path / "ds"

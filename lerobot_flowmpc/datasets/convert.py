@@ -39,17 +39,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from lerobot_flowmpc.datasets.common import (
-    DONE,
-    REWARD,
-    SUCCESS,
-    WriterOptions,
-    abandon_dataset,
-    atomic_output_dir,
-    create_dataset,
-    env_metadata,
-    write_env_metadata,
-)
+from lerobot_flowmpc.datasets.env_metadata import env_metadata, write_env_metadata
+from lerobot_flowmpc.datasets.features import DONE, REWARD, SUCCESS
+from lerobot_flowmpc.datasets.writer_options import WriterOptions
+from lerobot_flowmpc.datasets.writing import abandon_dataset, atomic_output_dir, create_dataset
 from lerobot_flowmpc.envs.configuration_maniskill import (
     CONTROL_MODE_ACTION_DIM,
     PROPRIO_KEYS,

@@ -1,0 +1,35 @@
+"""The LeRobotDataset feature spec of a ManiSkill env configuration (`lerobot_features`), and the names of
+the per-frame reward / done / success features."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+
+REWARD = "next.reward"
+DONE = "next.done"
+SUCCESS = "next.success"
+
+
+def lerobot_features(env_cfg: Any, use_videos: bool = True) -> dict[str, dict]:
+    """LeRobotDataset features for `env_cfg`: cameras, state, optional privileged state, action, next.*."""
+    img_dtype = "video" if use_videos else "image"
+    features: dict[str, dict] = {}
+    for cam in env_cfg.cameras:
+        features[f"{OBS_IMAGES}.{cam}"] = {
+            "dtype": img_dtype,
+            "shape": (env_cfg.camera_height, env_cfg.camera_width, 3),
+            "names": ["height", "width", "channels"],
+        }
+    features[OBS_STATE] = {"dtype": "float32", "shape": (env_cfg.agent_pos_dim,), "names": None}
+    if env_cfg.privileged_state:
+        features[OBS_ENV_STATE] = {"dtype": "float32", "shape": (env_cfg.state_dim,), "names": None}
+    features[ACTION] = {"dtype": "float32", "shape": (env_cfg.action_dim,), "names": None}
+    features[REWARD] = {"dtype": "float32", "shape": (1,), "names": None}
+    features[DONE] = {"dtype": "bool", "shape": (1,), "names": None}
+    features[SUCCESS] = {"dtype": "bool", "shape": (1,), "names": None}
+    return features
+
+
+__all__ = ["DONE", "REWARD", "SUCCESS", "lerobot_features"]
