@@ -9,18 +9,14 @@ gives the PickSingleYCB setting (latent world model, H=3, hidden 384). Values th
 
 from __future__ import annotations
 
-import json
-import tempfile
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-import draccus
-
 from lerobot.configs import NormalizationMode, PreTrainedConfig
-from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+
+from lerobot_flowmpc import compat
 
 from .planner import ACTION_SELECTIONS, SAMPLING_INITS, VALUE_FORMS, PlannerConfig, plan_length
 
@@ -31,8 +27,8 @@ MODES = ("flowmpc", "mppi", "fm_only", "rerank")
 def load_fm_config_dict(fm_policy_path: str) -> dict[str, Any]:
     """Read the FM checkpoint's config (local dir or Hub id) as a JSON-ready dict with its "type"."""
     try:
-        fm_cfg = PreTrainedConfig.from_pretrained(fm_policy_path)
-    except (FileNotFoundError, OSError, ValueError) as e:
+        fm_cfg = compat.read_policy_config(fm_policy_path)
+    except compat.POLICY_CONFIG_ERRORS as e:
         raise ValueError(
             f"fm_policy_path={fm_policy_path!r} is not a readable FM checkpoint ({e}); pass the "
             "'pretrained_model' directory (or Hub id) of a trained flow_matching policy"
@@ -41,7 +37,7 @@ def load_fm_config_dict(fm_policy_path: str) -> dict[str, Any]:
         raise ValueError(
             f"fm_policy_path={fm_policy_path!r} holds a {fm_cfg.type!r} policy, need flow_matching"
         )
-    return draccus.encode(fm_cfg, PreTrainedConfig)
+    return compat.policy_config_to_dict(fm_cfg)
 
 
 def fm_config_from_dict(fm_config: dict[str, Any], device: str | None = None) -> PreTrainedConfig:
@@ -50,15 +46,7 @@ def fm_config_from_dict(fm_config: dict[str, Any], device: str | None = None) ->
     if device is not None:
         d["device"] = device
     d["pretrained_path"] = None
-    with tempfile.TemporaryDirectory() as tmp:
-        (Path(tmp) / "config.json").write_text(json.dumps(d))
-        return PreTrainedConfig.from_pretrained(tmp)
-
-
-def _features_from_dict(d: dict[str, Any] | None) -> dict[str, PolicyFeature]:
-    return {
-        k: PolicyFeature(type=FeatureType[v["type"]], shape=tuple(v["shape"])) for k, v in (d or {}).items()
-    }
+    return compat.policy_config_from_dict(d)
 
 
 @PreTrainedConfig.register_subclass("flowmpc")
@@ -249,11 +237,10 @@ class FlowMPCConfig(PreTrainedConfig):
             self.fm_config = load_fm_config_dict(self.fm_policy_path)
         if self.fm_config is not None:
             # The FM policy's inputs and normalization are FlowMPC's (proposals stay in its distribution).
-            self.input_features = _features_from_dict(self.fm_config.get("input_features"))
+            self.input_features = compat.config_dict_features(self.fm_config, "input_features")
             if not self.output_features:
-                self.output_features = _features_from_dict(self.fm_config.get("output_features"))
-            fm_map = self.fm_config.get("normalization_mapping") or {}
-            self.normalization_mapping = {k: NormalizationMode(v) for k, v in fm_map.items()} or (
+                self.output_features = compat.config_dict_features(self.fm_config, "output_features")
+            self.normalization_mapping = compat.config_dict_normalization(self.fm_config) or (
                 self.normalization_mapping
             )
 

@@ -20,6 +20,8 @@ from lerobot.processor import (
 )
 from lerobot.utils.constants import POLICY_PREPROCESSOR_DEFAULT_NAME
 
+from lerobot_flowmpc import compat
+
 from .configuration_flowmpc import FlowMPCConfig
 
 
@@ -36,10 +38,7 @@ def load_fm_normalizer_stats(fm_policy_path: str) -> dict[str, dict[str, Any]]:
         ) from e
     for step in pre.steps:
         if isinstance(step, NormalizerProcessorStep):
-            stats = step.stats or {
-                k: {s: v.cpu() for s, v in d.items()} for k, d in step._tensor_stats.items()
-            }
-            return {k: dict(v) for k, v in stats.items()}
+            return compat.normalizer_stats(step)
     raise ValueError(f"the FM preprocessor in {fm_policy_path!r} has no normalizer step")
 
 
