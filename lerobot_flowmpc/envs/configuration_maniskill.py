@@ -21,9 +21,10 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
-# Flat privileged ("state") vector of each task, in ManiSkill 3.0.1's order: `BaseEnv._get_obs_state_dict`
-# = {"agent": Panda.get_proprioception(), "extra": Task._get_obs_extra(info)} flattened depth-first.
-# The env checks this table against the live state dict at construction (`derive_state_layout`).
+# Flat privileged ("state") vector of each task, in ManiSkill 3.0.1's order: the state dict
+# (`compat.maniskill_state_dict`) = {"agent": Panda.get_proprioception(), "extra": the task's extra
+# observations} flattened depth-first. The env checks this table against the live state dict at
+# construction (`derive_state_layout`).
 STATE_KEYS: dict[str, tuple[tuple[str, int], ...]] = {
     "PickCube-v1": (
         ("agent/qpos", 9),

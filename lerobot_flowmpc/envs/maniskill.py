@@ -22,6 +22,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from lerobot_flowmpc import compat
 from lerobot_flowmpc.envs.configuration_maniskill import (
     PROPRIO_KEYS,
     STATE_KEYS,
@@ -48,8 +49,7 @@ def state_layout(task: str) -> dict[str, slice]:
 
 def derive_state_layout(ms_env: gym.Env) -> dict[str, slice]:
     """{name: slice} derived from a live ManiSkill env's state dict (the ground truth for `state_layout`)."""
-    base = ms_env.unwrapped
-    state_dict = base._get_obs_state_dict(base.get_info())
+    state_dict = compat.maniskill_state_dict(ms_env)
     keys = []
 
     def walk(d: dict, prefix: str) -> None:
@@ -199,7 +199,7 @@ class ManiSkillLeRobotEnv(gym.Env):
         self.observation_space = _observation_space(cfg)
         space = self.ms_env.unwrapped.single_action_space
         self.action_space = gym.spaces.Box(space.low, space.high, space.shape, dtype=np.float32)
-        self._max_episode_steps = cfg.episode_length
+        compat.set_rollout_episode_length(self, cfg.episode_length)
         self.task = cfg.task
         self.task_description = cfg.task_description
         self._success_once = False
@@ -261,7 +261,7 @@ class ManiSkillGPUVectorEnv(gym.vector.VectorEnv):
         space = self.ms_env.unwrapped.single_action_space
         self.single_action_space = gym.spaces.Box(space.low, space.high, space.shape, dtype=np.float32)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
-        self._max_episode_steps = cfg.episode_length
+        compat.set_rollout_episode_length(self, cfg.episode_length)
         self.task = cfg.task
         self.task_description = cfg.task_description
         self._device = self.ms_env.unwrapped.device
