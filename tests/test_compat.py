@@ -111,7 +111,7 @@ def test_import_fails_with_one_line_on_an_unsupported_version():
                          timeout=60)  # fmt: skip
     assert out.returncode == 1
     assert out.stderr.strip().splitlines()[-1] == (
-        "lerobot_flowmpc.compat.UnsupportedVersionError: " + compat.version_problem(SUPPORTED["lerobot"], "0.7.0")[1]
+        "lerobot_flowmpc.compat.versions.UnsupportedVersionError: " + compat.version_problem(SUPPORTED["lerobot"], "0.7.0")[1]
     )
 
 
@@ -122,7 +122,7 @@ def test_every_shim_finds_its_target():
 
 def test_a_moved_target_is_reported(monkeypatch):
     version = compat.installed_version("lerobot")
-    fix = "update lerobot_flowmpc/compat.py for this release or install a supported one (compat.SUPPORTED)"
+    fix = "update lerobot_flowmpc/compat/ for this release or install a supported one (compat.SUPPORTED)"
     monkeypatch.delattr(dataset_writer, "embed_images")
     monkeypatch.setattr(LeRobotDataset, "_build_streaming_encoder", staticmethod(lambda fps, rgb_encoder: None))
     assert compat.shim_problems() == [
