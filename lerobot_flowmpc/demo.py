@@ -157,7 +157,7 @@ def run_demo(
     gate (no constraint)."""
     import lerobot_flowmpc  # noqa: F401
     from lerobot_flowmpc.datasets.collect import collect_demos
-    from lerobot_flowmpc.datasets.common import quiet_writer_logs
+    from lerobot_flowmpc.datasets.writing import quiet_writer_logs
     from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
     from lerobot_flowmpc.eval import evaluate
 

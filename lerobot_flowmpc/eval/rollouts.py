@@ -26,11 +26,11 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs import close_envs, make_env, make_env_pre_post_processors
 from lerobot.envs.configs import EnvConfig
 from lerobot.policies import make_policy, make_pre_post_processors
-from lerobot.scripts.lerobot_eval import rollout
 from lerobot.utils.constants import CHECKPOINTS_DIR, PRETRAINED_MODEL_DIR
 from lerobot.utils.random_utils import set_seed
 
 import lerobot_flowmpc  # noqa: F401  (registers --env.type=maniskill and the policy types)
+from lerobot_flowmpc.compat import rollout
 from lerobot_flowmpc.eval.metrics import EpisodeResult, aggregate, episodes_from_rollout, episodes_to_json
 
 

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import draccus
 
-from lerobot.configs import parser
 from lerobot.configs.default import DatasetConfig, WandBConfig
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 
 import lerobot_flowmpc  # noqa: F401  (registers maniskill + policy types)
+from lerobot_flowmpc.compat import policy_config_from_cli
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 
 
@@ -74,12 +74,10 @@ class OnlineTrainConfig:
     wandb: WandBConfig = field(default_factory=WandBConfig)
 
     def __post_init__(self) -> None:
-        policy_path = parser.get_path_arg("policy")
-        if policy_path:
-            # "policy": {"path": ..., <field>: ...} in a --config_path file, then --policy.<field> flags.
-            overrides = parser.get_yaml_overrides("policy") + (parser.get_cli_overrides("policy") or [])
-            self.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=overrides)
-            self.policy.pretrained_path = Path(policy_path)
+        # "policy": {"path": ..., <field>: ...} in a --config_path file, then --policy.<field> flags.
+        from_cli = policy_config_from_cli("policy")
+        if from_cli is not None:
+            self.policy = from_cli
         for name in ("online_steps", "n_envs", "batch_size", "eval_n_episodes", "eval_batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
