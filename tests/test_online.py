@@ -203,3 +203,43 @@ def test_env_must_match_the_recorded_dataset(tiny, tmp_path):
     with pytest.raises(SystemExit, match="reward_mode: dataset 'sparse' vs env 'dense'"):
         train_online(cfg)
     assert not (tmp_path / "run").exists()  # stopped before anything was written
+
+
+def test_online_evaluation_leaves_the_run_random_states_as_they_were(monkeypatch):
+    # An evaluation that draws from every source the collection uses must leave them exactly as it found
+    # them, so a run with periodic evaluations collects the same transitions as one without.
+    import random
+
+    import numpy as np
+    import torch
+
+    from lerobot_flowmpc.eval.metrics import EpisodeResult
+    from lerobot_flowmpc.online import evaluation
+
+    class Policy:
+        explore = True
+        generator = torch.Generator().manual_seed(3)
+
+        class config:  # noqa: N801 - a stand-in for the policy config
+            mode = "flowmpc"
+
+        def eval(self):
+            return self
+
+    def fake_evaluate(policy, *args):
+        assert policy.explore is False and policy.config.mode == "fm_only"
+        torch.rand(5), np.random.rand(5), random.random(), torch.rand(5, generator=policy.generator)
+        return [EpisodeResult(seed=0, anytime=True, end=False, sum_reward=1.0, length=3)]
+
+    monkeypatch.setattr(evaluation, "evaluate_policy", fake_evaluate)
+    policy = Policy()
+    torch.manual_seed(0), np.random.seed(0), random.seed(0)
+    expected = torch.rand(3), np.random.rand(3), random.random(), torch.rand(3, generator=policy.generator)
+    torch.manual_seed(0), np.random.seed(0), random.seed(0)
+    policy.generator.manual_seed(3)
+    out = evaluation.evaluate_planner(policy, None, None, None, None, None, 1, 0, mode="fm_only")
+    got = torch.rand(3), np.random.rand(3), random.random(), torch.rand(3, generator=policy.generator)
+    assert torch.equal(got[0], expected[0]) and np.array_equal(got[1], expected[1])
+    assert got[2] == expected[2] and torch.equal(got[3], expected[3])
+    assert (policy.explore, policy.config.mode) == (True, "flowmpc")
+    assert (out["eval_end_success"], out["eval_anytime_success"], out["eval_episodes"]) == (0.0, 1.0, 1)

@@ -1,8 +1,32 @@
 """Evaluation during online training: the policy on the run's fixed evaluation seeds with exploration off
 (FlowMPC: optionally in another planner mode, e.g. ``fm_only`` for the FM alone), as success-curve numbers."""
 
+import random
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+import torch
+
 from lerobot_flowmpc.eval.metrics import aggregate
 from lerobot_flowmpc.eval.rollouts import evaluate_policy
+
+
+@contextmanager
+def rng_preserved(policy) -> Iterator[None]:
+    """Put back the policy's own generator (``policy.generator``, when it has one) and the global torch, NumPy
+    and ``random`` states when the block ends: an evaluation then draws nothing from the run, and the
+    collection of a run with periodic evaluations is the same as without them."""
+    gen = getattr(policy, "generator", None)
+    saved = torch.get_rng_state(), np.random.get_state(), random.getstate(), None if gen is None else gen.get_state()
+    try:
+        yield
+    finally:
+        torch.set_rng_state(saved[0])
+        np.random.set_state(saved[1])
+        random.setstate(saved[2])
+        if gen is not None:
+            gen.set_state(saved[3])
 
 
 def evaluate_planner(
@@ -10,7 +34,8 @@ def evaluate_planner(
     mode: str | None = None,
 ) -> dict:
     """``n_episodes`` on seeds ``seed ..`` with ``policy.explore`` off and ``policy.config.mode = mode`` (when
-    given), both restored after; returns end/anytime success with 95% CIs, average return and episodes."""
+    given), both restored after, as are the random states (``rng_preserved``); returns end/anytime success
+    with 95% CIs, average return and episodes."""
     explore = getattr(policy, "explore", None)
     if explore is not None:
         policy.explore = False
@@ -19,9 +44,10 @@ def evaluate_planner(
         policy.config.mode = mode
     policy.eval()
     try:
-        eps = evaluate_policy(
-            policy, preprocessor, postprocessor, env_pre, env_post, vec_env, n_episodes, seed
-        )
+        with rng_preserved(policy):
+            eps = evaluate_policy(
+                policy, preprocessor, postprocessor, env_pre, env_post, vec_env, n_episodes, seed
+            )
     finally:
         if explore is not None:
             policy.explore = explore

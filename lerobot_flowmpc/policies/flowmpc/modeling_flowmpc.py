@@ -146,6 +146,11 @@ class FlowMPCPolicy(PreTrainedPolicy):
         """Reseed the generator used for planning noise and FM proposals."""
         self._get_generator().manual_seed(seed)
 
+    @property
+    def generator(self) -> torch.Generator:
+        """The generator of planning noise and FM proposals (on the world model's device)."""
+        return self._get_generator()
+
     def _get_generator(self) -> torch.Generator:
         device = next(self.world_model.parameters()).device
         if self._generator is None or self._generator.device != device:
