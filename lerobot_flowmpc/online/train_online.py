@@ -92,6 +92,8 @@ class OnlineTrainer:
             "sample": torch.Generator().manual_seed(cfg.seed),
             "noise": torch.Generator().manual_seed(cfg.seed + 1),
         }
+        if getattr(self.policy, "generator", None) is not None:  # planning noise and FM proposals
+            self.generators["planner"] = self.policy.generator
         self.counters = {"env_steps": 0, "updates": 0, "episodes": 0}
         if cfg.resume:
             self._resume(last_ckpt)
