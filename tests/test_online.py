@@ -243,3 +243,28 @@ def test_online_evaluation_leaves_the_run_random_states_as_they_were(monkeypatch
     assert got[2] == expected[2] and torch.equal(got[3], expected[3])
     assert (policy.explore, policy.config.mode) == (True, "flowmpc")
     assert (out["eval_end_success"], out["eval_anytime_success"], out["eval_episodes"]) == (0.0, 1.0, 1)
+
+
+@pytest.mark.slow
+def test_a_resumed_run_continues_bit_for_bit(tiny):
+    # Two rounds of collection and updates in one go, against one round, then a resume for the second: the
+    # weights and the replay must be identical (every generator the run draws from is checkpointed).
+    from safetensors.torch import load_file
+
+    def run(out, steps, *extra):
+        res = subprocess.run(_train_cmd(tiny, out, f"--online_steps={steps}", "--action_noise_std=0.1", *extra),
+                             capture_output=True, text=True, env=SUBPROCESS_ENV, timeout=300)
+        assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+
+    full, part = tiny["root"] / "bit_full", tiny["root"] / "bit_part"
+    run(full, 2 * EPISODE_LENGTH)
+    run(part, EPISODE_LENGTH)
+    run(part, 2 * EPISODE_LENGTH, "--resume=true")
+    a, b = (d / "checkpoints" / "last" for d in (full, part))
+    assert _online_state(a) == _online_state(b)
+    wa, wb = (load_file(str(c / "pretrained_model" / "model.safetensors")) for c in (a, b))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    ra, rb = (ReplayBuffer.load(c / "training_state") for c in (a, b))
+    assert ra.episode_bounds == rb.episode_bounds
+    for k in ("observation.state", "action", "next.reward"):
+        assert np.array_equal(ra.column(k), rb.column(k))
