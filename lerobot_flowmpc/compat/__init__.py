@@ -19,6 +19,9 @@ here, behind named functions, so that an upgrade that moves one of them fails he
 - `envs`: `rollout(...)` (LeRobot's `lerobot.scripts.lerobot_eval.rollout`), `set_rollout_episode_length`
   (the private attribute `rollout` reads), `maniskill_state_dict(env)` (ManiSkill's private
   `BaseEnv._get_obs_state_dict`).
+- `config_errors`: `reports_errors`, a `__post_init__` decorator that writes the config's ValueError /
+  TypeError to stderr as one line while draccus parses a CLI (draccus replaces it with "Couldn't instantiate
+  class ...") and `parse_failure(error)`, the one-line exit of a failed parse in this package's CLIs.
 - `shims`: `shim_problems()` lists every internal the installed libraries no longer have where a shim
   expects it (the tests require it to be empty).
 
@@ -26,6 +29,7 @@ The libraries themselves are imported only inside the functions that need them, 
 before any of them is loaded (`lerobot_flowmpc` imports this package first).
 """
 
+from lerobot_flowmpc.compat.config_errors import parse_failure, reports_errors
 from lerobot_flowmpc.compat.envs import (
     ROLLOUT_EPISODE_LENGTH_ATTR,
     maniskill_state_dict,
@@ -77,10 +81,12 @@ __all__ = [
     "installed_version",
     "maniskill_state_dict",
     "normalizer_stats",
+    "parse_failure",
     "policy_config_from_cli",
     "policy_config_from_dict",
     "policy_config_to_dict",
     "read_policy_config",
+    "reports_errors",
     "rollout",
     "set_rollout_episode_length",
     "shim_problems",

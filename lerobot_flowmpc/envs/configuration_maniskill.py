@@ -21,6 +21,8 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
+from lerobot_flowmpc import compat
+
 # Flat privileged ("state") vector of each task, in ManiSkill 3.0.1's order: the state dict
 # (`compat.maniskill_state_dict`) = {"agent": Panda.get_proprioception(), "extra": the task's extra
 # observations} flattened depth-first. The env checks this table against the live state dict at
@@ -118,6 +120,7 @@ class ManiSkillEnvConfig(EnvConfig):
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
+    @compat.reports_errors
     def __post_init__(self) -> None:
         if self.task not in STATE_KEYS:
             raise ValueError(f"Unknown ManiSkill task {self.task!r}; choose one of {sorted(STATE_KEYS)}.")

@@ -32,7 +32,14 @@ from lerobot.utils.import_utils import register_third_party_plugins
 from lerobot_flowmpc.eval.config_file import CONFIG_KEYS, expand_config_path
 from lerobot_flowmpc.eval.metrics import markdown_table
 from lerobot_flowmpc.eval.outputs import config_metadata, write_outputs
-from lerobot_flowmpc.eval.rollouts import Variant, evaluate_variants, find_checkpoints, parse_env_config
+from lerobot_flowmpc.eval.rollouts import (
+    Variant,
+    check_variants,
+    evaluate_variants,
+    find_checkpoints,
+    parse_env_config,
+)
+from lerobot_flowmpc.paths import check_new_output_dir
 from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import MODES as PLANNER_MODES
 
 
@@ -122,18 +129,21 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit("nothing to evaluate: pass --policy.path=<checkpoint> (repeatable) or --train_dir")
     modes = [m for m in args.modes.split(",") if m]
     output_dir = args.output_dir or Path("outputs/eval") / time.strftime("%Y-%m-%d/%H-%M-%S_flowmpc_eval")
-    if output_dir.exists() and any(output_dir.iterdir()):
-        raise SystemExit(f"output_dir {output_dir} exists and is not empty: pass a new --output_dir")
+    check_new_output_dir(output_dir)  # before the episodes: a folder that cannot be written loses nothing
 
     common = dict(env_cfg=env_cfg, n_episodes=args.n_episodes, batch_size=args.batch_size,
                   start_seed=args.seed, device=args.device)
     variants = build_variants(args.paths, args.labels, modes, policy_overrides)
-    results = evaluate_variants(variants, **common) if variants else {}
-    curves: dict[str, list[dict]] = {}
+    runs = {}  # train dir name -> (checkpoints, their variants)
     for train_dir in args.train_dir:
         ckpts = find_checkpoints(Path(train_dir))
-        name = Path(train_dir).name
-        ckpt_variants = [Variant(f"{name}@{step}", str(p), list(policy_overrides)) for step, p in ckpts]
+        runs[Path(train_dir).name] = ckpts, [
+            Variant(f"{Path(train_dir).name}@{step}", str(p), list(policy_overrides)) for step, p in ckpts
+        ]
+    check_variants(variants + [v for _, vs in runs.values() for v in vs], env_cfg)  # before any episode
+    results = evaluate_variants(variants, **common) if variants else {}
+    curves: dict[str, list[dict]] = {}
+    for name, (ckpts, ckpt_variants) in runs.items():
         res = evaluate_variants(ckpt_variants, desc=f"checkpoints of {name}", **common)
         pairs = zip(ckpts, ckpt_variants, strict=True)
         curves[name] = [{"step": step, **res[v.label]} for (step, _), v in pairs]

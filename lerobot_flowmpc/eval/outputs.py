@@ -12,6 +12,7 @@ import draccus
 from lerobot_flowmpc.atomic import atomic_dir
 from lerobot_flowmpc.eval.metrics import markdown_table, paired_table
 from lerobot_flowmpc.eval.plots import plot_comparison, plot_curves
+from lerobot_flowmpc.paths import check_new_output_dir
 
 
 def config_metadata(cfg) -> dict | str:
@@ -30,9 +31,7 @@ def write_outputs(
     output_dir: Path, results: dict[str, dict], curves: dict[str, list[dict]] | None, meta: dict
 ) -> None:
     """Write results.json/.md and plots into a temp folder, then rename it to ``output_dir``."""
-    output_dir = Path(output_dir)
-    if output_dir.exists() and any(output_dir.iterdir()):
-        raise SystemExit(f"output_dir {output_dir} exists and is not empty: pass a new --output_dir")
+    output_dir = check_new_output_dir(output_dir)
     with atomic_dir(output_dir) as tmp:
         seeds = meta.get("seeds")
         md = [f"Env seeds {seeds[0]}-{seeds[1]} (up to {meta.get('n_episodes')} episodes per policy: see "

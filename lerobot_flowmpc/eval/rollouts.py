@@ -4,7 +4,8 @@ Rollouts go through LeRobot's own ``lerobot.scripts.lerobot_eval.rollout`` (no s
 ``success``/``done`` tensors give both anytime and end success (see ``metrics.episodes_from_rollout``).
 Every variant runs on the same env seeds ``seed, seed + 1, ...``.
 
-- ``Variant``: a checkpoint plus config overrides; ``load_policy`` builds it as ``lerobot-eval`` does.
+- ``Variant``: a checkpoint plus config overrides; ``load_policy`` builds it as ``lerobot-eval`` does;
+  ``check_variants``: every checkpoint loads and fits the env, checked before the first episode.
 - ``evaluate_policy``: episodes of one loaded policy; ``evaluate_variants``: each variant on the same seeds.
 - ``find_checkpoints``: the ``checkpoints/<step>`` of a ``lerobot-train`` output dir.
 - ``parse_env_config``: an ``EnvConfig`` from ``--env.*`` arguments.
@@ -30,8 +31,10 @@ from lerobot.utils.constants import CHECKPOINTS_DIR, PRETRAINED_MODEL_DIR
 from lerobot.utils.random_utils import set_seed
 
 import lerobot_flowmpc  # noqa: F401  (registers --env.type=maniskill and the policy types)
-from lerobot_flowmpc.compat import rollout
+from lerobot_flowmpc.compat import parse_failure, rollout
+from lerobot_flowmpc.envs.matching import policy_env_mismatch
 from lerobot_flowmpc.eval.metrics import EpisodeResult, aggregate, episodes_from_rollout, episodes_to_json
+from lerobot_flowmpc.paths import missing_path_message
 
 
 @dataclass
@@ -52,19 +55,38 @@ def parse_env_config(env_args: list[str]) -> EnvConfig:
     """Build an ``EnvConfig`` from ``--env.type=... --env.<field>=...`` arguments with draccus."""
     if not any(a.startswith("--env.type") for a in env_args):
         env_args = ["--env.type=maniskill", *env_args]
-    return draccus.parse(_EnvArgs, args=env_args).env
+    try:
+        return draccus.parse(_EnvArgs, args=env_args, exit_on_error=False).env
+    except draccus.utils.DraccusException as e:
+        raise parse_failure(e) from None
+
+
+def load_policy_config(variant: Variant) -> PreTrainedConfig:
+    """The checkpoint's policy config with the variant's overrides (``SystemExit``, one line, if none)."""
+    try:
+        policy_cfg = PreTrainedConfig.from_pretrained(variant.path, cli_overrides=list(variant.overrides))
+    except (FileNotFoundError, OSError) as e:
+        why = missing_path_message(variant.path, "folder") or type(e).__name__
+        raise SystemExit(
+            f"cannot load policy checkpoint ({why}): pass a pretrained_model folder holding config.json and "
+            "model.safetensors, or a Hub id"
+        ) from e
+    policy_cfg.pretrained_path = Path(variant.path) if Path(variant.path).exists() else variant.path
+    return policy_cfg
+
+
+def check_variants(variants: list[Variant], env_cfg: EnvConfig) -> None:
+    """Before any episode: every variant's checkpoint loads and fits the env (``SystemExit``, one line)."""
+    for variant in variants:
+        cfg = load_policy_config(variant)
+        problem = policy_env_mismatch(cfg.input_features, cfg.output_features, env_cfg)
+        if problem:
+            raise SystemExit(f"{variant.label} ({variant.path}) does not fit the env: {problem}")
 
 
 def load_policy(variant: Variant, env_cfg: EnvConfig, device: str | None = None):
     """Policy + pre/post processors of ``variant``, exactly as ``lerobot-eval`` builds them."""
-    try:
-        policy_cfg = PreTrainedConfig.from_pretrained(variant.path, cli_overrides=list(variant.overrides))
-    except (FileNotFoundError, OSError) as e:
-        raise SystemExit(
-            f"cannot load policy checkpoint '{variant.path}' ({type(e).__name__}): pass a pretrained_model "
-            "directory holding config.json and model.safetensors, or a Hub id"
-        ) from e
-    policy_cfg.pretrained_path = Path(variant.path) if Path(variant.path).exists() else variant.path
+    policy_cfg = load_policy_config(variant)
     if device is not None:
         policy_cfg.device = device
     policy = make_policy(cfg=policy_cfg, env_cfg=env_cfg)
@@ -128,6 +150,7 @@ def evaluate_variants(
     labels = [v.label for v in variants]
     if len(set(labels)) != len(labels):
         raise ValueError(f"variant labels must be unique, got {labels}: pass one --label per --policy.path")
+    check_variants(variants, env_cfg)
     envs = make_env(env_cfg, n_envs=min(batch_size, n_episodes))
     vec_envs = [env for group in envs.values() for env in group.values()]
     results: dict[str, dict] = {}

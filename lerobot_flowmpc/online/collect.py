@@ -1,11 +1,10 @@
-"""Collection for online training: which keys the replay holds, the env/policy feature check, exploration
-noise on executed actions, and ``rollout`` batches split into replay episodes."""
+"""Collection for online training: which keys the replay holds, exploration noise on executed actions, and
+``rollout`` batches split into replay episodes."""
 
 import numpy as np
 import torch
 
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, DONE, OBS_PREFIX, REWARD, SUCCESS
 
 from lerobot_flowmpc.online.replay import IMAGE_PREFIX
@@ -18,26 +17,6 @@ def replay_keys(policy_cfg: PreTrainedConfig, ds_features: dict) -> list[str]:
     if SUCCESS in ds_features:
         keys.append(SUCCESS)
     return keys
-
-
-def check_env_features(policy_cfg: PreTrainedConfig, env_cfg: EnvConfig) -> None:
-    """One-line error when the env does not produce an input of the policy, or in another shape."""
-    fmap = env_cfg.features_map
-    env_keys = {fmap[k]: ft for k, ft in env_cfg.features.items() if k in fmap}
-    for key, ft in policy_cfg.input_features.items():
-        if key not in env_keys:
-            raise SystemExit(
-                f"the env does not produce '{key}' that the policy needs (env gives {sorted(env_keys)}): "
-                "set --env.obs_mode/--env.privileged_state to match the dataset the policy was trained on"
-            )
-        env_shape = tuple(env_keys[key].shape)
-        if key.startswith(IMAGE_PREFIX):
-            env_shape = (env_shape[2], env_shape[0], env_shape[1])  # env HWC -> policy CHW
-        if env_shape != tuple(ft.shape):
-            raise SystemExit(
-                f"'{key}' has shape {env_shape} in the env but {tuple(ft.shape)} in the policy: match "
-                "--env.camera_width/--env.camera_height/--env.obs_mode to the dataset"
-            )
 
 
 class NoisyPostprocessor:

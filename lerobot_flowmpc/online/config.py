@@ -13,6 +13,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 
 import lerobot_flowmpc  # noqa: F401  (registers maniskill + policy types)
+from lerobot_flowmpc import compat
 from lerobot_flowmpc.compat import policy_config_from_cli
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 
@@ -73,6 +74,7 @@ class OnlineTrainConfig:
     # Weights & Biases logging (LeRobot's WandBLogger).
     wandb: WandBConfig = field(default_factory=WandBConfig)
 
+    @compat.reports_errors
     def __post_init__(self) -> None:
         # "policy": {"path": ..., <field>: ...} in a --config_path file, then --policy.<field> flags.
         from_cli = policy_config_from_cli("policy")

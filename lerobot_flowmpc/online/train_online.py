@@ -38,6 +38,7 @@ from lerobot.utils.random_utils import set_seed
 from lerobot_flowmpc.compat import rollout
 from lerobot_flowmpc.datasets import ENV_META_FILE, check_env_matches
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
+from lerobot_flowmpc.envs.matching import policy_env_mismatch
 from lerobot_flowmpc.online.checkpoint import (
     load_online_checkpoint,
     prepare_run_dir,
@@ -46,7 +47,6 @@ from lerobot_flowmpc.online.checkpoint import (
 )
 from lerobot_flowmpc.online.collect import (
     NoisyPostprocessor,
-    check_env_features,
     episodes_from_collection,
     replay_keys,
 )
@@ -137,7 +137,10 @@ class OnlineTrainer:
     def _build_policy(self) -> None:
         cfg = self.cfg
         self.policy = make_policy(cfg=cfg.policy, ds_meta=self.dataset.meta)
-        check_env_features(self.policy.config, cfg.env)
+        config = self.policy.config
+        problem = policy_env_mismatch(config.input_features, config.output_features, cfg.env)
+        if problem:
+            raise SystemExit(f"--policy and --env disagree: {problem}")
         device = str(self.policy.config.device)
         if cfg.policy.pretrained_path is not None:
             self.preprocessor, self.postprocessor = make_pre_post_processors(

@@ -12,6 +12,8 @@ from lerobot.optim import AdamConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot.utils.constants import OBS_IMAGES
 
+from lerobot_flowmpc import compat
+
 TIME_SAMPLINGS = ("uniform", "beta")
 SMALL_CONV_BACKBONE = "small_conv"
 
@@ -114,6 +116,7 @@ class FlowMatchingConfig(PreTrainedConfig):
     # Linear warmup steps of the cosine schedule (cosine decays to 0 at the last training step).
     scheduler_warmup_steps: int = 500
 
+    @compat.reports_errors
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.n_obs_steps < 1:

@@ -17,6 +17,7 @@ from lerobot.optim import AdamConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_flowmpc import compat
+from lerobot_flowmpc.paths import missing_path_message
 
 from .planner import ACTION_SELECTIONS, SAMPLING_INITS, VALUE_FORMS, PlannerConfig, plan_length
 
@@ -29,9 +30,11 @@ def load_fm_config_dict(fm_policy_path: str) -> dict[str, Any]:
     try:
         fm_cfg = compat.read_policy_config(fm_policy_path)
     except compat.POLICY_CONFIG_ERRORS as e:
+        why = missing_path_message(fm_policy_path, "folder") or str(e)
         raise ValueError(
-            f"fm_policy_path={fm_policy_path!r} is not a readable FM checkpoint ({e}); pass the "
-            "'pretrained_model' directory (or Hub id) of a trained flow_matching policy"
+            f"fm_policy_path={fm_policy_path!r} is not a readable FM checkpoint ({why}); pass the "
+            "'pretrained_model' folder (or Hub id) of a trained flow_matching policy, e.g. "
+            "<lerobot-train output_dir>/checkpoints/last/pretrained_model"
         ) from e
     if fm_cfg.type != "flow_matching":
         raise ValueError(
@@ -173,66 +176,89 @@ class FlowMPCConfig(PreTrainedConfig):
     # Learning rate at the end of the cosine schedule.
     scheduler_decay_lr: float = 1e-5
 
+    @compat.reports_errors
     def __post_init__(self):
         super().__post_init__()
+        # (holds, fields it is about, what must hold): a failure names the fields, their values and the flag.
         checks = [
-            (self.world_model in WORLD_MODELS, f"world_model must be one of {WORLD_MODELS}"),
-            (self.mode in MODES, f"mode must be one of {MODES}"),
+            (self.world_model in WORLD_MODELS, ("world_model",), f"must be one of {WORLD_MODELS}"),
+            (self.mode in MODES, ("mode",), f"must be one of {MODES}"),
             (
                 self.action_selection in ACTION_SELECTIONS,
-                f"action_selection must be one of {ACTION_SELECTIONS}",
+                ("action_selection",),
+                f"must be one of {ACTION_SELECTIONS}",
             ),
-            (self.sampling_init in SAMPLING_INITS, f"sampling_init must be one of {SAMPLING_INITS}"),
-            (self.value_form in VALUE_FORMS, f"value_form must be one of {VALUE_FORMS}"),
-            (self.residual_std >= 0.0, "residual_std must be >= 0"),
-            (self.uncertainty_coef >= 0.0, "uncertainty_coef must be >= 0"),
-            (self.trust_radius is None or self.trust_radius >= 0.0, "trust_radius must be >= 0 or null (off)"),
-            (self.trust_scale is None or self.trust_scale >= 0.0, "trust_scale must be >= 0 or null (off)"),
-            (self.anchor_margin is None or self.anchor_margin >= 0.0, "anchor_margin must be >= 0 or null (off)"),
+            (self.sampling_init in SAMPLING_INITS, ("sampling_init",), f"must be one of {SAMPLING_INITS}"),
+            (self.value_form in VALUE_FORMS, ("value_form",), f"must be one of {VALUE_FORMS}"),
+            (self.residual_std >= 0.0, ("residual_std",), "must be >= 0"),
+            (self.uncertainty_coef >= 0.0, ("uncertainty_coef",), "must be >= 0"),
+            (
+                self.trust_radius is None or self.trust_radius >= 0.0,
+                ("trust_radius",),
+                "must be >= 0 or null (off)",
+            ),
+            (
+                self.trust_scale is None or self.trust_scale >= 0.0,
+                ("trust_scale",),
+                "must be >= 0 or null (off)",
+            ),
+            (
+                self.anchor_margin is None or self.anchor_margin >= 0.0,
+                ("anchor_margin",),
+                "must be >= 0 or null (off)",
+            ),
             (
                 self.hold_reward is None or 0.0 <= self.hold_reward <= 1.0,
-                "hold_reward must be in [0, 1] or null (off)",
+                ("hold_reward",),
+                "must be in [0, 1] or null (off)",
             ),
-            (self.state_clip >= 0.0, "state_clip must be >= 0 (0 disables clipping)"),
-            (self.explore_std >= 0.0, "explore_std must be >= 0"),
-            (self.rerank_horizon >= 0, "rerank_horizon must be >= 0 (0: the FM's n_action_steps)"),
-            (self.mode != "rerank" or self.num_fm_samples >= 1, "mode='rerank' needs num_fm_samples >= 1"),
+            (self.state_clip >= 0.0, ("state_clip",), "must be >= 0 (0 disables clipping)"),
+            (self.explore_std >= 0.0, ("explore_std",), "must be >= 0"),
+            (self.rerank_horizon >= 0, ("rerank_horizon",), "must be >= 0 (0: the FM's n_action_steps)"),
+            (
+                self.mode != "rerank" or self.num_fm_samples >= 1,
+                ("mode", "num_fm_samples"),
+                "rerank needs num_fm_samples >= 1",
+            ),
             (
                 self.horizon >= (0 if self.value_form == "paper" else 1),
+                ("horizon", "value_form"),
                 "horizon must be >= 0 with value_form='paper' (H+1 actions planned), >= 1 with 'tdmpc2'",
             ),
-            (self.world_model == "state" or self.horizon >= 1, "the latent world model needs horizon >= 1"),
-            (self.hidden_dim >= 1 and self.num_layers >= 1, "hidden_dim and num_layers must be >= 1"),
-            (self.num_q >= 1, "num_q must be >= 1"),
-            (self.latent_dim % self.simnorm_dim == 0, "latent_dim must be divisible by simnorm_dim"),
-            (0.0 < self.gamma <= 1.0, "gamma must be in (0, 1]"),
-            (0.0 < self.tau <= 1.0, "tau must be in (0, 1]"),
-            (0.0 < self.rho <= 1.0, "rho must be in (0, 1]"),
-            (self.num_samples >= 1 and self.iterations >= 1, "num_samples and iterations must be >= 1"),
-            (0 <= self.num_fm_samples <= self.num_samples, "num_fm_samples must be in [0, num_samples]"),
-            (1 <= self.num_elites <= self.num_samples, "num_elites must be in [1, num_samples]"),
-            (0.0 < self.min_std <= self.max_std, "need 0 < min_std <= max_std"),
-            (self.temperature > 0.0, "temperature must be > 0"),
+            (
+                self.world_model == "state" or self.horizon >= 1,
+                ("world_model", "horizon"),
+                "the latent model needs horizon >= 1",
+            ),
+            (self.hidden_dim >= 1 and self.num_layers >= 1, ("hidden_dim", "num_layers"), "must be >= 1"),
+            (self.num_q >= 1, ("num_q",), "must be >= 1"),
+            (
+                self.latent_dim % self.simnorm_dim == 0,
+                ("latent_dim", "simnorm_dim"),
+                "latent_dim must be divisible by simnorm_dim",
+            ),
+            (0.0 < self.gamma <= 1.0, ("gamma",), "must be in (0, 1]"),
+            (0.0 < self.tau <= 1.0, ("tau",), "must be in (0, 1]"),
+            (0.0 < self.rho <= 1.0, ("rho",), "must be in (0, 1]"),
+            (self.num_samples >= 1 and self.iterations >= 1, ("num_samples", "iterations"), "must be >= 1"),
+            (
+                0 <= self.num_fm_samples <= self.num_samples,
+                ("num_fm_samples", "num_samples"),
+                "need 0 <= num_fm_samples <= num_samples",
+            ),
+            (
+                1 <= self.num_elites <= self.num_samples,
+                ("num_elites", "num_samples"),
+                "need 1 <= num_elites <= num_samples",
+            ),
+            (0.0 < self.min_std <= self.max_std, ("min_std", "max_std"), "need 0 < min_std <= max_std"),
+            (self.temperature > 0.0, ("temperature",), "must be > 0"),
         ]
-        values = (
-            f"world_model={self.world_model!r}, mode={self.mode!r}, "
-            f"action_selection={self.action_selection!r}, sampling_init={self.sampling_init!r}, "
-            f"value_form={self.value_form!r}, residual_std={self.residual_std}, "
-            f"uncertainty_coef={self.uncertainty_coef}, trust_radius={self.trust_radius}, "
-            f"trust_scale={self.trust_scale}, anchor_margin={self.anchor_margin}, "
-            f"hold_reward={self.hold_reward}, "
-            f"state_clip={self.state_clip}, explore_std={self.explore_std}, "
-            f"rerank_horizon={self.rerank_horizon}, "
-            f"horizon={self.horizon}, hidden_dim={self.hidden_dim}, num_layers={self.num_layers}, "
-            f"num_q={self.num_q}, latent_dim={self.latent_dim}, simnorm_dim={self.simnorm_dim}, "
-            f"gamma={self.gamma}, tau={self.tau}, rho={self.rho}, num_samples={self.num_samples}, "
-            f"iterations={self.iterations}, num_fm_samples={self.num_fm_samples}, "
-            f"num_elites={self.num_elites}, min_std={self.min_std}, max_std={self.max_std}, "
-            f"temperature={self.temperature}"
-        )
-        for ok, msg in checks:
-            if not ok:
-                raise ValueError(f"FlowMPCConfig: {msg} (got {values})")
+        for holds, names, rule in checks:
+            if not holds:
+                got = ", ".join(f"{n}={getattr(self, n)!r}" for n in names)
+                flags = " / ".join(f"--policy.{n}" for n in names)
+                raise ValueError(f"FlowMPCConfig: {got}: {rule}; fix {flags}")
         if self.fm_config is None and self.fm_policy_path:
             self.fm_config = load_fm_config_dict(self.fm_policy_path)
         if self.fm_config is not None:

@@ -21,6 +21,7 @@ from torch import Tensor
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD
 
+from ..checks import check_checkpoint_fits, check_finite_batch, check_finite_loss
 from .configuration_flowmpc import FlowMPCConfig, fm_config_from_dict
 from .planner import plan, plan_length, rank_proposals
 from .world_model import LatentWorldModel, StateWorldModel, WorldModelLossWeights
@@ -118,6 +119,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, strict: bool = True, **kwargs):
         """Load a FlowMPC checkpoint; the FM weights come from it, not from ``fm_policy_path``."""
+        check_checkpoint_fits(pretrained_name_or_path, kwargs.get("config"))
         kwargs["_from_checkpoint"] = True
         return super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
 
@@ -189,6 +191,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
         missing = [k for k in (REWARD, DONE) if k not in batch]
         if missing:
             raise ValueError(f"FlowMPC world-model training needs {missing} in the batch: {COLLECT_HINT}")
+        check_finite_batch(batch, self.name)
         t = self.config.train_horizon
         b = batch[ACTION].shape[0]
         x = self.model_states(batch)  # (B, T+1, Dx)
@@ -214,6 +217,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
         # stored (an episode's last frame) is left out of the Q loss instead of being treated as terminal.
         value_valid = valid if self.config.done_is_terminal else valid & next_valid
         loss, info = self.world_model.loss(x, action, reward, done, valid, next_valid, value_valid)
+        check_finite_loss(loss, batch, self.name)  # before backward: no NaN weights get saved
         return loss, info
 
     # ---- acting ------------------------------------------------------------------------------

@@ -1,0 +1,58 @@
+"""Config validation messages that reach the user through LeRobot's CLI parser.
+
+draccus (0.11) turns a `ValueError` or `TypeError` raised by a config's `__post_init__` into "Couldn't
+instantiate class X using the given arguments." and drops the message (`draccus.parsers.decoding.
+decode_dataclass`), so `lerobot-train --policy.gamma=2` would never say what is wrong. `reports_errors`
+wraps a `__post_init__`: while draccus is decoding (a `draccus.*` frame is on the stack), the message is also
+written to stderr as one line, ``error: <Config>: <message>``, before the exception goes on unchanged.
+Configs built in Python raise exactly as before and print nothing.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from collections.abc import Callable
+from typing import Any
+
+# What draccus swallows (the `except` of `decode_dataclass`); other exceptions reach the user anyway.
+SWALLOWED: tuple[type[Exception], ...] = (TypeError, ValueError)
+_REPORTED = "_flowmpc_reported"
+
+
+def decoding_in_draccus() -> bool:
+    """True when the calling code runs inside a draccus parse (a `draccus` module frame is on the stack)."""
+    frame = sys._getframe(1)
+    while frame is not None:
+        if frame.f_globals.get("__name__", "").partition(".")[0] == "draccus":
+            return True
+        frame = frame.f_back
+    return False
+
+
+def reports_errors(post_init: Callable[..., Any]) -> Callable[..., Any]:
+    """Decorate a config's `__post_init__` so that draccus cannot swallow its message (module docstring)."""
+
+    @functools.wraps(post_init)
+    def wrapper(self, *args, **kwargs):
+        try:
+            return post_init(self, *args, **kwargs)
+        except SWALLOWED as e:
+            if decoding_in_draccus() and not getattr(e, _REPORTED, False):
+                name = type(self).__name__
+                message = str(e) if str(e).startswith(name) else f"{name}: {e}"
+                print(f"error: {message}", file=sys.stderr, flush=True)
+                setattr(e, _REPORTED, True)  # a config nested in another is reported once
+            raise
+
+    return wrapper
+
+
+def parse_failure(error: Exception) -> SystemExit:
+    """The `SystemExit` for a failed draccus parse in this package's CLIs: a bare exit status 1 when
+    `reports_errors` already printed the cause, else one line with draccus's message and the cause it
+    hides."""
+    cause = error.__cause__
+    if cause is not None and getattr(cause, _REPORTED, False):
+        return SystemExit(1)
+    return SystemExit(f"error: {error} ({cause})" if cause is not None else f"error: {error}")

@@ -1,0 +1,85 @@
+"""Checks both policies run on what they are given, each failing with one line that names the problem and the
+fix: a training batch with NaN/inf values (naming its dataset episodes), a loss that turned non-finite
+(raised before the optimizer step, so no checkpoint with NaN weights is ever written), and a checkpoint
+loaded for features of other shapes (e.g. `lerobot-eval` on an env with another control mode)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE, REWARD
+
+from lerobot_flowmpc import compat
+from lerobot_flowmpc.envs.configuration_maniskill import CONTROL_MODE_ACTION_DIM
+
+# Float batch entries checked for NaN/inf (images are left out: uint8 on disk, cheap to trust).
+CHECKED_KEYS: tuple[str, ...] = (OBS_STATE, OBS_ENV_STATE, ACTION, REWARD)
+
+
+class NonFiniteTrainingError(RuntimeError):
+    """NaN/inf in a training batch or loss; the message names the dataset episodes and the fix."""
+
+
+def _batch_rows(batch: dict, rows: Tensor) -> str:
+    """'episodes [3, 7] (dataset frames [120, 455])' for the batch rows `rows` (B,) bool, as far as known."""
+    parts = []
+    for key, name in (("episode_index", "episodes"), ("index", "dataset frames")):
+        value = batch.get(key)
+        if isinstance(value, Tensor) and value.shape[:1] == rows.shape:
+            parts.append(f"{name} {sorted({int(v) for v in value.reshape(len(rows), -1)[rows, 0]})}")
+    return " ".join(parts) or f"batch rows {rows.nonzero().flatten().tolist()}"
+
+
+def check_finite_batch(batch: dict, policy: str) -> None:
+    """Raise `NonFiniteTrainingError` when a float entry of `CHECKED_KEYS` holds NaN/inf."""
+    for key in CHECKED_KEYS:
+        value = batch.get(key)
+        if not isinstance(value, Tensor) or not value.is_floating_point() or bool(torch.isfinite(value).all()):
+            continue
+        rows = ~torch.isfinite(value.reshape(value.shape[0], -1)).all(dim=1)  # (B,)
+        raise NonFiniteTrainingError(
+            f"{policy}: the training batch's '{key}' holds NaN/inf ({_batch_rows(batch, rows)}): the dataset "
+            "is corrupt there; re-create it (the project's converter and collector refuse such values) or drop "
+            "those episodes"
+        )
+
+
+def check_finite_loss(loss: Tensor, batch: dict, policy: str) -> None:
+    """Raise `NonFiniteTrainingError` when `loss` (any shape) holds NaN/inf: before backward and the step."""
+    if bool(torch.isfinite(loss).all()):
+        return
+    check_finite_batch(batch, policy)  # a corrupt input is the likelier cause: name its episodes
+    flat = loss.detach().flatten()
+    raise NonFiniteTrainingError(
+        f"{policy}: the training loss became {flat[~torch.isfinite(flat)][0].item()} on finite inputs (the run "
+        "diverged); stopped before the update so no checkpoint holds NaN weights: lower --policy.optimizer_lr "
+        "or resume from the last checkpoint"
+    )
+
+
+def _hint(key: str, shape: tuple[int, ...]) -> str:
+    """The env setting that gives `key` this shape, as far as this package knows it."""
+    if key == ACTION:
+        modes = [m for m, dim in CONTROL_MODE_ACTION_DIM.items() if (dim,) == shape]
+        return f"--env.control_mode={' or '.join(modes)}" if modes else "its training data's action space"
+    return "its training data's --env.obs_mode / camera size / privileged_state"
+
+
+def check_checkpoint_fits(pretrained_name_or_path: str | Path, config) -> None:
+    """Raise `ValueError` when `config` (built for this run: `lerobot-eval` sets its action feature from the
+    env) gives a feature another shape than the checkpoint's own config.json."""
+    if config is None:
+        return
+    saved = compat.read_policy_config(pretrained_name_or_path)
+    for name in ("output_features", "input_features"):
+        mine = getattr(config, name) or {}
+        for key, ft in (getattr(saved, name) or {}).items():
+            if key in mine and tuple(mine[key].shape) != tuple(ft.shape):
+                raise ValueError(
+                    f"the checkpoint {str(pretrained_name_or_path)!r} was trained with '{key}' of shape "
+                    f"{tuple(ft.shape)} but this run gives {tuple(mine[key].shape)} (from the env or dataset): "
+                    f"use the settings it was trained with ({_hint(key, tuple(ft.shape))})"
+                )
