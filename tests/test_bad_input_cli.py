@@ -231,3 +231,23 @@ def test_training_on_nan_actions_stops_before_the_optimizer_step(tmp_path):
     with pytest.raises(NonFiniteTrainingError, match=r"episodes \[4\]"):
         policy.forward(batch)
     assert all(torch.equal(before[k], v) for k, v in policy.state_dict().items())
+
+
+# -------------------------------------------------------------------------------------------- seeds
+def test_online_evaluation_seeds_may_not_overlap_the_collection_seeds():
+    from lerobot.configs.default import DatasetConfig
+
+    from lerobot_flowmpc.online.config import OnlineTrainConfig
+
+    def cfg(**kw):
+        return OnlineTrainConfig(dataset=DatasetConfig(repo_id="local/x"), online_steps=8000, n_envs=10, **kw)
+
+    assert cfg(seed=10_000).collection_seeds() == (10_000, 10_159)  # 16 batches of 10 episodes of 50 steps
+    assert cfg(seed=10_000).seed_overlap() is None
+    with pytest.raises(ValueError) as info:
+        cfg(seed=99_990)
+    assert str(info.value) == (
+        "evaluation seeds 100000-100009 overlap the collection seeds 99990-100149, so the run would be evaluated "
+        "on its own training episodes: pass --eval_seed=100150 or more (or a --seed above 100009)"
+    )
+    assert cfg(seed=99_990, eval_freq=-1).seed_overlap() is None  # no evaluation, nothing to leak into

@@ -2,6 +2,7 @@
 like ``lerobot-train``'s, and ``check_config_path`` for its ``--config_path`` file."""
 
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -89,11 +90,31 @@ class OnlineTrainConfig:
             raise ValueError(f"expert_fraction must be in [0, 1] or null, got {self.expert_fraction}")
         if self.save_freq < 1:
             raise ValueError(f"save_freq must be >= 1, got {self.save_freq}")
+        overlap = self.seed_overlap()
+        if overlap:
+            raise ValueError(overlap)
         if not self.job_name:
             self.job_name = f"online_{self.policy.type if self.policy else 'policy'}"
         if self.output_dir is None:
             stamp = time.strftime(f"%Y-%m-%d/%H-%M-%S_{self.job_name}")
             self.output_dir = Path("outputs/train_online") / stamp
+
+    def collection_seeds(self) -> tuple[int, int]:
+        """First and last env seed collection can use (``seed + i`` for episode i; an upper bound)."""
+        episode_length = max(1, int(getattr(self.env, "episode_length", 1)))
+        batches = math.ceil(math.ceil(self.online_steps / episode_length) / self.n_envs)
+        return self.seed, self.seed + batches * self.n_envs - 1
+
+    def seed_overlap(self) -> str | None:
+        """Why the evaluation seeds overlap the collection seeds (None when disjoint or no evaluation)."""
+        if self.eval_freq < 0:
+            return None
+        (c0, c1), (e0, e1) = self.collection_seeds(), (self.eval_seed, self.eval_seed + self.eval_n_episodes - 1)
+        if c0 > e1 or e0 > c1:
+            return None
+        return (f"evaluation seeds {e0}-{e1} overlap the collection seeds {c0}-{c1}, so the run would be "
+                f"evaluated on its own training episodes: pass --eval_seed={c1 + 1} or more (or a --seed "
+                f"above {e1})")
 
     @classmethod
     def __get_path_fields__(cls) -> list[str]:
