@@ -52,7 +52,9 @@ def parse_failure(error: Exception) -> SystemExit:
     """The `SystemExit` for a failed draccus parse in this package's CLIs: a bare exit status 1 when
     `reports_errors` already printed the cause, else one line with draccus's message and the cause it
     hides."""
-    cause = error.__cause__
-    if cause is not None and getattr(cause, _REPORTED, False):
-        return SystemExit(1)
+    cause, link = error.__cause__, error
+    while link is not None:  # draccus nests: DecodingError <- ParsingError <- the config's ValueError
+        if getattr(link, _REPORTED, False):
+            return SystemExit(1)
+        link = link.__cause__ or link.__context__
     return SystemExit(f"error: {error} ({cause})" if cause is not None else f"error: {error}")

@@ -24,6 +24,7 @@ import math
 import time
 from pathlib import Path
 
+import draccus
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -35,7 +36,7 @@ from lerobot.policies import make_policy, make_pre_post_processors
 from lerobot.utils.constants import ACTION, CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK, REWARD, SUCCESS
 from lerobot.utils.random_utils import set_seed
 
-from lerobot_flowmpc.compat import rollout
+from lerobot_flowmpc.compat import parse_failure, rollout
 from lerobot_flowmpc.datasets import ENV_META_FILE, check_env_matches
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.envs.matching import policy_env_mismatch
@@ -358,7 +359,10 @@ def main() -> None:
 
     register_third_party_plugins()
     check_config_path(parser.parse_arg("config_path"))
-    _main()
+    try:
+        _main()
+    except draccus.utils.DraccusException as e:  # a bad option: one line, not draccus's traceback
+        raise parse_failure(e) from None
 
 
 if __name__ == "__main__":
