@@ -1,0 +1,57 @@
+"""`parse_cli`: a config dataclass from the command line, the way `lerobot-train` reads its own.
+
+Every option is `--<field>=<value>`, nested configs are `--<field>.<subfield>=<value>`, `--config_path=<file>`
+(JSON or YAML with the same keys, nested as objects) gives the values flags beside it override, and `--help`
+prints every option with its one-line comment and its default (LeRobot's `parser.print_scoped_help`). What
+goes wrong while parsing ends the program with one line naming the bad value and a non-zero exit status.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+
+def _message(err: BaseException) -> str:
+    """The first line of what went wrong: a draccus decoding error names the flag; for a config that could
+    not be built ("Couldn't instantiate class ...") the error its `__post_init__` raised."""
+    import draccus
+
+    while (
+        isinstance(err, draccus.utils.ParsingError)
+        and not isinstance(err, draccus.utils.DecodingError)
+        and (err.__cause__ or err.__context__) is not None
+    ):
+        err = err.__cause__ or err.__context__
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+def parse_cli[T](config_class: type[T], argv: Sequence[str] | None = None) -> T:
+    """Parse `argv` (default `sys.argv[1:]`) into a `config_class` with draccus.
+
+    `--help` prints the options and exits 0; an unreadable `--config_path`, a value of the wrong type or one
+    a config's `__post_init__` refuses exits with `error: <message>` (status 1).
+    """
+    import draccus
+    import yaml
+
+    from lerobot.configs import parser
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    if "--help" in args or "-h" in args:
+        parser.print_scoped_help(config_class, args)
+        raise SystemExit(0)
+    config_path = parser.parse_arg("config_path", args)
+    if config_path is not None:
+        if not Path(config_path).is_file():
+            raise SystemExit(f"error: --config_path={config_path} is not a file")
+        args = parser.filter_arg("config_path", args)
+    try:
+        return draccus.parse(config_class=config_class, config_path=config_path, args=args)
+    except (draccus.utils.DraccusException, yaml.YAMLError, ValueError, TypeError) as err:
+        raise SystemExit(f"error: {_message(err)}") from None
+
+
+__all__ = ["parse_cli"]
