@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,24 +19,26 @@ from lerobot_flowmpc.experts.sac import (
     RunningMeanStd,
     SACAgent,
     SACConfig,
+    SACEnvConfig,
     SACExpert,
     TanhGaussianActor,
     TransitionBuffer,
     train,
 )
 
-REPO = Path(__file__).resolve().parents[1]
 OBS_DIM, ACT_DIM = 42, 4  # PickCube-v1 obs_mode="state", pd_ee_delta_pos
 
 
 def tiny_config(out: Path, **overrides) -> SACConfig:
     """A run of a few hundred env steps with small networks (fast on 2 CPU cores)."""
-    kw = dict(env_id="PickCube-v1", control_mode="pd_ee_delta_pos", num_envs=2, total_steps=200,
+    env = {"task": "PickCube-v1", "control_mode": "pd_ee_delta_pos"}
+    env.update({k: overrides.pop(k) for k in ("task", "control_mode") if k in overrides})
+    kw = dict(num_envs=2, total_steps=200,
               learning_starts=100, batch_size=32, hidden_dims=(32, 32), utd=0.5, buffer_size=10_000,
               eval_every=0, eval_episodes=2, checkpoint_every=100, output_dir=str(out), progress=False,
               device="cpu", seed=3)
     kw.update(overrides)
-    return SACConfig(**kw)
+    return SACConfig(env=SACEnvConfig(**env), **kw)
 
 
 # ------------------------------------------------------------------------------------------------ math
@@ -147,7 +148,7 @@ def test_target_ema_and_update_counts():
 
 def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="sim_backend"):
-        SACConfig(sim_backend="tpu")
+        SACEnvConfig(sim_backend="tpu")
     with pytest.raises(ValueError, match="gamma"):
         SACConfig(gamma=1.0)
     with pytest.raises(ValueError, match="num_envs must be >= 1, got 0"):
@@ -284,7 +285,7 @@ def test_wrong_env_and_wrong_shapes(trained_run: Path, tmp_path: Path):
         expert.check_env("PushCube-v1", "pd_ee_delta_pos")
     expert.check_env("PickCube-v1", "pd_ee_delta_pos")
     with pytest.raises(ValueError, match="unknown ManiSkill env id 'NoSuchTask-v9'"):
-        train(tiny_config(tmp_path / "bad", env_id="NoSuchTask-v9"))
+        train(tiny_config(tmp_path / "bad", task="NoSuchTask-v9"))
     assert not (tmp_path / "bad").exists()
     with pytest.raises(ValueError, match="control_mode='no_such_mode'"):
         train(tiny_config(tmp_path / "bad2", control_mode="no_such_mode"))
@@ -292,8 +293,8 @@ def test_wrong_env_and_wrong_shapes(trained_run: Path, tmp_path: Path):
     run = tmp_path / "run"
     shutil.copytree(trained_run, run)
     before = (run / "checkpoints" / "last" / sac.MODEL_FILE).read_bytes()
-    with pytest.raises(ValueError, match="env_id: checkpoint 'PickCube-v1' vs requested 'PushCube-v1'"):
-        train(tiny_config(run, env_id="PushCube-v1", resume=True, total_steps=300))
+    with pytest.raises(ValueError, match="env.task: checkpoint 'PickCube-v1' vs requested 'PushCube-v1'"):
+        train(tiny_config(run, task="PushCube-v1", resume=True, total_steps=300))
     with pytest.raises(FileExistsError, match="pass --resume=true"):
         train(tiny_config(run))
     assert (run / "checkpoints" / "last" / sac.MODEL_FILE).read_bytes() == before  # nothing overwritten
@@ -317,18 +318,61 @@ def test_failed_checkpoint_write_keeps_previous(trained_run: Path, tmp_path: Pat
         p.name for p in (trained_run / "checkpoints").iterdir())  # no temp folder left
 
 
-def test_cli_reports_bad_input_as_one_line(tmp_path: Path):
-    sys.path.insert(0, str(REPO / "datasets_scripts"))
-    try:
-        import train_sac_expert
-    finally:
-        sys.path.pop(0)
-    with pytest.raises(SystemExit, match="^train_sac_expert: --resume given but"):
-        train_sac_expert.main([f"--output_dir={tmp_path / 'x'}", "--resume"])
-    with pytest.raises(SystemExit, match="^train_sac_expert: gamma must be in"):
-        train_sac_expert.main(["--gamma=1.5"])
-    args = train_sac_expert.build_parser().parse_args(["--hidden_dims=64,32", "--obs_norm=false", "--utd=2"])
-    assert args.hidden_dims == (64, 32) and args.obs_norm is False and args.utd == 2.0
+def test_cli_reports_bad_input_as_one_line(tmp_path: Path, capsys):
+    from lerobot_flowmpc.experts.sac.cli import main
+
+    with pytest.raises(SystemExit, match="^error: --resume given but") as err:
+        main([f"--output_dir={tmp_path / 'x'}", "--resume=true"])
+    with pytest.raises(SystemExit, match="^error: gamma must be in") as err:
+        main(["--gamma=1.5"])
+    with pytest.raises(SystemExit, match="^error: sim_backend must be 'cpu' or 'gpu', got 'tpu'$") as err:
+        main(["--env.sim_backend=tpu"])
+    with pytest.raises(SystemExit, match="^error: `num_q`: Couldn't parse 'two' into an int$") as err:
+        main(["--num_q=two"])
+    assert "\n" not in str(err.value.code) and err.value.code != 0  # one line, non-zero exit status
+
+
+def test_cli_help_lists_every_option_with_its_default(capsys):
+    from lerobot_flowmpc.experts.sac.cli import main
+
+    with pytest.raises(SystemExit) as err:
+        main(["--help"])
+    assert err.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    assert "--config_path" in text
+    assert "--env.task str ManiSkill task id (registered by `mani_skill.envs`). (default: PickCube-v1)" in text
+    assert "--env.reward_mode str" in text and "(default: normalized_dense)" in text
+    assert "--gamma float Discount factor" in text and "(default: 0.8)" in text
+    for name in ("num_envs", "output_dir", "resume", "hidden_dims", "eval_episodes", "seed"):
+        assert f"--{name} " in text
+
+
+def test_cli_config_path_gives_the_same_config_as_flags(tmp_path: Path):
+    from lerobot_flowmpc.cli_config import parse_cli
+
+    flags = ["--env.task=PickSingleYCB-v1", "--env.control_mode=pd_ee_delta_pose", "--hidden_dims=[64,32]",
+             "--obs_norm=false", "--utd=2", "--resume=true", f"--output_dir={tmp_path}"]
+    from_flags = parse_cli(SACConfig, flags)
+    assert from_flags.env == SACEnvConfig(task="PickSingleYCB-v1", control_mode="pd_ee_delta_pose")
+    assert from_flags.hidden_dims == (64, 32) and from_flags.obs_norm is False and from_flags.utd == 2.0
+    path = tmp_path / "sac.json"
+    path.write_text(json.dumps({"env": {"task": "PickSingleYCB-v1", "control_mode": "pd_ee_delta_pose"},
+                                "hidden_dims": [64, 32], "obs_norm": False, "utd": 2, "resume": True,
+                                "output_dir": str(tmp_path)}))
+    assert parse_cli(SACConfig, [f"--config_path={path}"]) == from_flags
+    # flags beside the file override it
+    assert parse_cli(SACConfig, [f"--config_path={path}", "--utd=0.5"]).utd == 0.5
+
+
+def test_config_json_reads_checkpoints_with_flat_env_keys():
+    from lerobot_flowmpc.experts.sac.config import config_from_json, config_to_json
+
+    cfg = config_from_json({"env_id": "PushCube-v1", "control_mode": "pd_ee_delta_pose", "sim_backend": "cpu",
+                            "reward_mode": "dense", "gamma": 0.5, "hidden_dims": [8], "no_longer_a_field": 1})
+    assert cfg.env == SACEnvConfig("PushCube-v1", "pd_ee_delta_pose", "dense", "cpu")
+    assert (cfg.gamma, cfg.hidden_dims) == (0.5, (8,))
+    assert config_from_json(config_to_json(cfg)) == cfg
+    assert config_to_json(cfg)["env"]["task"] == "PushCube-v1"
 
 
 def test_wilson_interval_known_values():

@@ -5,7 +5,8 @@ EMA targets, and automatic entropy tuning. The policy input is exactly ManiSkill
 vector, so a trained model also acts from ``observation.environment_state`` of the ``maniskill`` env.
 
 One concern per module:
-- ``config``: `SACConfig` (every flag of ``datasets_scripts/train_sac_expert.py``) and its json form.
+- ``config``: `SACConfig` (every option of ``flowmpc-train-sac``; the env nested as `SACEnvConfig`) and its
+  json form; ``cli``: ``flowmpc-train-sac`` (also ``datasets_scripts/train_sac_expert.py``).
 - ``networks``: actor, critic ensemble and observation normalizer; ``agent``: `SACAgent`, one SAC update.
 - ``buffer``: the replay of transitions; ``env``: `StateVecEnv`, N ManiSkill envs in state mode.
 - ``evaluation``: `evaluate`, one deterministic episode per seed; ``checkpoint``: checkpoint folders.
@@ -22,7 +23,7 @@ from .checkpoint import (
     read_checkpoint_meta,
     save_checkpoint,
 )
-from .config import IDENTITY_FIELDS, SACConfig
+from .config import IDENTITY_FIELDS, SACConfig, SACEnvConfig
 from .env import StateVecEnv, make_sac_state_env
 from .evaluation import evaluate
 from .expert import SACExpert
@@ -41,6 +42,7 @@ __all__ = [
     "RunningMeanStd",
     "SACAgent",
     "SACConfig",
+    "SACEnvConfig",
     "SACExpert",
     "StateVecEnv",
     "TanhGaussianActor",

@@ -3,15 +3,38 @@
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from operator import attrgetter
 from typing import Any
 
 import torch
 
-# Config fields that must agree between a checkpoint and a resumed run (they fix the env or the network).
+# Config fields (dotted: nested) that must agree between a checkpoint and a resumed run (they fix the env or
+# the network).
 IDENTITY_FIELDS = (
-    "env_id", "control_mode", "reward_mode", "hidden_dims", "num_q", "critic_layer_norm", "obs_norm",
+    "env.task", "env.control_mode", "env.reward_mode", "hidden_dims", "num_q", "critic_layer_norm", "obs_norm",
 )
+# Flat keys of checkpoints written before the env settings were nested -> their `SACEnvConfig` field.
+_FLAT_ENV_KEYS = {"env_id": "task", "control_mode": "control_mode", "reward_mode": "reward_mode",
+                  "sim_backend": "sim_backend"}
+
+
+@dataclass
+class SACEnvConfig:
+    """The ManiSkill env SAC trains in, always in obs_mode="state" (names as `--env.*` of `lerobot-eval`)."""
+
+    # ManiSkill task id (registered by `mani_skill.envs`).
+    task: str = "PickCube-v1"
+    # ManiSkill controller; the team default is the 4-D end-effector delta position controller.
+    control_mode: str = "pd_ee_delta_pos"
+    # ManiSkill reward mode used for learning (dense shaping; success is still the env's binary flag).
+    reward_mode: str = "normalized_dense"
+    # Simulation backend: "cpu" (one env per ManiSkill instance, stepped in a loop) or "gpu" (physx_cuda).
+    sim_backend: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.sim_backend not in ("cpu", "gpu"):
+            raise ValueError(f"sim_backend must be 'cpu' or 'gpu', got {self.sim_backend!r}")
 
 
 @dataclass
@@ -24,14 +47,8 @@ class SACConfig:
     and the initial temperature (0.2 instead of 1.0, so short CPU runs are not spent shrinking alpha).
     """
 
-    # ManiSkill task id (registered by `mani_skill.envs`).
-    env_id: str = "PickCube-v1"
-    # ManiSkill controller; the team default is the 4-D end-effector delta position controller.
-    control_mode: str = "pd_ee_delta_pos"
-    # ManiSkill reward mode used for learning (dense shaping; success is still the env's binary flag).
-    reward_mode: str = "normalized_dense"
-    # Simulation backend: "cpu" (one env per ManiSkill instance, stepped in a loop) or "gpu" (physx_cuda).
-    sim_backend: str = "cpu"
+    # The env trained in (`--env.task`, `--env.control_mode`, `--env.reward_mode`, `--env.sim_backend`).
+    env: SACEnvConfig = field(default_factory=SACEnvConfig)
     # Number of parallel training envs.
     num_envs: int = 1
     # Total environment steps (summed over envs) to train for.
@@ -101,8 +118,6 @@ class SACConfig:
 
     def __post_init__(self) -> None:
         self.hidden_dims = tuple(int(h) for h in self.hidden_dims)
-        if self.sim_backend not in ("cpu", "gpu"):
-            raise ValueError(f"sim_backend must be 'cpu' or 'gpu', got {self.sim_backend!r}")
         positive = {
             "num_envs": self.num_envs, "total_steps": self.total_steps, "buffer_size": self.buffer_size,
             "batch_size": self.batch_size, "target_update_every": self.target_update_every,
@@ -127,7 +142,7 @@ class SACConfig:
             raise ValueError(f"hidden_dims must be non-empty positive widths, got {self.hidden_dims}")
         if self.log_std_min >= self.log_std_max:
             raise ValueError(f"log_std_min ({self.log_std_min}) must be < log_std_max ({self.log_std_max})")
-        if self.sim_backend == "cpu" and self.device == "cuda" and not torch.cuda.is_available():
+        if self.env.sim_backend == "cpu" and self.device == "cuda" and not torch.cuda.is_available():
             raise ValueError("device='cuda' but CUDA is not available; use --device=cpu")
 
     def resolved_device(self) -> torch.device:
@@ -137,14 +152,29 @@ class SACConfig:
         return torch.device(self.device)
 
 
+def config_field(cfg: SACConfig, name: str) -> Any:
+    """The value of a field of `cfg` by its (dotted) name, e.g. "env.task"."""
+    return attrgetter(name)(cfg)
+
+
 def config_to_json(cfg: SACConfig) -> dict[str, Any]:
-    """The config as a json-serialisable dict (tuples become lists)."""
+    """The config as a json-serialisable dict (the env nested, tuples become lists)."""
     d = dataclasses.asdict(cfg)
     d["hidden_dims"] = list(cfg.hidden_dims)
     return d
 
 
 def config_from_json(d: dict[str, Any]) -> SACConfig:
-    """Inverse of `config_to_json`; keys that are not (or no longer) config fields are dropped."""
-    known = {f.name for f in dataclasses.fields(SACConfig)}
-    return SACConfig(**{k: v for k, v in d.items() if k in known})
+    """Inverse of `config_to_json`, also for checkpoints with flat env keys (env_id, control_mode, ...);
+    keys that are not (or no longer) config fields are dropped."""
+    d = dict(d)
+    env = dict(d.pop("env", None) or {})
+    for flat, name in _FLAT_ENV_KEYS.items():
+        if flat in d:
+            env.setdefault(name, d.pop(flat))
+    env_known = {f.name for f in dataclasses.fields(SACEnvConfig)}
+    known = {f.name for f in dataclasses.fields(SACConfig)} - {"env"}
+    return SACConfig(
+        env=SACEnvConfig(**{k: v for k, v in env.items() if k in env_known}),
+        **{k: v for k, v in d.items() if k in known},
+    )

@@ -30,7 +30,7 @@ from .checkpoint import (
     read_checkpoint_meta,
     save_checkpoint,
 )
-from .config import IDENTITY_FIELDS, SACConfig, config_from_json, config_to_json
+from .config import IDENTITY_FIELDS, SACConfig, config_field, config_from_json, config_to_json
 from .env import StateVecEnv
 from .evaluation import evaluate
 
@@ -109,8 +109,8 @@ def _check_output_dir(cfg: SACConfig) -> tuple[Path, dict[str, Any]] | None:
                                 "or point --output_dir at an earlier run")
     ckpt_dir, meta = read_checkpoint_meta(last_dir)
     saved = config_from_json(meta["config"])
-    mismatched = [f"{k}: checkpoint {getattr(saved, k)!r} vs requested {getattr(cfg, k)!r}"
-                  for k in IDENTITY_FIELDS if getattr(saved, k) != getattr(cfg, k)]
+    mismatched = [f"{k}: checkpoint {config_field(saved, k)!r} vs requested {config_field(cfg, k)!r}"
+                  for k in IDENTITY_FIELDS if config_field(saved, k) != config_field(cfg, k)]
     if mismatched:
         raise ValueError("cannot resume with a different env/network (" + "; ".join(mismatched)
                          + "); use the checkpoint's settings or a new --output_dir")
@@ -127,11 +127,12 @@ def _setup(cfg: SACConfig, resumed: tuple[Path, dict[str, Any]] | None) -> _Run:
     env_seed = cfg.seed
     if resumed is not None:  # fresh env seeds, not a replay of the first episodes
         env_seed = cfg.seed + int(resumed[1]["counters"]["env_steps"])
-    envs = StateVecEnv(cfg.env_id, cfg.control_mode, cfg.reward_mode, cfg.sim_backend, cfg.num_envs, env_seed)
-    eval_envs = StateVecEnv(cfg.env_id, cfg.control_mode, cfg.reward_mode, cfg.sim_backend,
+    e = cfg.env
+    envs = StateVecEnv(e.task, e.control_mode, e.reward_mode, e.sim_backend, cfg.num_envs, env_seed)
+    eval_envs = StateVecEnv(e.task, e.control_mode, e.reward_mode, e.sim_backend,
                             min(cfg.num_envs, cfg.eval_episodes), cfg.seed + 1)
-    env_info = {"env_id": cfg.env_id, "control_mode": cfg.control_mode, "obs_mode": "state",
-                "reward_mode": cfg.reward_mode, "obs_dim": envs.obs_dim, "action_dim": envs.action_dim,
+    env_info = {"env_id": e.task, "control_mode": e.control_mode, "obs_mode": "state",
+                "reward_mode": e.reward_mode, "obs_dim": envs.obs_dim, "action_dim": envs.action_dim,
                 "action_low": envs.action_low.tolist(), "action_high": envs.action_high.tolist(),
                 "max_episode_steps": envs.max_episode_steps}
     agent = build_agent(cfg, env_info, device)
@@ -204,7 +205,7 @@ def _evaluate(run: _Run, step: int) -> dict[str, Any]:
         return agent.act(torch.as_tensor(o, device=device), deterministic=True).cpu().numpy()
 
     t0 = time.perf_counter()
-    res = evaluate(policy, cfg.env_id, cfg.control_mode, seeds, envs=run.eval_envs)
+    res = evaluate(policy, cfg.env.task, cfg.env.control_mode, seeds, envs=run.eval_envs)
     rec = {"type": "eval", "env_steps": step, "episodes": len(seeds),
            "success_once": float(res["success_once"].mean()),
            "success_at_end": float(res["success_at_end"].mean()),
