@@ -160,15 +160,14 @@ def test_collect_errors_leave_nothing(tmp_path):
 
 
 def test_collect_with_sac_checkpoint_cli(tmp_path, capsys):
-    """A short SAC run's checkpoint drives collect_demos.py (--expert=sac), checked against the env."""
-    from datasets_scripts.collect_demos import main
-    from lerobot_flowmpc.experts.sac import SACConfig, SACExpert, train
+    """A short SAC run's checkpoint drives flowmpc-collect (--expert=sac), checked against the env."""
+    from lerobot_flowmpc.datasets.cli import collect_main
+    from lerobot_flowmpc.experts.sac import SACConfig, SACEnvConfig, SACExpert, train
 
     run = tmp_path / "sac"
     train(
         SACConfig(
-            env_id="PickCube-v1",
-            control_mode="pd_ee_delta_pos",
+            env=SACEnvConfig(task="PickCube-v1", control_mode="pd_ee_delta_pos"),
             num_envs=2,
             total_steps=40,
             learning_starts=20,
@@ -187,21 +186,15 @@ def test_collect_with_sac_checkpoint_cli(tmp_path, capsys):
     )
     root = tmp_path / "ds"
     args = [
-        "--expert",
-        "sac",
-        "--expert_path",
-        str(run),
-        "--obs_mode",
-        "state",
-        "--episodes",
-        "2",
-        "--episode_length",
-        "5",
-        "--privileged_state",
-        "--root",
-        str(root),
+        "--expert=sac",
+        f"--expert_path={run}",
+        "--env.obs_mode=state",
+        "--n_episodes=2",
+        "--env.episode_length=5",
+        "--env.privileged_state=true",
+        f"--dataset.root={root}",
     ]
-    assert main(args) == 0
+    assert collect_main(args) == 0
     assert "wrote 2 episodes / 10 frames" in capsys.readouterr().out
     ds = LeRobotDataset("local/sac", root=root)
     expert = SACExpert.load(run)
@@ -211,7 +204,7 @@ def test_collect_with_sac_checkpoint_cli(tmp_path, capsys):
     assert read_env_metadata(ds)["expert"] == "sac"
     # a checkpoint trained with another control mode is refused before anything is written
     with pytest.raises(SystemExit, match="control_mode=pd_ee_delta_pos"):
-        main(args[:-1] + [str(tmp_path / "ds2")] + ["--control_mode", "pd_ee_delta_pose"])
+        collect_main(args[:-1] + [f"--dataset.root={tmp_path / 'ds2'}", "--env.control_mode=pd_ee_delta_pose"])
     assert not (tmp_path / "ds2").exists()
 
 
@@ -231,3 +224,69 @@ def test_collect_with_action_noise_records_the_executed_actions(tmp_path):
     with pytest.raises(ValueError, match="action_noise"):
         collect_demos(cfg, tmp_path / "bad", 1, progress=False, action_noise=-0.1)
     assert not (tmp_path / "bad").exists()
+
+
+def test_collect_cli_help_lists_every_option_with_its_default(capsys):
+    from lerobot_flowmpc.datasets.cli import collect_main
+
+    with pytest.raises(SystemExit) as err:
+        collect_main(["--help"])
+    assert err.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    assert "--config_path" in text
+    assert "--n_episodes int Number of episodes to write. (default: 10)" in text
+    assert "--env.task [str] ManiSkill task id" in text and "(default: PickCube-v1)" in text
+    assert "--dataset.root [str] Folder the dataset is written to" in text
+    assert "--dataset.writer.vcodec str Video codec" in text and "(default: h264)" in text
+    for name in ("seed", "expert", "expert_path", "only_successful", "success_criterion", "max_attempts",
+                 "action_noise", "env.obs_mode", "env.control_mode", "env.reward_mode", "env.privileged_state",
+                 "env.camera_width", "env.episode_length", "dataset.repo_id", "dataset.video",
+                 "dataset.push_to_hub", "dataset.private", "dataset.writer.crf", "dataset.writer.streaming"):
+        assert f"--{name} " in text, name
+
+
+def test_collect_cli_config_path_gives_the_same_config_as_flags(tmp_path):
+    import json
+
+    from lerobot_flowmpc.cli_config import parse_cli
+    from lerobot_flowmpc.datasets.cli import CollectConfig
+
+    flags = ["--env.obs_mode=state", "--env.privileged_state=true", "--n_episodes=3", "--only_successful=true",
+             "--dataset.root=out", "--dataset.video=false", "--dataset.writer.preset=8", "--seed=5"]
+    from_flags = parse_cli(CollectConfig, flags)
+    assert from_flags.env.obs_mode == "state" and from_flags.env.privileged_state
+    assert from_flags.dataset.writer.preset == 8 and not from_flags.dataset.video and from_flags.only_successful
+    config = {"env": {"obs_mode": "state", "privileged_state": True}, "n_episodes": 3, "only_successful": True,
+              "dataset": {"root": "out", "video": False, "writer": {"preset": 8}}, "seed": 5}
+    (tmp_path / "collect.json").write_text(json.dumps(config))
+    assert parse_cli(CollectConfig, [f"--config_path={tmp_path / 'collect.json'}"]) == from_flags
+    (tmp_path / "collect.yaml").write_text(
+        "env: {obs_mode: state, privileged_state: true}\nn_episodes: 3\nonly_successful: true\n"
+        "dataset: {root: out, video: false, writer: {preset: 8}}\nseed: 5\n"
+    )
+    assert parse_cli(CollectConfig, [f"--config_path={tmp_path / 'collect.yaml'}"]) == from_flags
+    # flags beside the file override it
+    assert parse_cli(CollectConfig, [f"--config_path={tmp_path / 'collect.json'}", "--seed=9"]).seed == 9
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--n_episodes=0"], "--n_episodes must be >= 1, got 0"),
+        (["--env.task=Bogus-v1"], "Unknown ManiSkill task 'Bogus-v1'"),
+        (["--env.obs_mode=depth"], "Unsupported obs_mode 'depth'"),
+        (["--dataset.writer.gop=0"], "gop=0 must be >= 1"),
+        (["--n_episodes=ten"], "`n_episodes`: Couldn't parse 'ten' into an int"),
+        (["--expert=human"], "--expert must be one of ['scripted', 'sac'], got 'human'"),
+    ],
+)
+def test_collect_cli_bad_value_is_one_line(tmp_path, args, message):
+    from lerobot_flowmpc.datasets.cli import collect_main
+
+    with pytest.raises(SystemExit) as err:
+        collect_main([f"--dataset.root={tmp_path / 'ds'}", *args])
+    code = err.value.code
+    assert isinstance(code, str) and code.startswith("error: ") and message in code and "\n" not in code
+    assert not (tmp_path / "ds").exists()
+    with pytest.raises(SystemExit, match="^error: --dataset.root is required"):
+        collect_main([])

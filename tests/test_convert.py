@@ -210,33 +210,83 @@ def test_writer_options_errors_and_cli_flags():
         WriterOptions(gop=0)
     with pytest.raises(ValueError, match="video_file_mb=0"):
         WriterOptions(video_file_mb=0)
-    from datasets_scripts.convert_maniskill import parse_args
-    from lerobot_flowmpc.datasets.writer_options import writer_options_from_args
+    from lerobot_flowmpc.cli_config import parse_cli
+    from lerobot_flowmpc.datasets.cli import CollectConfig, ConvertConfig
 
-    args = parse_args(["x.h5", "--root", "out", "--vcodec", "libsvtav1", "--preset", "8", "--crf", "35"])
-    opts = writer_options_from_args(args)
-    assert opts == WriterOptions(vcodec="libsvtav1", preset=8, crf=35)
-    enc = opts.rgb_encoder()
+    def parse(*flags: str) -> ConvertConfig:
+        return parse_cli(ConvertConfig, ["--traj_path=x.h5", "--dataset.root=out", *flags])
+
+    opts = parse("--dataset.writer.vcodec=libsvtav1", "--dataset.writer.preset=8", "--dataset.writer.crf=35")
+    assert opts.dataset.writer == WriterOptions(vcodec="libsvtav1", preset=8, crf=35)
+    enc = opts.dataset.writer.rgb_encoder()
     assert (enc.vcodec, enc.preset, enc.crf, enc.g) == ("libsvtav1", 8, 35, 2)
-    args = parse_args(["x.h5", "--root", "out", "--encoder_threads", "0", "--no_streaming_encoding"])
-    opts = writer_options_from_args(args)
+    opts = parse("--dataset.writer.encoder_threads=null", "--dataset.writer.streaming=false").dataset.writer
     assert opts.encoder_threads is None and not opts.streaming and opts.video_file_mb == 0.5
-    assert (
-        writer_options_from_args(parse_args(["x.h5", "--root", "o", "--video_file_mb", "3"])).video_file_mb
-        == 3.0
-    )
+    assert parse("--dataset.writer.video_file_mb=3").dataset.writer.video_file_mb == 3.0
     enc = opts.rgb_encoder()  # defaults: fastest x264 preset, at the PSNR of x264's default preset and CRF
     assert (enc.vcodec, enc.preset, enc.crf) == ("h264", "ultrafast", 26)
-    # output flags shared by both dataset CLIs (defined once, in add_writer_args)
-    from datasets_scripts.collect_demos import parse_args as collect_args
+    # the output dataset options are one config (DatasetOutputConfig) in both dataset CLIs
+    out = ["--dataset.root=out", "--dataset.video=false", "--dataset.push_to_hub=true", "--dataset.private=true"]
+    for cfg in (parse_cli(ConvertConfig, ["--traj_path=x.h5", *out]), parse_cli(CollectConfig, out)):
+        assert not cfg.dataset.video and cfg.dataset.push_to_hub and cfg.dataset.private
+    cfg = parse()
+    assert cfg.dataset.video and not (cfg.dataset.push_to_hub or cfg.dataset.private)
+    assert cfg.dataset.repo_id == "local/maniskill_demos" and cfg.env.obs_mode is None and cfg.n_episodes is None
 
-    for args in (
-        parse_args(["x.h5", "--root", "out", "--image", "--push_to_hub", "--private"]),
-        collect_args(["--root", "out", "--image", "--push_to_hub", "--private"]),
-    ):
-        assert args.image and args.push_to_hub and args.private
-    args = parse_args(["x.h5", "--root", "out"])
-    assert not (args.image or args.push_to_hub or args.private)
+
+def test_convert_cli_help_lists_every_option_with_its_default(capsys):
+    from lerobot_flowmpc.datasets.cli import convert_main
+
+    with pytest.raises(SystemExit) as err:
+        convert_main(["--help"])
+    assert err.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    assert "--config_path" in text
+    assert "--traj_path [str] ManiSkill .h5 trajectory file" in text
+    assert "--env.reward_mode str sparse: binary" in text and "(default: sparse)" in text
+    assert "--only_successful bool Keep only the episodes successful at their last step. (default: False)" in text
+    for name in ("n_episodes", "env.obs_mode", "env.privileged_state", "dataset.repo_id", "dataset.root",
+                 "dataset.video", "dataset.push_to_hub", "dataset.private", "dataset.writer.vcodec",
+                 "dataset.writer.gop", "dataset.writer.encoder_threads", "dataset.writer.video_file_mb"):
+        assert f"--{name} " in text, name
+
+
+def test_convert_cli_config_path_gives_the_same_config_as_flags(tmp_path):
+    from lerobot_flowmpc.cli_config import parse_cli
+    from lerobot_flowmpc.datasets.cli import ConvertConfig
+
+    flags = ["--traj_path=a.h5", "--env.obs_mode=state", "--env.privileged_state=true", "--n_episodes=4",
+             "--only_successful=true", "--dataset.root=out", "--dataset.repo_id=me/ds",
+             "--dataset.writer.vcodec=libsvtav1"]
+    from_flags = parse_cli(ConvertConfig, flags)
+    assert from_flags.env.privileged_state and from_flags.n_episodes == 4 and from_flags.only_successful
+    config = {"traj_path": "a.h5", "env": {"obs_mode": "state", "privileged_state": True}, "n_episodes": 4,
+              "only_successful": True,
+              "dataset": {"root": "out", "repo_id": "me/ds", "writer": {"vcodec": "libsvtav1"}}}
+    (tmp_path / "convert.json").write_text(json.dumps(config))
+    assert parse_cli(ConvertConfig, [f"--config_path={tmp_path / 'convert.json'}"]) == from_flags
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--n_episodes=0"], "--n_episodes must be >= 1 (or null: all), got 0"),
+        (["--env.obs_mode=depth"], "--env.obs_mode must be one of ['rgb', 'state'] or null, got 'depth'"),
+        (["--env.reward_mode=shaped"], "--env.reward_mode must be one of"),
+        (["--dataset.writer.vcodec=mpeg4"], "vcodec='mpeg4' is not supported"),
+        (["--only_successful=maybe"], "`only_successful`: Couldn't parse 'maybe'"),
+    ],
+)
+def test_convert_cli_bad_value_is_one_line(traj_files, tmp_path, args, message):
+    from lerobot_flowmpc.datasets.cli import convert_main
+
+    with pytest.raises(SystemExit) as err:
+        convert_main([f"--traj_path={traj_files['state']}", f"--dataset.root={tmp_path / 'ds'}", *args])
+    code = err.value.code
+    assert isinstance(code, str) and code.startswith("error: ") and message in code and "\n" not in code
+    _nothing_left(tmp_path, "ds")
+    with pytest.raises(SystemExit, match="^error: --traj_path is required"):
+        convert_main([f"--dataset.root={tmp_path / 'ds'}"])
 
 
 def _copy_traj(src: Path, dst_dir: Path, name: str = "bad") -> Path:
@@ -313,9 +363,10 @@ def test_failure_mid_write_leaves_nothing(traj_files, tmp_path, monkeypatch):
 def test_cli_converts_quietly(traj_files, tmp_path, capfd):
     """The CLI prints its summary line and no per-episode libav / x264 report (LeRobot's video concatenation
     hands logging back to libav after every episode)."""
-    from datasets_scripts.convert_maniskill import main
+    from lerobot_flowmpc.datasets.cli import convert_main
 
-    assert main([str(traj_files["rgb_state"]), "--root", str(tmp_path / "ds"), "--repo_id", "local/cli"]) == 0
+    args = [f"--traj_path={traj_files['rgb_state']}", f"--dataset.root={tmp_path / 'ds'}", "--dataset.repo_id=local/cli"]
+    assert convert_main(args) == 0
     out, err = capfd.readouterr()
     assert "wrote 2 episodes / 16 frames" in out
     assert "libx264" not in err and "Auto-inserting" not in err, err[-2000:]

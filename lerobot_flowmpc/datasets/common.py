@@ -3,7 +3,7 @@ New code imports from the modules themselves:
 
 - `features`: `lerobot_features` and the reward / done / success feature names.
 - `env_metadata`: the `meta/maniskill_env.json` sidecar and `check_env_matches`.
-- `writer_options`: `WriterOptions` and the dataset CLIs' writer flags.
+- `writer_options`: `WriterOptions` (the dataset CLIs' output options are `DatasetOutputConfig` there).
 - `writing`: `create_dataset`, `atomic_output_dir`, `abandon_dataset`, `quiet_writer_logs`.
 """
 
@@ -21,8 +21,6 @@ from lerobot_flowmpc.datasets.writer_options import (
     DEFAULT_PRESETS,
     VCODECS,
     WriterOptions,
-    add_writer_args,
-    writer_options_from_args,
 )
 from lerobot_flowmpc.datasets.writing import (
     MAX_QUEUED_FRAMES,
@@ -44,7 +42,6 @@ __all__ = [
     "VCODECS",
     "WriterOptions",
     "abandon_dataset",
-    "add_writer_args",
     "atomic_output_dir",
     "check_env_matches",
     "create_dataset",
@@ -53,5 +50,4 @@ __all__ = [
     "quiet_writer_logs",
     "read_env_metadata",
     "write_env_metadata",
-    "writer_options_from_args",
 ]
