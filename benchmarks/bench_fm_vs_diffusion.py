@@ -104,9 +104,9 @@ def eval_cmd(ckpt: Path, label: str, a: argparse.Namespace, out: Path) -> list[s
 def collect_cmd(a: argparse.Namespace) -> list[str]:
     """Scripted-expert episodes with ``observation.state`` + ``observation.environment_state`` into ``a.root``."""
     script = Path(__file__).resolve().parents[1] / "datasets_scripts" / "collect_demos.py"
-    return [sys.executable, str(script), f"--episodes={a.collect_episodes}", "--obs_mode=state",
-            "--privileged_state", f"--episode_length={a.episode_length}", f"--seed={a.collect_seed}",
-            f"--root={a.root}", f"--repo_id={a.repo_id}"]
+    return [sys.executable, str(script), f"--n_episodes={a.collect_episodes}", "--env.obs_mode=state",
+            "--env.privileged_state=true", f"--env.episode_length={a.episode_length}", f"--seed={a.collect_seed}",
+            f"--dataset.root={a.root}", f"--dataset.repo_id={a.repo_id}"]
 
 
 def dataset_features(root: Path) -> dict:

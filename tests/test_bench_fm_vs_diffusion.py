@@ -102,7 +102,14 @@ def test_collect_command_records_privileged_state(tmp_path):
     a.root = tmp_path / "o" / "data"
     cmd = bench.collect_cmd(a)
     assert cmd[0] == sys.executable and Path(cmd[1]).is_file()
-    assert "--privileged_state" in cmd and "--obs_mode=state" in cmd and "--episodes=3" in cmd
+    assert "--env.privileged_state=true" in cmd and "--env.obs_mode=state" in cmd and "--n_episodes=3" in cmd
+    # the flags are the collection CLI's
+    from lerobot_flowmpc.cli_config import parse_cli
+    from lerobot_flowmpc.datasets.cli import CollectConfig
+
+    cfg = parse_cli(CollectConfig, cmd[2:])
+    assert (cfg.n_episodes, cfg.env.obs_mode, cfg.env.privileged_state) == (3, "state", True)
+    assert cfg.dataset.root == str(a.root)
 
 
 def test_table_rows():
