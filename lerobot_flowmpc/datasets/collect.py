@@ -71,7 +71,7 @@ def make_expert(kind: str, env_cfg: ManiSkillEnvConfig, expert_path: str | Path 
     if kind == "sac":
         if expert_path is None:
             raise ValueError(
-                "--expert=sac needs --expert_path=<SAC checkpoint dir from train_sac_expert.py>."
+                "--expert=sac needs --expert_path=<SAC checkpoint dir from flowmpc-train-sac>."
             )
         try:
             from lerobot_flowmpc.experts.sac import SACExpert
@@ -171,7 +171,7 @@ def collect_demos(
         raise ValueError(f"max_attempts ({max_attempts}) must be >= num_episodes ({num_episodes}).")
     root = Path(root)
     if root.exists():
-        raise FileExistsError(f"Output folder {root} already exists; pick another --root or remove it first.")
+        raise FileExistsError(f"Output folder {root} already exists; pick another --dataset.root or remove it first.")
     from lerobot_flowmpc.envs.maniskill import ManiSkillLeRobotEnv
 
     policy = make_expert(expert, env_cfg, expert_path)

@@ -329,7 +329,7 @@ def convert_maniskill(
     t0 = time.perf_counter()
     h5_path, root = Path(h5_path), Path(root)
     if root.exists():
-        raise FileExistsError(f"Output folder {root} already exists; pick another --root or remove it first.")
+        raise FileExistsError(f"Output folder {root} already exists; pick another --dataset.root or remove it first.")
     if not h5_path.is_file():
         raise ConversionError(f"Trajectory file {h5_path} not found; pass the path of a ManiSkill .h5 file.")
     meta = load_trajectory_json(h5_path)

@@ -86,7 +86,7 @@ def atomic_output_dir(final: str | Path) -> Iterator[Path]:
     final = Path(final)
     if final.exists():
         raise FileExistsError(
-            f"Output folder {final} already exists; pick another --root or remove it first."
+            f"Output folder {final} already exists; pick another --dataset.root or remove it first."
         )
     # LeRobot creates the dataset root itself (it must not exist yet).
     with atomic_dir(final, create=False) as tmp:

@@ -53,11 +53,11 @@ def read_checkpoint_meta(path: str | Path) -> tuple[Path, dict[str, Any]]:
         p = p / "checkpoints" / "last"
     if not p.exists():
         raise FileNotFoundError(f"SAC checkpoint {str(path)!r} does not exist; pass the folder written by "
-                                "train_sac_expert.py (its output_dir or output_dir/checkpoints/<step>)")
+                                "flowmpc-train-sac (its output_dir or output_dir/checkpoints/<step>)")
     for name in (META_FILE, MODEL_FILE):
         if not (p / name).is_file():
             raise FileNotFoundError(f"SAC checkpoint {str(p)!r} has no {name}; pass a folder written by "
-                                    "train_sac_expert.py")
+                                    "flowmpc-train-sac")
     meta = json.loads((p / META_FILE).read_text())
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{str(p / META_FILE)!r} has format {meta.get('format')!r}, expected "
