@@ -290,3 +290,35 @@ def test_collect_cli_bad_value_is_one_line(tmp_path, args, message):
     assert not (tmp_path / "ds").exists()
     with pytest.raises(SystemExit, match="^error: --dataset.root is required"):
         collect_main([])
+
+
+WRAPPERS = {"flowmpc-collect": "collect_demos.py", "flowmpc-convert": "convert_maniskill.py",
+            "flowmpc-train-sac": "train_sac_expert.py"}
+
+
+def test_dataset_commands_are_console_scripts_with_thin_wrappers():
+    import importlib
+    import tomllib
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    scripts = tomllib.loads((repo / "pyproject.toml").read_text())["project"]["scripts"]
+    for name, wrapper in WRAPPERS.items():
+        module, func = scripts[name].split(":")
+        assert callable(getattr(importlib.import_module(module), func)), name
+        text = (repo / "datasets_scripts" / wrapper).read_text()
+        assert f"from {module} import {func}" in text and len(text.splitlines()) <= 10, wrapper
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("wrapper", sorted(WRAPPERS.values()))
+def test_wrapper_help_runs(wrapper):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, str(repo / "datasets_scripts" / wrapper), "--help"], cwd=repo,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "--config_path" in proc.stdout and "(default: " in proc.stdout and "--env." in proc.stdout
