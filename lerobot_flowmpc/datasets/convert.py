@@ -12,7 +12,7 @@ what the `maniskill` env returns): the file's obs is first put into the env's in
 privileged state vector (+ `sensor_data` for cameras). Supported file obs modes: "state" (flat vector),
 "rgb+state" (flat `obs/state` + cameras), and "rgb" / "rgb+state_dict" / "state_dict" (`obs/agent` +
 `obs/extra` [+ cameras]; entries of the privileged vector that the file lacks, e.g. the object pose of a plain
-"rgb" file, make `--privileged_state` and `--obs_mode=state` fail with a clear error).
+"rgb" file, make `--env.privileged_state=true` and `--env.obs_mode=state` fail with a clear error).
 
 Rewards: with reward_mode "sparse" (binary, the paper's) the file's rewards are used when it was recorded
 with reward_mode="sparse", otherwise they are derived from its success (and fail) flags exactly like
@@ -233,7 +233,7 @@ class _Trajectory:
         missing = [k for k in needed if k not in obs]
         if missing:
             what = (
-                "privileged state (--privileged_state / --obs_mode=state)"
+                "privileged state (--env.privileged_state=true / --env.obs_mode=state)"
                 if self._needs_full_state()
                 else "state"
             )

@@ -54,7 +54,7 @@ def read_env_metadata(dataset_meta: Any) -> dict[str, Any]:
     if not path.is_file():
         raise ValueError(
             f"Dataset at {root} has no {ENV_META_FILE}, so its env is unknown; record it with "
-            "datasets_scripts/collect_demos.py or convert it with datasets_scripts/convert_maniskill.py."
+            "flowmpc-collect or convert it with flowmpc-convert (datasets_scripts/ in a checkout)."
         )
     return json.loads(path.read_text())
 
