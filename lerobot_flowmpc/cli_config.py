@@ -12,6 +12,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from lerobot_flowmpc import compat
+
 
 def _message(err: BaseException) -> str:
     """The first line of what went wrong: a draccus decoding error names the flag; for a config that could
@@ -51,6 +53,8 @@ def parse_cli[T](config_class: type[T], argv: Sequence[str] | None = None) -> T:
     try:
         return draccus.parse(config_class=config_class, config_path=config_path, args=args)
     except (draccus.utils.DraccusException, yaml.YAMLError, ValueError, TypeError) as err:
+        if compat.already_reported(err):  # a config's __post_init__ message is out already, as one line
+            raise SystemExit(1) from None
         raise SystemExit(f"error: {_message(err)}") from None
 
 

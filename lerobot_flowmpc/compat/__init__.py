@@ -29,7 +29,7 @@ The libraries themselves are imported only inside the functions that need them, 
 before any of them is loaded (`lerobot_flowmpc` imports this package first).
 """
 
-from lerobot_flowmpc.compat.config_errors import parse_failure, reports_errors
+from lerobot_flowmpc.compat.config_errors import already_reported, parse_failure, reports_errors
 from lerobot_flowmpc.compat.envs import (
     ROLLOUT_EPISODE_LENGTH_ATTR,
     maniskill_state_dict,
@@ -65,6 +65,7 @@ from lerobot_flowmpc.compat.writer import (
 )
 
 __all__ = [
+    "already_reported",
     "POLICY_CONFIG_ERRORS",
     "ROLLOUT_EPISODE_LENGTH_ATTR",
     "SHIM_CHECKS",

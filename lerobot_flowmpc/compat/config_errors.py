@@ -48,13 +48,21 @@ def reports_errors(post_init: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
+def already_reported(error: BaseException) -> bool:
+    """Whether `reports_errors` printed `error` or an exception it was raised from."""
+    link: BaseException | None = error
+    while link is not None:  # draccus nests: DecodingError <- ParsingError <- the config's ValueError
+        if getattr(link, _REPORTED, False):
+            return True
+        link = link.__cause__ or link.__context__
+    return False
+
+
 def parse_failure(error: Exception) -> SystemExit:
     """The `SystemExit` for a failed draccus parse in this package's CLIs: a bare exit status 1 when
     `reports_errors` already printed the cause, else one line with draccus's message and the cause it
     hides."""
-    cause, link = error.__cause__, error
-    while link is not None:  # draccus nests: DecodingError <- ParsingError <- the config's ValueError
-        if getattr(link, _REPORTED, False):
-            return SystemExit(1)
-        link = link.__cause__ or link.__context__
+    if already_reported(error):
+        return SystemExit(1)
+    cause = error.__cause__
     return SystemExit(f"error: {error} ({cause})" if cause is not None else f"error: {error}")
