@@ -251,3 +251,53 @@ def test_online_evaluation_seeds_may_not_overlap_the_collection_seeds():
         "on its own training episodes: pass --eval_seed=100150 or more (or a --seed above 100009)"
     )
     assert cfg(seed=99_990, eval_freq=-1).seed_overlap() is None  # no evaluation, nothing to leak into
+
+
+def _nan_dataset(root: Path):
+    """Two toy episodes of 10 frames; every action of episode 1 is NaN."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {STATE: {"dtype": "float32", "shape": (5,), "names": None},
+                ACT: {"dtype": "float32", "shape": (ACTION_DIM,), "names": None}}
+    ds = LeRobotDataset.create(repo_id="local/nan", fps=20, features=features, root=root, use_videos=False)
+    for episode in range(2):
+        for t in range(10):
+            action = torch.full((ACTION_DIM,), float("nan") if episode == 1 else 0.1 * t)
+            ds.add_frame({STATE: torch.full((5,), 0.1 * t), ACT: action, "task": "toy"})
+        ds.save_episode()
+    ds.finalize()
+    return ds
+
+
+NAN_DATASET_ERROR = (
+    "flow_matching: the dataset local/nan at {root} holds NaN/inf in ['action'] (episodes [1]), so its "
+    "normalization statistics are NaN: re-create the dataset without them (the project's converter and "
+    "collector refuse such values)"
+)
+
+
+def test_a_policy_built_on_a_dataset_with_nan_actions_names_the_episode(tmp_path):
+    from conftest import fm_config
+
+    from lerobot.policies import make_policy
+
+    ds = _nan_dataset(tmp_path / "nan_ds")
+    with pytest.raises(ValueError) as info:
+        make_policy(fm_config(), ds_meta=ds.meta)
+    assert str(info.value) == NAN_DATASET_ERROR.format(root=tmp_path / "nan_ds")
+
+
+@pytest.mark.slow
+def test_lerobot_train_on_nan_actions_stops_naming_the_episode_and_saves_nothing(tmp_path):
+    """Real `lerobot-train`: episode 1's actions are NaN; the run stops before its first step, no checkpoint."""
+    from test_flow_matching_train import TINY_POLICY, run
+
+    root = tmp_path / "nan_ds"
+    _nan_dataset(root)
+    out = tmp_path / "train"
+    proc = run("lerobot.scripts.lerobot_train", *TINY_POLICY, "--dataset.repo_id=local/nan",
+               f"--dataset.root={root}", f"--output_dir={out}", "--steps=5", "--save_freq=5", "--batch_size=8",
+               "--num_workers=0", "--wandb.enable=false")
+    assert proc.returncode != 0
+    assert f"ValueError: {NAN_DATASET_ERROR.format(root=root)}" in proc.stderr.splitlines()
+    assert not (out / "checkpoints").exists()

@@ -1,5 +1,6 @@
 """Checks both policies run on what they are given, each failing with one line that names the problem and the
-fix: a training batch with NaN/inf values (naming its dataset episodes), a loss that turned non-finite
+fix: a dataset whose statistics are NaN/inf (naming the episodes that hold such values; checked when the policy
+is built, before the first step), a training batch with NaN/inf values, a loss that turned non-finite
 (raised before the optimizer step, so no checkpoint with NaN weights is ever written), and a checkpoint
 loaded for features of other shapes (e.g. `lerobot-eval` on an env with another control mode)."""
 
@@ -7,6 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+import pyarrow.parquet as pq
 import torch
 from torch import Tensor
 
@@ -31,6 +34,36 @@ def _batch_rows(batch: dict, rows: Tensor) -> str:
         if isinstance(value, Tensor) and value.shape[:1] == rows.shape:
             parts.append(f"{name} {sorted({int(v) for v in value.reshape(len(rows), -1)[rows, 0]})}")
     return " ".join(parts) or f"batch rows {rows.nonzero().flatten().tolist()}"
+
+
+def nonfinite_episodes(root: str | Path, keys: list[str]) -> list[int]:
+    """Episodes of the LeRobotDataset at `root` whose frames hold NaN/inf in one of `keys` (its data files)."""
+    bad: set[int] = set()
+    for path in sorted(Path(root).glob("data/**/*.parquet")):
+        table = pq.read_table(path, columns=[k for k in keys if k in pq.read_schema(path).names] + ["episode_index"])
+        episode = table.column("episode_index").to_numpy()
+        for key in table.column_names[:-1]:
+            values = np.stack(table.column(key).to_numpy(zero_copy_only=False)).reshape(len(episode), -1)
+            bad.update(int(e) for e in np.unique(episode[~np.isfinite(values.astype(np.float64)).all(axis=1)]))
+    return sorted(bad)
+
+
+def check_dataset_stats(dataset_meta, policy: str) -> None:
+    """Raise `ValueError` when the statistics of a `CHECKED_KEYS` feature are NaN/inf (every normalized
+    value would be NaN), naming the episodes that hold such values."""
+    if dataset_meta is None or not getattr(dataset_meta, "stats", None):
+        return
+    bad = [
+        key for key in CHECKED_KEYS if key in dataset_meta.stats
+        and not all(np.isfinite(np.asarray(v, dtype=np.float64)).all() for v in dataset_meta.stats[key].values())
+    ]
+    if bad:
+        episodes = nonfinite_episodes(dataset_meta.root, bad)
+        raise ValueError(
+            f"{policy}: the dataset {dataset_meta.repo_id} at {dataset_meta.root} holds NaN/inf in {bad} "
+            f"(episodes {episodes}), so its normalization statistics are NaN: re-create the dataset without "
+            "them (the project's converter and collector refuse such values)"
+        )
 
 
 def check_finite_batch(batch: dict, policy: str) -> None:

@@ -34,7 +34,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import get_dtype_from_parameters, populate_queues
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
-from ..checks import check_checkpoint_fits, check_finite_batch, check_finite_loss
+from ..checks import check_checkpoint_fits, check_dataset_stats, check_finite_batch, check_finite_loss
 from .configuration_flow_matching import SMALL_CONV_BACKBONE, FlowMatchingConfig
 
 ACTION_IS_PAD = "action_is_pad"
@@ -135,10 +135,11 @@ class FlowMatchingPolicy(PreTrainedPolicy):
     name = "flow_matching"
 
     def __init__(self, config: FlowMatchingConfig, **kwargs):
-        """``kwargs`` (dataset_stats, dataset_meta from LeRobot's factory) are unused: normalization lives in
-        the processors."""
+        """``kwargs`` (dataset_stats, dataset_meta from LeRobot's factory): only checked (finite statistics);
+        normalization lives in the processors."""
         super().__init__(config)
         config.validate_features()
+        check_dataset_stats(kwargs.get("dataset_meta"), self.name)
         self.config = config
         self.image_keys: list[str] = list(config.image_features)
         self.use_env_state = bool(config.use_env_state and config.env_state_feature is not None)

@@ -21,7 +21,7 @@ from torch import Tensor
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD
 
-from ..checks import check_checkpoint_fits, check_finite_batch, check_finite_loss
+from ..checks import check_checkpoint_fits, check_dataset_stats, check_finite_batch, check_finite_loss
 from .configuration_flowmpc import FlowMPCConfig, fm_config_from_dict
 from .planner import plan, plan_length, rank_proposals
 from .world_model import LatentWorldModel, StateWorldModel, WorldModelLossWeights
@@ -62,6 +62,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
         config.validate_features()
         if dataset_meta is not None:
             check_dataset_features(dataset_meta.features)
+            check_dataset_stats(dataset_meta, self.name)
         fm_cls = _flow_matching_policy_class()
         fm_cfg = fm_config_from_dict(config.fm_config, device=config.device)
         if _from_checkpoint:
