@@ -58,6 +58,20 @@ class ConversionError(ValueError):
     """A trajectory file that cannot be converted; the message names the problem and the fix."""
 
 
+# Action bounds (low, high) per control mode: ManiSkill's Panda `single_action_space`. The delta controllers
+# take normalised actions in [-1, 1]; pd_joint_pos takes the arm's joint targets within its joint limits
+# (rad) and a normalised gripper action.
+_PANDA_JOINT_LOW = (-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973, -1.0)
+_PANDA_JOINT_HIGH = (2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973, 1.0)
+ACTION_BOUNDS: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
+    "pd_ee_delta_pos": ((-1.0,) * 4, (1.0,) * 4),
+    "pd_ee_delta_pose": ((-1.0,) * 7, (1.0,) * 7),
+    "pd_joint_delta_pos": ((-1.0,) * 8, (1.0,) * 8),
+    "pd_joint_pos": (_PANDA_JOINT_LOW, _PANDA_JOINT_HIGH),
+}
+ACTION_BOUND_TOL = 1e-4  # float32 rounding of the bounds above and of the recorded actions
+
+
 @dataclasses.dataclass
 class ConvertResult:
     """What a conversion wrote."""
@@ -205,6 +219,41 @@ class _Trajectory:
                 )
         return T
 
+    def check_values(self, h5_path: Path) -> None:
+        """Raise ConversionError on NaN/inf in the actions, rewards or (non-image) observations the
+        conversion reads, or on actions outside the control mode's bounds (reads those arrays, no images)."""
+        g, name, cfg = self.g, self.name, self.cfg
+        obs = g["obs"]
+        arrays = {"actions": g["actions"]}
+        if self.reward_from_file:
+            arrays["rewards"] = g["rewards"]
+        for path in self._obs_paths(obs):
+            if not path.startswith("sensor_data/"):
+                arrays[f"obs/{path}" if path else "obs"] = obs[path] if path else obs
+        fix = (
+            f"the file is corrupt (data overwritten?): re-record it, or remove {name} from the episodes of "
+            f"{h5_path.with_suffix('.json').name} to convert the others."
+        )
+        for key, data in arrays.items():
+            values = data[:]  # (T or T+1, ...)
+            if not np.issubdtype(values.dtype, np.floating):
+                continue
+            bad = ~np.isfinite(values)
+            if bad.any():
+                t = int(np.argwhere(bad)[0][0])
+                raise ConversionError(
+                    f"{h5_path}: {name}/{key} has non-finite values (NaN/inf), first at step {t}; {fix}"
+                )
+        actions = arrays["actions"][:]  # (T, A)
+        low, high = (np.asarray(b, dtype=np.float64) for b in ACTION_BOUNDS[cfg.control_mode])
+        out = (actions < low - ACTION_BOUND_TOL) | (actions > high + ACTION_BOUND_TOL)  # (T, A)
+        if out.any():
+            t, d = (int(i) for i in np.argwhere(out)[0])
+            raise ConversionError(
+                f"{h5_path}: {name}/actions[{t}, {d}] = {float(actions[t, d])!r} is outside the bounds "
+                f"[{low[d]:g}, {high[d]:g}] of control_mode={cfg.control_mode!r}; {fix}"
+            )
+
     def _obs_paths(self, obs: h5py.Group | h5py.Dataset) -> list[str]:
         """h5 paths under obs/ that the mapping reads ('' = obs itself is the flat state)."""
         cfg, name = self.cfg, self.name
@@ -305,6 +354,19 @@ def _episode_frames(traj: _Trajectory, task: str) -> Iterator[dict[str, Any]]:
         yield frame
 
 
+def _no_episode_message(h5_path: Path, n_listed: int) -> str:
+    """Why a conversion would write no episode (`n_listed` episodes read, all dropped by only_successful)."""
+    if n_listed == 0:
+        return (
+            f"No episode to convert: {h5_path.with_suffix('.json')} lists none; pass a trajectory recorded "
+            "with at least one episode."
+        )
+    return (
+        f"No episode of {h5_path} to convert: none of its {n_listed} episodes is successful at the end "
+        "(only_successful=True); drop --only_successful, or record more or better demos."
+    )
+
+
 def convert_maniskill(
     h5_path: str | Path,
     root: str | Path,
@@ -324,10 +386,17 @@ def convert_maniskill(
     `writer`: codec / quality / thread options of LeRobot's writer (default `WriterOptions()`: h264).
 
     Raises ConversionError (a ValueError) for bad input and FileExistsError when `root` exists; nothing is
-    left at `root` (or beside it) when it fails.
+    left at `root` (or beside it) when it fails. Every episode is checked before anything is written: its
+    structure, NaN/inf in its actions, rewards and state observations, actions outside the control mode's
+    bounds (`ACTION_BOUNDS`), and that at least one episode is left to write.
     """
     t0 = time.perf_counter()
     h5_path, root = Path(h5_path), Path(root)
+    if max_episodes is not None and max_episodes < 1:
+        raise ConversionError(
+            f"max_episodes must be >= 1, got {max_episodes!r}: pass a positive --max_episodes, or leave it "
+            "out to convert every episode."
+        )
     if root.exists():
         raise FileExistsError(f"Output folder {root} already exists; pick another --root or remove it first.")
     if not h5_path.is_file():
@@ -366,6 +435,7 @@ def convert_maniskill(
                         f"{name} has {T} steps but the json says {ep['elapsed_steps']}; "
                         "the file is truncated."
                     )
+                traj.check_values(h5_path)
                 if only_successful and not bool(traj.g["success"][-1]):
                     continue
                 trajs.append((traj, T))
@@ -374,7 +444,7 @@ def convert_maniskill(
                 f"Reading {h5_path} failed ({err}); the file is truncated or corrupt."
             ) from err
         if not trajs:
-            raise ConversionError(f"No episode of {h5_path} to convert (only_successful={only_successful}).")
+            raise ConversionError(_no_episode_message(h5_path, len(episodes)))
         max_len = max(T for _, T in trajs)
         num_frames = 0
         with atomic_output_dir(root) as tmp:

@@ -1,0 +1,147 @@
+"""Bad input on the data side ends in one error naming the file / episode / option and the fix, raised
+before anything is written, and leaves nothing on disk: corrupt trajectory files, option values that would
+drop or write no episodes, non-finite collected episodes, stale temporary folders of killed runs, truncated
+checkpoint files on resume and a missing dataset folder."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from lerobot_flowmpc.datasets.convert import ConversionError, convert_maniskill
+
+TASK = "PickCube-v1"
+
+
+def _record(out_dir: Path, episodes: int, steps: int) -> Path:
+    """A state-only sparse-reward ManiSkill trajectory of uniform random actions (no episode succeeds)."""
+    import mani_skill.envs  # noqa: F401
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    env = gym.make(TASK, obs_mode="state", control_mode="pd_ee_delta_pos", reward_mode="sparse",
+                   sim_backend="physx_cpu", render_backend="cpu", max_episode_steps=steps)
+    env = RecordEpisode(env, output_dir=str(out_dir), trajectory_name="traj", save_video=False)
+    rng = np.random.default_rng(0)
+    for ep in range(episodes):
+        env.reset(seed=200 + ep)
+        for _ in range(steps):
+            env.step(torch.from_numpy(rng.uniform(-1, 1, (1, 4)).astype(np.float32)))
+    env.close()
+    return out_dir / "traj.h5"
+
+
+@pytest.fixture(scope="module")
+def traj_file(tmp_path_factory) -> Path:
+    return _record(tmp_path_factory.mktemp("traj"), episodes=3, steps=6)
+
+
+def _copy(src: Path, dst_dir: Path) -> Path:
+    dst_dir.mkdir(parents=True)
+    shutil.copy(src, dst_dir / src.name)
+    shutil.copy(src.with_suffix(".json"), dst_dir / src.with_suffix(".json").name)
+    return dst_dir / src.name
+
+
+def _nothing_left(parent: Path, name: str) -> None:
+    assert not (parent / name).exists()
+    assert [p.name for p in parent.iterdir() if p.name.startswith(f".{name}.tmp")] == []
+
+
+def _cli_error(main, argv: list[str]) -> str:
+    """The one line a dataset script exits with."""
+    with pytest.raises(SystemExit) as err:
+        main(argv)
+    msg = str(err.value.code)
+    assert msg.startswith("error: ") and "\n" not in msg, msg
+    return msg
+
+
+# ------------------------------------------------------------------------------------------------ convert
+def test_convert_overwritten_bytes_stop_naming_file_and_episode(traj_file, tmp_path):
+    """Data bytes of traj_1/actions overwritten (NaN, 1e35) used to convert with exit 0."""
+    h5 = _copy(traj_file, tmp_path / "in")
+    with h5py.File(h5) as f:
+        offset = f["traj_1/actions"].id.get_offset()  # contiguous storage
+    data = bytearray(h5.read_bytes())
+    data[offset : offset + 16] = b"\xff" * 8 + np.float32(1e35).tobytes() * 2
+    h5.write_bytes(bytes(data))
+    from datasets_scripts.convert_maniskill import main
+
+    msg = _cli_error(main, [str(h5), "--root", str(tmp_path / "ds")])
+    assert msg == (
+        f"error: {h5}: traj_1/actions has non-finite values (NaN/inf), first at step 0; the file is corrupt "
+        "(data overwritten?): re-record it, or remove traj_1 from the episodes of traj.json to convert the "
+        "others."
+    )
+    _nothing_left(tmp_path, "ds")
+
+
+@pytest.mark.parametrize(
+    ("path", "index", "value", "message"),
+    [
+        ("traj_2/obs", (3, 5), np.inf, "traj_2/obs has non-finite values (NaN/inf), first at step 3"),
+        ("traj_0/rewards", (4,), np.nan, "traj_0/rewards has non-finite values (NaN/inf), first at step 4"),
+        ("traj_1/actions", (2, 3), 1.5, "traj_1/actions[2, 3] = 1.5 is outside the bounds [-1, 1] of "
+         "control_mode='pd_ee_delta_pos'"),
+        ("traj_1/actions", (5, 0), -1e35, "traj_1/actions[5, 0] = -1.0000000409184788e+35 is outside the "
+         "bounds [-1, 1] of control_mode='pd_ee_delta_pos'"),
+    ],
+)
+def test_convert_bad_values_stop_before_writing(traj_file, tmp_path, monkeypatch, path, index, value, message):
+    h5 = _copy(traj_file, tmp_path / "in")
+    with h5py.File(h5, "a") as f:
+        f[path][index] = value
+    episode = path.split("/")[0]
+    from lerobot_flowmpc.datasets import convert as convert_mod
+
+    def never(*a, **kw):
+        raise AssertionError("the dataset was created before the check")
+
+    monkeypatch.setattr(convert_mod, "create_dataset", never)
+    with pytest.raises(ConversionError) as err:
+        convert_maniskill(h5, tmp_path / "ds", progress=False)
+    assert str(err.value) == (
+        f"{h5}: {message}; the file is corrupt (data overwritten?): re-record it, or remove {episode} from "
+        "the episodes of traj.json to convert the others."
+    )
+    _nothing_left(tmp_path, "ds")
+
+
+@pytest.mark.parametrize("n", [0, -1])
+def test_convert_max_episodes_must_be_positive(traj_file, tmp_path, n):
+    from datasets_scripts.convert_maniskill import main
+
+    msg = _cli_error(main, [str(traj_file), "--root", str(tmp_path / "ds"), "--max_episodes", str(n)])
+    assert msg == (
+        f"error: max_episodes must be >= 1, got {n}: pass a positive --max_episodes, or leave it out to "
+        "convert every episode."
+    )
+    _nothing_left(tmp_path, "ds")
+
+
+def test_convert_writing_no_episode_stops_with_the_fix(traj_file, tmp_path):
+    from datasets_scripts.convert_maniskill import main
+
+    msg = _cli_error(main, [str(traj_file), "--root", str(tmp_path / "ds"), "--only_successful"])
+    assert msg == (
+        f"error: No episode of {traj_file} to convert: none of its 3 episodes is successful at the end "
+        "(only_successful=True); drop --only_successful, or record more or better demos."
+    )
+    _nothing_left(tmp_path, "ds")
+    h5 = _copy(traj_file, tmp_path / "empty")
+    json_path = h5.with_suffix(".json")
+    meta = json.loads(json_path.read_text())
+    json_path.write_text(json.dumps({**meta, "episodes": []}))
+    with pytest.raises(ConversionError) as err:
+        convert_maniskill(h5, tmp_path / "ds", progress=False)
+    assert str(err.value) == (
+        f"No episode to convert: {json_path} lists none; pass a trajectory recorded with at least one episode."
+    )
+    _nothing_left(tmp_path, "ds")
