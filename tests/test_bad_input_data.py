@@ -145,3 +145,83 @@ def test_convert_writing_no_episode_stops_with_the_fix(traj_file, tmp_path):
         f"No episode to convert: {json_path} lists none; pass a trajectory recorded with at least one episode."
     )
     _nothing_left(tmp_path, "ds")
+
+
+# ------------------------------------------------------------------------------------------------ collect
+class _DivergingExpert:
+    """The scripted expert, whose actions turn NaN from step 2 of its second episode."""
+
+    def __init__(self, env_cfg):
+        from lerobot_flowmpc.experts.scripted import ScriptedPickExpert
+
+        self.inner = ScriptedPickExpert(task=env_cfg.task, control_mode=env_cfg.control_mode)
+        self.episode, self.t = -1, 0
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self.episode, self.t = self.episode + 1, 0
+
+    def act(self, environment_state: np.ndarray) -> np.ndarray:
+        action = self.inner.act(environment_state)
+        self.t += 1
+        return np.full_like(action, np.nan) if self.episode == 1 and self.t > 2 else action
+
+
+def test_collect_non_finite_episode_stops_naming_index_and_seed(tmp_path, monkeypatch):
+    from datasets_scripts.collect_demos import main
+    from lerobot_flowmpc.datasets import collect as collect_mod
+
+    monkeypatch.setattr(collect_mod, "make_expert", lambda kind, env_cfg, path=None: _DivergingExpert(env_cfg))
+    msg = _cli_error(main, ["--root", str(tmp_path / "ds"), "--obs_mode", "state", "--episode_length", "4",
+                            "--episodes", "3", "--seed", "7"])
+    assert msg == (
+        "error: collected episode 1 (seed 8) has non-finite values (NaN/inf) in action at step 2; nothing "
+        "was written: the expert or the simulation diverged, check the expert (--expert_path) and the env "
+        "settings, or start from another --seed."
+    )
+    _nothing_left(tmp_path, "ds")
+
+
+def test_collect_no_episode_to_write_is_one_line(tmp_path):
+    from datasets_scripts.collect_demos import main
+
+    msg = _cli_error(main, ["--root", str(tmp_path / "ds"), "--obs_mode", "state", "--episodes", "0"])
+    assert msg == "error: num_episodes must be >= 1, got 0: pass --episodes=N with N >= 1."
+    msg = _cli_error(main, ["--root", str(tmp_path / "ds"), "--obs_mode", "state", "--episodes", "3",
+                            "--max_attempts", "2"])
+    assert msg == "error: max_attempts (2) must be >= num_episodes (3): raise --max_attempts or lower --episodes."
+    assert list(tmp_path.iterdir()) == []
+
+
+class _BlowUpEnv:
+    """An env whose observation turns NaN after its third step, and rewards of 0."""
+
+    action_space = gym.spaces.Box(-1.0, 1.0, (4,), dtype=np.float32)
+
+    def reset(self, seed=None):
+        self.t = 0
+        return self._obs(), {}
+
+    def _obs(self):
+        value = np.nan if self.t >= 3 else 0.0
+        return {"agent_pos": np.full(9, value, np.float32), "environment_state": np.zeros(42, np.float32)}
+
+    def step(self, action):
+        self.t += 1
+        return self._obs(), 0.0, False, self.t >= 5, {"is_success": False}
+
+
+def test_rollout_stops_at_the_first_non_finite_observation():
+    from lerobot_flowmpc.datasets.collect import NonFiniteEpisodeError, rollout_episode
+
+    class Expert:
+        def reset(self):
+            pass
+
+        def act(self, state):
+            return np.zeros((1, 4), np.float32)
+
+    with pytest.raises(NonFiniteEpisodeError) as err:
+        rollout_episode(_BlowUpEnv(), Expert(), seed=0, store_env_state=False, cameras=(), task="t")
+    assert (err.value.key, err.value.step) == ("observation.state", 3)
+    assert str(err.value) == "non-finite values (NaN/inf) in observation.state at step 3"

@@ -9,6 +9,8 @@ is reproducible. fps = the env's control frequency; the task string is the env's
 The expert always sees `environment_state` (the env is built with privileged state for it); the dataset
 stores `observation.environment_state` only when the env config asks for it (`privileged_state=True`).
 An episode is buffered in memory until it is known to be kept, then written with add_frame/save_episode.
+NaN/inf in an observation, an expert action (checked before the env executes it) or a reward stops the
+collection, naming the episode's index and seed; nothing is written then.
 
 ``action_noise`` > 0 executes the expert's action plus Gaussian noise of that std (clipped to the action
 bounds; noise injection as in DART) and records the executed action. A deterministic expert otherwise
@@ -60,6 +62,22 @@ class CollectResult:
     seconds: float
 
 
+class NonFiniteEpisodeError(RuntimeError):
+    """A rollout produced NaN/inf in a frame's `key` at `step` (raised before that action is executed)."""
+
+    def __init__(self, key: str, step: int):
+        super().__init__(f"non-finite values (NaN/inf) in {key} at step {step}")
+        self.key, self.step = key, step
+
+
+def _check_finite(frame: dict[str, Any], step: int) -> None:
+    """Raise NonFiniteEpisodeError on the first float entry of `frame` with NaN/inf."""
+    for key, value in frame.items():
+        value = np.asarray(value)
+        if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all():
+            raise NonFiniteEpisodeError(key, step)
+
+
 def make_expert(kind: str, env_cfg: ManiSkillEnvConfig, expert_path: str | Path | None = None) -> Expert:
     """`scripted`: the scripted pick expert; `sac`: the SAC checkpoint at `expert_path` (env-checked)."""
     if kind == "scripted":
@@ -98,7 +116,11 @@ def rollout_episode(
     task: str,
     action_noise: float = 0.0,
 ) -> tuple[list[dict[str, Any]], bool, bool]:
-    """One episode -> (frames ready for add_frame, success_at_end, success_once)."""
+    """One episode -> (frames ready for add_frame, success_at_end, success_once).
+
+    Raises NonFiniteEpisodeError when an observation or the expert's action has NaN/inf (before stepping
+    the env with it) or a reward does.
+    """
     obs, _ = env.reset(seed=seed)
     expert.reset()
     rng = np.random.default_rng(seed)
@@ -111,6 +133,10 @@ def rollout_episode(
         if action_noise > 0:
             noise = rng.normal(0.0, action_noise, action.shape)
             action = np.clip(action + noise, low, high).astype(np.float32)
+        step: dict[str, Any] = {"observation.state": obs["agent_pos"], "action": action}
+        if store_env_state:
+            step["observation.environment_state"] = obs["environment_state"]
+        _check_finite(step, len(frames))
         next_obs, reward, terminated, truncated, info = env.step(action)
         done = bool(terminated or truncated)
         success = bool(info["is_success"])
@@ -122,6 +148,7 @@ def rollout_episode(
             frame["observation.environment_state"] = obs["environment_state"].copy()
         frame["action"] = action
         frame[REWARD] = np.array([reward], dtype=np.float32)
+        _check_finite({REWARD: frame[REWARD]}, len(frames))
         frame[DONE] = np.array([done])
         frame[SUCCESS] = np.array([success])
         frames.append(frame)
@@ -157,7 +184,7 @@ def collect_demos(
     if not 0.0 <= action_noise <= 1.0:
         raise ValueError(f"action_noise must be in [0, 1] (std in action units), got {action_noise}.")
     if num_episodes < 1:
-        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}.")
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes!r}: pass --episodes=N with N >= 1.")
     if success_criterion not in SUCCESS_CRITERIA:
         raise ValueError(
             f"success_criterion must be one of {list(SUCCESS_CRITERIA)}, got {success_criterion!r}."
@@ -168,7 +195,10 @@ def collect_demos(
         else (3 * num_episodes if keep_only_successful else num_episodes)
     )
     if max_attempts < num_episodes:
-        raise ValueError(f"max_attempts ({max_attempts}) must be >= num_episodes ({num_episodes}).")
+        raise ValueError(
+            f"max_attempts ({max_attempts}) must be >= num_episodes ({num_episodes}): raise --max_attempts "
+            "or lower --episodes."
+        )
     root = Path(root)
     if root.exists():
         raise FileExistsError(f"Output folder {root} already exists; pick another --root or remove it first.")
@@ -192,15 +222,22 @@ def collect_demos(
                             f"(success rate {successes / attempts:.0%}); raise --max_attempts or check the "
                             "expert."
                         )
-                    frames, at_end, once = rollout_episode(
-                        env,
-                        policy,
-                        seed + attempts,
-                        env_cfg.privileged_state,
-                        env_cfg.cameras,
-                        env_cfg.task_description,
-                        action_noise,
-                    )
+                    try:
+                        frames, at_end, once = rollout_episode(
+                            env,
+                            policy,
+                            seed + attempts,
+                            env_cfg.privileged_state,
+                            env_cfg.cameras,
+                            env_cfg.task_description,
+                            action_noise,
+                        )
+                    except NonFiniteEpisodeError as err:
+                        raise RuntimeError(
+                            f"collected episode {attempts} (seed {seed + attempts}) has {err}; nothing was "
+                            "written: the expert or the simulation diverged, check the expert "
+                            "(--expert_path) and the env settings, or start from another --seed."
+                        ) from None
                     attempts += 1
                     ok = at_end if success_criterion == "at_end" else once
                     successes += ok
@@ -241,4 +278,11 @@ def push_dataset(repo_id: str, root: str | Path, private: bool = False) -> None:
     ds.push_to_hub(private=private)
 
 
-__all__ = ["CollectResult", "collect_demos", "make_expert", "push_dataset", "rollout_episode"]
+__all__ = [
+    "CollectResult",
+    "NonFiniteEpisodeError",
+    "collect_demos",
+    "make_expert",
+    "push_dataset",
+    "rollout_episode",
+]
