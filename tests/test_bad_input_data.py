@@ -6,7 +6,10 @@ checkpoint files on resume and a missing dataset folder."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -225,3 +228,86 @@ def test_rollout_stops_at_the_first_non_finite_observation():
         rollout_episode(_BlowUpEnv(), Expert(), seed=0, store_env_state=False, cameras=(), task="t")
     assert (err.value.key, err.value.step) == ("observation.state", 3)
     assert str(err.value) == "non-finite values (NaN/inf) in observation.state at step 3"
+
+
+# ------------------------------------------------------------------------------------------ stale temps
+_WRITER = """
+import sys, time
+from lerobot_flowmpc.atomic import atomic_dir, atomic_file
+final = sys.argv[1]
+with (atomic_dir(final) if sys.argv[2] == "dir" else atomic_file(final)) as tmp:
+    (tmp / "half.txt" if sys.argv[2] == "dir" else tmp).write_text("half")
+    print("ready", flush=True)
+    time.sleep(600)
+"""
+
+
+def _writer(final: Path, kind: str):
+    """A subprocess inside an atomic write of `final`, blocked once it has written to its temporary path."""
+    proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(final), kind], stdout=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    assert proc.stdout.readline() == "ready\n"
+    return proc
+
+
+def _temps(folder: Path, name: str) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith(f".{name}.tmp-"))
+
+
+def _dead_pid() -> int:
+    """The pid of a process that has exited."""
+    proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    return int(proc.stdout)
+
+
+def test_the_next_write_removes_what_a_killed_writer_left(tmp_path):
+    from lerobot_flowmpc.atomic import atomic_dir, atomic_file
+
+    for kind, final in (("dir", tmp_path / "ds"), ("file", tmp_path / "replay.npz")):
+        proc = _writer(final, kind)
+        proc.kill()
+        proc.wait()
+        [left] = _temps(tmp_path, final.name)  # SIGKILL: nothing cleaned up
+        assert left.startswith(f".{final.name}.tmp-") and f"-{proc.pid}-" in left
+        with (atomic_dir(final) if kind == "dir" else atomic_file(final)) as tmp:
+            (tmp / "a.txt" if kind == "dir" else tmp).write_text("new")
+        assert _temps(tmp_path, final.name) == []
+        assert (final / "a.txt" if kind == "dir" else final).read_text() == "new"
+
+
+def test_live_writers_and_other_final_paths_keep_their_temps(tmp_path):
+    from lerobot_flowmpc import atomic
+    from lerobot_flowmpc.atomic import atomic_dir
+
+    live = _writer(tmp_path / "a", "dir")  # a concurrent writer of the same final path, alive
+    try:
+        [live_temp] = _temps(tmp_path, "a")
+        assert live_temp.startswith(f".a.tmp-{atomic._HOST}-{live.pid}-")
+        dead = _dead_pid()
+        other_final = tmp_path / f".b.tmp-{atomic._HOST}-{dead}-x1"  # a dead writer of another final path
+        other_host = tmp_path / f".a.tmp-0badc0de-{dead}-x2"  # a writer on another machine (shared folder)
+        for p in (other_final, other_host):
+            p.mkdir()
+        with atomic_dir(tmp_path / "a", replace=True) as tmp:
+            (tmp / "mine.txt").write_text("1")
+        assert _temps(tmp_path, "a") == sorted([live_temp, other_host.name])
+        assert (tmp_path / live_temp / "a" / "half.txt").read_text() == "half"
+        assert other_final.is_dir() and (tmp_path / "a" / "mine.txt").read_text() == "1"
+    finally:
+        live.kill()
+        live.wait()
+
+
+def test_a_swap_killed_midway_gets_the_old_folder_back(tmp_path):
+    from lerobot_flowmpc import atomic
+    from lerobot_flowmpc.atomic import remove_stale_temps
+
+    holder = tmp_path / f".out.tmp-{atomic._HOST}-{_dead_pid()}-abc"
+    (holder / "out.old").mkdir(parents=True)  # the old folder moved aside, the new one not yet in place
+    (holder / "out.old" / "a.txt").write_text("old")
+    (holder / "out").mkdir()
+    own = tmp_path / f".out.tmp-{atomic._HOST}-{os.getpid()}-def"  # an earlier process, same pid
+    own.mkdir()
+    assert sorted(p.name for p in remove_stale_temps(tmp_path / "out")) == sorted([holder.name, own.name])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert (tmp_path / "out" / "a.txt").read_text() == "old"
