@@ -97,7 +97,9 @@ def test_convert_overwritten_bytes_stop_naming_file_and_episode(traj_file, tmp_p
          "bounds [-1, 1] of control_mode='pd_ee_delta_pos'"),
     ],
 )
-def test_convert_bad_values_stop_before_writing(traj_file, tmp_path, monkeypatch, path, index, value, message):
+def test_convert_bad_values_stop_before_writing(
+    traj_file, tmp_path, monkeypatch, path, index, value, message
+):
     h5 = _copy(traj_file, tmp_path / "in")
     with h5py.File(h5, "a") as f:
         f[path][index] = value
@@ -145,7 +147,8 @@ def test_convert_writing_no_episode_stops_with_the_fix(traj_file, tmp_path):
     with pytest.raises(ConversionError) as err:
         convert_maniskill(h5, tmp_path / "ds", progress=False)
     assert str(err.value) == (
-        f"No episode to convert: {json_path} lists none; pass a trajectory recorded with at least one episode."
+        f"No episode to convert: {json_path} lists none; pass a trajectory recorded with at least one "
+        "episode."
     )
     _nothing_left(tmp_path, "ds")
 
@@ -174,7 +177,7 @@ def test_collect_non_finite_episode_stops_naming_index_and_seed(tmp_path, monkey
     from datasets_scripts.collect_demos import main
     from lerobot_flowmpc.datasets import collect as collect_mod
 
-    monkeypatch.setattr(collect_mod, "make_expert", lambda kind, env_cfg, path=None: _DivergingExpert(env_cfg))
+    monkeypatch.setattr(collect_mod, "make_expert", lambda kind, cfg, path=None: _DivergingExpert(cfg))
     msg = _cli_error(main, ["--root", str(tmp_path / "ds"), "--obs_mode", "state", "--episode_length", "4",
                             "--episodes", "3", "--seed", "7"])
     assert msg == (
@@ -192,7 +195,9 @@ def test_collect_no_episode_to_write_is_one_line(tmp_path):
     assert msg == "error: num_episodes must be >= 1, got 0: pass --episodes=N with N >= 1."
     msg = _cli_error(main, ["--root", str(tmp_path / "ds"), "--obs_mode", "state", "--episodes", "3",
                             "--max_attempts", "2"])
-    assert msg == "error: max_attempts (2) must be >= num_episodes (3): raise --max_attempts or lower --episodes."
+    assert msg == (
+        "error: max_attempts (2) must be >= num_episodes (3): raise --max_attempts or lower --episodes."
+    )
     assert list(tmp_path.iterdir()) == []
 
 
@@ -244,8 +249,9 @@ with (atomic_dir(final) if sys.argv[2] == "dir" else atomic_file(final)) as tmp:
 
 def _writer(final: Path, kind: str):
     """A subprocess inside an atomic write of `final`, blocked once it has written to its temporary path."""
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(final), kind], stdout=subprocess.PIPE,
-                            text=True, env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+                            text=True, env=env)
     assert proc.stdout.readline() == "ready\n"
     return proc
 
@@ -256,7 +262,8 @@ def _temps(folder: Path, name: str) -> list[str]:
 
 def _dead_pid() -> int:
     """The pid of a process that has exited."""
-    proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    cmd = [sys.executable, "-c", "import os; print(os.getpid())"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return int(proc.stdout)
 
 
@@ -311,3 +318,125 @@ def test_a_swap_killed_midway_gets_the_old_folder_back(tmp_path):
     assert sorted(p.name for p in remove_stale_temps(tmp_path / "out")) == sorted([holder.name, own.name])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
     assert (tmp_path / "out" / "a.txt").read_text() == "old"
+
+
+# ------------------------------------------------------------------------------------------------ online
+EPISODE_LENGTH = 8
+
+
+def _online_args(ds, fm, out: Path) -> list[str]:
+    return [
+        f"--dataset.repo_id={ds.repo_id}", f"--dataset.root={ds.root}",
+        "--policy.type=flowmpc", "--policy.hidden_dim=32", "--policy.num_q=2", "--policy.num_samples=16",
+        "--policy.num_fm_samples=4", "--policy.iterations=1", "--policy.num_elites=4", "--policy.device=cpu",
+        "--policy.push_to_hub=false", f"--policy.fm_policy_path={fm}",
+        "--env.type=maniskill", "--env.obs_mode=state", f"--env.episode_length={EPISODE_LENGTH}",
+        "--env.sim_backend=cpu", "--env.render=false",
+        "--batch_size=8", f"--save_freq={EPISODE_LENGTH}", "--eval_freq=-1", f"--output_dir={out}",
+    ]
+
+
+def _online_cfg(args: list[str]):
+    import draccus
+
+    from lerobot_flowmpc.online.config import OnlineTrainConfig
+
+    return draccus.parse(OnlineTrainConfig, args=args)
+
+
+@pytest.fixture(scope="module")
+def online_run(tmp_path_factory, tiny_dataset, fm_checkpoint):
+    """A finished run of two checkpoints (000008, 000016; last -> 000016) and the arguments that made it."""
+    from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
+    from lerobot_flowmpc.online.train_online import train_online
+
+    env = ManiSkillEnvConfig(obs_mode="state", episode_length=EPISODE_LENGTH, sim_backend="cpu")
+    ds = tiny_dataset(env=env, n_episodes=2, episode_len=EPISODE_LENGTH, repo_id="local/online_tiny")
+    fm = fm_checkpoint(dataset=ds)
+    out = tmp_path_factory.mktemp("online") / "run"
+    args = _online_args(ds, fm, out)
+    train_online(_online_cfg([*args, f"--online_steps={2 * EPISODE_LENGTH}"]))
+    assert (out / "checkpoints" / "last").resolve().name == "000016"
+    return {"out": out, "args": args, "ds": ds, "fm": fm}
+
+
+def _tree(root: Path) -> dict[str, bytes | str]:
+    """Every path under `root` with its bytes (files) or target (links)."""
+    return {str(p.relative_to(root)): os.readlink(p) if p.is_symlink() else p.read_bytes()
+            for p in sorted(root.rglob("*")) if p.is_symlink() or p.is_file()}
+
+
+def _damaged_run(online_run, tmp_path: Path, rel: str, damage) -> tuple[Path, Path]:
+    """A copy of the run whose last checkpoint's file `rel` is damaged by `damage(path)`."""
+    out = tmp_path / "run"
+    shutil.copytree(online_run["out"], out, symlinks=True)
+    ckpt = out / "checkpoints" / "000016"
+    damage(ckpt / rel)
+    return out, ckpt
+
+
+def _truncate(path: Path) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def _flip_a_replay_byte(path: Path) -> None:
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        end_of_col0 = z.getinfo("col1.npy").header_offset - 1  # last data byte of col0.npy (stored)
+    data = bytearray(path.read_bytes())
+    data[end_of_col0] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize(
+    ("rel", "damage", "problem"),
+    [
+        ("pretrained_model/model.safetensors", _truncate, r"truncated or corrupt \(.+\)"),
+        ("training_state/replay.npz", _truncate, r"truncated or corrupt \(File is not a zip file\)"),
+        ("training_state/optimizer_state.safetensors", _truncate, r"truncated or corrupt \(.+\)"),
+        ("training_state/online_state.json", _truncate, r"truncated or corrupt \(.+\)"),
+        ("training_state/online_generators.safetensors", Path.unlink, "missing"),
+        ("training_state/replay.npz", _flip_a_replay_byte,
+         r"truncated or corrupt \(Bad CRC-32 for file 'col0\.npy'\)"),
+    ],
+)
+def test_resume_from_a_damaged_checkpoint_names_the_file_and_the_way_back(online_run, tmp_path, rel, damage,
+                                                                          problem):
+    import re
+
+    from lerobot_flowmpc.online.train_online import train_online
+
+    out, ckpt = _damaged_run(online_run, tmp_path, rel, damage)
+    before = _tree(out)
+    args = [a if not a.startswith("--output_dir") else f"--output_dir={out}" for a in online_run["args"]]
+    with pytest.raises(SystemExit) as err:
+        train_online(_online_cfg([*args, "--resume=true", f"--online_steps={3 * EPISODE_LENGTH}"]))
+    last = out / "checkpoints" / "last"
+    msg = str(err.value.code)
+    want = (re.escape(f"checkpoint file {ckpt / rel} is ") + problem
+            + re.escape(f": delete {ckpt} and point {last} at the previous checkpoint "
+                        f"(ln -sfn 000008 {last}), or start a new --output_dir"))
+    assert re.fullmatch(want, msg), msg
+    assert _tree(out) == before  # nothing written, nothing lost
+
+
+def test_resume_without_an_earlier_checkpoint_says_so(online_run, tmp_path):
+    from lerobot_flowmpc.online.checkpoint import check_checkpoint_files
+
+    out, ckpt = _damaged_run(online_run, tmp_path, "pretrained_model/model.safetensors", Path.unlink)
+    shutil.rmtree(out / "checkpoints" / "000008")
+    with pytest.raises(SystemExit) as err:
+        check_checkpoint_files(out / "checkpoints" / "last")
+    assert str(err.value.code) == (
+        f"checkpoint file {ckpt}/pretrained_model/model.safetensors is missing: delete {ckpt} (there is no "
+        "earlier checkpoint), or start a new --output_dir"
+    )
+
+
+def test_a_sound_checkpoint_passes_the_check(online_run):
+    from lerobot_flowmpc.online.checkpoint import check_checkpoint_files
+
+    check_checkpoint_files(online_run["out"] / "checkpoints" / "last")
+    check_checkpoint_files(online_run["out"] / "checkpoints" / "000008")

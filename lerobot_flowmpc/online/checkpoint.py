@@ -8,10 +8,12 @@ replay, the run's counters and its random generators; it is written to a tempora
 
 import json
 import shutil
+import zipfile
 from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from lerobot.common.train_utils import load_training_state, save_training_state
@@ -31,11 +33,58 @@ from lerobot_flowmpc.online.replay import IMAGE_PREFIX, ReplayBuffer
 ONLINE_STATE = "online_state.json"
 GENERATOR_STATE = "online_generators.safetensors"
 CONFIG_NAME = "online_train_config.json"
+# Files a resume reads, beside LeRobot's own (checked too: every *.safetensors and *.json of the checkpoint).
+REQUIRED_FILES = (
+    f"{PRETRAINED_MODEL_DIR}/model.safetensors",
+    f"{PRETRAINED_MODEL_DIR}/config.json",
+    f"{TRAINING_STATE_DIR}/replay.npz",
+    f"{TRAINING_STATE_DIR}/replay.json",
+    f"{TRAINING_STATE_DIR}/{ONLINE_STATE}",
+    f"{TRAINING_STATE_DIR}/{GENERATOR_STATE}",
+)
+
+
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split()) or type(err).__name__
+
+
+def corrupt_checkpoint_error(ckpt: Path, path: Path, problem: str) -> SystemExit:
+    """The one-line error for a checkpoint file that cannot be read, with the way back to a good one."""
+    ckpt = ckpt.resolve()
+    last = ckpt.parent / LAST_CHECKPOINT_LINK
+    older = sorted(p.name for p in ckpt.parent.iterdir()
+                   if p.is_dir() and p.name.isdigit() and p.name < ckpt.name)  # zero-padded env steps
+    back = (f"delete {ckpt} and point {last} at the previous checkpoint (ln -sfn {older[-1]} {last})"
+            if older else f"delete {ckpt} (there is no earlier checkpoint)")
+    return SystemExit(f"checkpoint file {path} is {problem}: {back}, or start a new --output_dir")
+
+
+def check_checkpoint_files(ckpt: Path) -> None:
+    """SystemExit naming the first file of ``ckpt`` that is missing, truncated or corrupt: headers of every
+    ``*.safetensors`` (their size must match), every ``*.json``, and the zip directory of ``replay.npz``;
+    cheap (tensor data is read later, where a bad CRC of the replay is reported the same way)."""
+    ckpt = ckpt.resolve()
+    for rel in REQUIRED_FILES:
+        if not (ckpt / rel).is_file():
+            raise corrupt_checkpoint_error(ckpt, ckpt / rel, "missing")
+    for path in sorted(ckpt.rglob("*")):
+        try:
+            if path.suffix == ".safetensors":
+                with safe_open(str(path), framework="pt"):
+                    pass
+            elif path.suffix == ".json":
+                json.loads(path.read_text())
+            elif path.suffix == ".npz":
+                with zipfile.ZipFile(path):
+                    pass
+        except Exception as e:  # noqa: BLE001 - each reader has its own error types; all mean a bad file
+            raise corrupt_checkpoint_error(ckpt, path, f"truncated or corrupt ({_one_line(e)})") from None
 
 
 def prepare_run_dir(cfg: OnlineTrainConfig) -> Path:
     """``checkpoints/last`` of the run, checked against ``--resume``. Resuming removes the temporary folders
-    a kill during a save left behind and reads ``cfg.policy`` from that checkpoint."""
+    a kill during a save left behind, checks the checkpoint's files (``check_checkpoint_files``) and reads
+    ``cfg.policy`` from that checkpoint."""
     output_dir = Path(cfg.output_dir)
     last_ckpt = output_dir / CHECKPOINTS_DIR / LAST_CHECKPOINT_LINK
     if cfg.resume:
@@ -43,6 +92,7 @@ def prepare_run_dir(cfg: OnlineTrainConfig) -> Path:
             raise SystemExit(f"--resume=true but {last_ckpt} does not exist: start without --resume")
         for stale in (output_dir / CHECKPOINTS_DIR).glob(".*.tmp-*"):  # left by a kill during a save
             shutil.rmtree(stale, ignore_errors=True) if stale.is_dir() else stale.unlink()
+        check_checkpoint_files(last_ckpt)
         cfg.policy = PreTrainedConfig.from_pretrained(last_ckpt / PRETRAINED_MODEL_DIR)
         cfg.policy.pretrained_path = last_ckpt / PRETRAINED_MODEL_DIR
     elif last_ckpt.exists():
@@ -84,7 +134,11 @@ def load_online_checkpoint(ckpt: Path, optimizer, scheduler, generators: dict[st
         raise SystemExit(
             f"checkpoint {ckpt.resolve()} is inconsistent: {upd} vs {counters['updates']} updates"
         )
-    replay = ReplayBuffer.load(state_dir)
+    try:
+        replay = ReplayBuffer.load(state_dir)
+    except ValueError as e:  # a bad CRC or array in replay.npz, or replay.json not matching it
+        problem = f"truncated or corrupt ({_one_line(e.__cause__ or e)})"
+        raise corrupt_checkpoint_error(ckpt, state_dir.resolve() / "replay.npz", problem) from None
     for k, s in load_file(str(state_dir / GENERATOR_STATE)).items():
         generators[k].set_state(s)
     return counters, optimizer, scheduler, replay

@@ -11,6 +11,7 @@ CHW in [0, 1], as the dataset returns decoded frames.
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -155,15 +156,20 @@ class ReplayBuffer:
 
     @classmethod
     def load(cls, directory: Path) -> ReplayBuffer:
+        """The buffer ``save`` wrote; ValueError naming the file when it is truncated or corrupt."""
         directory = Path(directory)
         if not (directory / "replay.npz").is_file():
             raise FileNotFoundError(f"no replay.npz in {directory}")
         meta = json.loads((directory / "replay.json").read_text())
-        data = np.load(directory / "replay.npz")
         buf = cls(meta["keys"])
-        buf._cache = {k: data[f"col{i}"] for i, k in enumerate(buf.keys)}
+        try:
+            with np.load(directory / "replay.npz") as data:
+                buf._cache = {k: data[f"col{i}"] for i, k in enumerate(buf.keys)}
+                bounds = data["episode_bounds"]  # (E, 2)
+        except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile) as e:
+            raise ValueError(f"{directory / 'replay.npz'} is truncated or corrupt ({e})") from e
         buf._chunks = {k: [v] for k, v in buf._cache.items()}
-        buf.episode_bounds = [tuple(map(int, b)) for b in data["episode_bounds"]]
+        buf.episode_bounds = [tuple(map(int, b)) for b in bounds]
         buf.n_expert_frames = int(meta["n_expert_frames"])
         buf.n_expert_episodes = int(meta["n_expert_episodes"])
         if len(buf) != meta["n_frames"]:
