@@ -435,6 +435,22 @@ def test_resume_without_an_earlier_checkpoint_says_so(online_run, tmp_path):
     )
 
 
+def test_a_missing_dataset_root_is_named(online_run, tmp_path):
+    from lerobot_flowmpc.online.train_online import train_online
+
+    hint = ("pass the folder of a LeRobotDataset (written by datasets_scripts/collect_demos.py or "
+            "convert_maniskill.py), or leave --dataset.root out to download --dataset.repo_id from the Hub")
+    out = tmp_path / "run"
+    for root, problem in ((tmp_path / "nope", "does not exist"),
+                          (tmp_path, "holds no LeRobotDataset (no meta/info.json)")):
+        args = [f"--dataset.root={root}" if a.startswith("--dataset.root") else
+                f"--output_dir={out}" if a.startswith("--output_dir") else a for a in online_run["args"]]
+        with pytest.raises(SystemExit) as err:
+            train_online(_online_cfg([*args, f"--online_steps={EPISODE_LENGTH}"]))
+        assert str(err.value.code) == f"--dataset.root={root} {problem}: {hint}"
+        assert not out.exists()
+
+
 def test_a_sound_checkpoint_passes_the_check(online_run):
     from lerobot_flowmpc.online.checkpoint import check_checkpoint_files
 

@@ -65,6 +65,19 @@ def _fmt_row(values: dict) -> str:
     return " | ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in values.items())
 
 
+def check_dataset_root(root: str | Path | None) -> None:
+    """SystemExit naming ``--dataset.root`` when it is given but holds no LeRobotDataset (LeRobot would
+    otherwise try the Hub and fail with a connection error that names no folder)."""
+    if root is None:
+        return
+    hint = ("pass the folder of a LeRobotDataset (written by datasets_scripts/collect_demos.py or "
+            "convert_maniskill.py), or leave --dataset.root out to download --dataset.repo_id from the Hub")
+    if not Path(root).is_dir():
+        raise SystemExit(f"--dataset.root={root} does not exist: {hint}")
+    if not (Path(root) / "meta" / "info.json").is_file():
+        raise SystemExit(f"--dataset.root={root} holds no LeRobotDataset (no meta/info.json): {hint}")
+
+
 class OnlineTrainer:
     """One online training run, new or resumed from its last checkpoint; ``run()`` is the loop.
 
@@ -126,6 +139,7 @@ class OnlineTrainer:
     # ---- set-up ------------------------------------------------------------------------------------
     def _load_dataset(self) -> LeRobotDataset:
         cfg = self.cfg
+        check_dataset_root(cfg.dataset.root)
         dataset = LeRobotDataset(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision)
         if isinstance(cfg.env, ManiSkillEnvConfig) and (Path(dataset.root) / ENV_META_FILE).is_file():
             try:  # the replay mixes expert and online frames: both must come from the same env settings
