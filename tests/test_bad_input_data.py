@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 
+from lerobot_flowmpc.datasets.cli import collect_main, convert_main
 from lerobot_flowmpc.datasets.convert import ConversionError, convert_maniskill
 
 TASK = "PickCube-v1"
@@ -75,9 +76,7 @@ def test_convert_overwritten_bytes_stop_naming_file_and_episode(traj_file, tmp_p
     data = bytearray(h5.read_bytes())
     data[offset : offset + 16] = b"\xff" * 8 + np.float32(1e35).tobytes() * 2
     h5.write_bytes(bytes(data))
-    from datasets_scripts.convert_maniskill import main
-
-    msg = _cli_error(main, [str(h5), "--root", str(tmp_path / "ds")])
+    msg = _cli_error(convert_main, [f"--traj_path={h5}", f"--dataset.root={tmp_path / 'ds'}"])
     assert msg == (
         f"error: {h5}: traj_1/actions has non-finite values (NaN/inf), first at step 0; the file is corrupt "
         "(data overwritten?): re-record it, or remove traj_1 from the episodes of traj.json to convert the "
@@ -121,20 +120,21 @@ def test_convert_bad_values_stop_before_writing(
 
 @pytest.mark.parametrize("n", [0, -1])
 def test_convert_max_episodes_must_be_positive(traj_file, tmp_path, n):
-    from datasets_scripts.convert_maniskill import main
-
-    msg = _cli_error(main, [str(traj_file), "--root", str(tmp_path / "ds"), "--max_episodes", str(n)])
-    assert msg == (
-        f"error: max_episodes must be >= 1, got {n}: pass a positive --max_episodes, or leave it out to "
-        "convert every episode."
+    msg = _cli_error(convert_main, [f"--traj_path={traj_file}", f"--dataset.root={tmp_path / 'ds'}",
+                                    f"--n_episodes={n}"])
+    assert msg == f"error: --n_episodes must be >= 1 (or null: all), got {n}"
+    with pytest.raises(ConversionError) as err:  # the library says it too, for callers in Python
+        convert_maniskill(traj_file, tmp_path / "ds", max_episodes=n, progress=False)
+    assert str(err.value) == (
+        f"max_episodes must be >= 1, got {n}: pass a positive --n_episodes, or leave it out to convert every "
+        "episode."
     )
     _nothing_left(tmp_path, "ds")
 
 
 def test_convert_writing_no_episode_stops_with_the_fix(traj_file, tmp_path):
-    from datasets_scripts.convert_maniskill import main
-
-    msg = _cli_error(main, [str(traj_file), "--root", str(tmp_path / "ds"), "--only_successful"])
+    msg = _cli_error(convert_main, [f"--traj_path={traj_file}", f"--dataset.root={tmp_path / 'ds'}",
+                                    "--only_successful=true"])
     assert msg == (
         f"error: No episode of {traj_file} to convert: none of its 3 episodes is successful at the end "
         "(only_successful=True); drop --only_successful, or record more or better demos."
@@ -174,12 +174,11 @@ class _DivergingExpert:
 
 
 def test_collect_non_finite_episode_stops_naming_index_and_seed(tmp_path, monkeypatch):
-    from datasets_scripts.collect_demos import main
     from lerobot_flowmpc.datasets import collect as collect_mod
 
     monkeypatch.setattr(collect_mod, "make_expert", lambda kind, cfg, path=None: _DivergingExpert(cfg))
-    msg = _cli_error(main, ["--root", str(tmp_path / "ds"), "--obs_mode", "state", "--episode_length", "4",
-                            "--episodes", "3", "--seed", "7"])
+    msg = _cli_error(collect_main, [f"--dataset.root={tmp_path / 'ds'}", "--env.obs_mode=state",
+                                    "--env.episode_length=4", "--n_episodes=3", "--seed=7"])
     assert msg == (
         "error: collected episode 1 (seed 8) has non-finite values (NaN/inf) in action at step 2; nothing "
         "was written: the expert or the simulation diverged, check the expert (--expert_path) and the env "
@@ -189,14 +188,12 @@ def test_collect_non_finite_episode_stops_naming_index_and_seed(tmp_path, monkey
 
 
 def test_collect_no_episode_to_write_is_one_line(tmp_path):
-    from datasets_scripts.collect_demos import main
-
-    msg = _cli_error(main, ["--root", str(tmp_path / "ds"), "--obs_mode", "state", "--episodes", "0"])
-    assert msg == "error: num_episodes must be >= 1, got 0: pass --episodes=N with N >= 1."
-    msg = _cli_error(main, ["--root", str(tmp_path / "ds"), "--obs_mode", "state", "--episodes", "3",
-                            "--max_attempts", "2"])
+    root = f"--dataset.root={tmp_path / 'ds'}"
+    msg = _cli_error(collect_main, [root, "--env.obs_mode=state", "--n_episodes=0"])
+    assert msg == "error: --n_episodes must be >= 1, got 0"
+    msg = _cli_error(collect_main, [root, "--env.obs_mode=state", "--n_episodes=3", "--max_attempts=2"])
     assert msg == (
-        "error: max_attempts (2) must be >= num_episodes (3): raise --max_attempts or lower --episodes."
+        "error: max_attempts (2) must be >= num_episodes (3): raise --max_attempts or lower --n_episodes."
     )
     assert list(tmp_path.iterdir()) == []
 
@@ -438,8 +435,8 @@ def test_resume_without_an_earlier_checkpoint_says_so(online_run, tmp_path):
 def test_a_missing_dataset_root_is_named(online_run, tmp_path):
     from lerobot_flowmpc.online.train_online import train_online
 
-    hint = ("pass the folder of a LeRobotDataset (written by datasets_scripts/collect_demos.py or "
-            "convert_maniskill.py), or leave --dataset.root out to download --dataset.repo_id from the Hub")
+    hint = ("pass the folder of a LeRobotDataset (written by flowmpc-collect or flowmpc-convert), or leave "
+            "--dataset.root out to download --dataset.repo_id from the Hub")
     out = tmp_path / "run"
     for root, problem in ((tmp_path / "nope", "does not exist"),
                           (tmp_path, "holds no LeRobotDataset (no meta/info.json)")):

@@ -101,9 +101,9 @@ def test_wrong_slice_length_and_missing_reward_are_clear_errors(fm_dirs):
         policy.forward(make_batch(1, with_camera=False))
     batch = make_batch(2, with_camera=False)
     del batch["next.reward"]
-    with pytest.raises(ValueError, match="collect_demos.py"):
+    with pytest.raises(ValueError, match="flowmpc-collect"):
         policy.forward(batch)
-    with pytest.raises(ValueError, match="collect_demos.py"):
+    with pytest.raises(ValueError, match="flowmpc-collect"):
         check_dataset_features({STATE: {}, ACT: {}})
 
 

@@ -184,7 +184,7 @@ def collect_demos(
     if not 0.0 <= action_noise <= 1.0:
         raise ValueError(f"action_noise must be in [0, 1] (std in action units), got {action_noise}.")
     if num_episodes < 1:
-        raise ValueError(f"num_episodes must be >= 1, got {num_episodes!r}: pass --episodes=N with N >= 1.")
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes!r}: pass --n_episodes=N with N >= 1.")
     if success_criterion not in SUCCESS_CRITERIA:
         raise ValueError(
             f"success_criterion must be one of {list(SUCCESS_CRITERIA)}, got {success_criterion!r}."
@@ -197,7 +197,7 @@ def collect_demos(
     if max_attempts < num_episodes:
         raise ValueError(
             f"max_attempts ({max_attempts}) must be >= num_episodes ({num_episodes}): raise --max_attempts "
-            "or lower --episodes."
+            "or lower --n_episodes."
         )
     root = Path(root)
     if root.exists():

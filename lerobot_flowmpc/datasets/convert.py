@@ -394,7 +394,7 @@ def convert_maniskill(
     h5_path, root = Path(h5_path), Path(root)
     if max_episodes is not None and max_episodes < 1:
         raise ConversionError(
-            f"max_episodes must be >= 1, got {max_episodes!r}: pass a positive --max_episodes, or leave it "
+            f"max_episodes must be >= 1, got {max_episodes!r}: pass a positive --n_episodes, or leave it "
             "out to convert every episode."
         )
     if root.exists():

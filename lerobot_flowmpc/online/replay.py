@@ -185,7 +185,7 @@ def replay_from_dataset(dataset, keys: list[str]) -> ReplayBuffer:
     if missing:
         raise ValueError(
             f"dataset {dataset.repo_id} lacks features {missing} the policy trains on: record it with "
-            "datasets_scripts/collect_demos.py (it writes next.reward, next.done and next.success)"
+            "flowmpc-collect (it writes next.reward, next.done and next.success)"
         )
     video_keys = [k for k in keys if k in dataset.meta.video_keys or k in dataset.meta.image_keys]
     plain = [k for k in keys if k not in video_keys]

@@ -71,8 +71,8 @@ def check_dataset_root(root: str | Path | None) -> None:
     otherwise try the Hub and fail with a connection error that names no folder)."""
     if root is None:
         return
-    hint = ("pass the folder of a LeRobotDataset (written by datasets_scripts/collect_demos.py or "
-            "convert_maniskill.py), or leave --dataset.root out to download --dataset.repo_id from the Hub")
+    hint = ("pass the folder of a LeRobotDataset (written by flowmpc-collect or flowmpc-convert), or leave "
+            "--dataset.root out to download --dataset.repo_id from the Hub")
     if not Path(root).is_dir():
         raise SystemExit(f"--dataset.root={root} does not exist: {hint}")
     if not (Path(root) / "meta" / "info.json").is_file():

@@ -27,7 +27,7 @@ from .planner import plan, plan_length, rank_proposals
 from .world_model import LatentWorldModel, StateWorldModel, WorldModelLossWeights
 
 COLLECT_HINT = (
-    "record them with datasets_scripts/collect_demos.py (it writes next.reward, next.done and next.success)"
+    "record them with flowmpc-collect (it writes next.reward, next.done and next.success)"
 )
 
 
