@@ -101,6 +101,8 @@ def test_collect_state_scripted(tmp_path):
         )
     with pytest.raises(ValueError, match="privileged_state"):
         check_env_matches(ds.meta, dataclasses.replace(cfg, privileged_state=True))
+    with pytest.raises(ValueError, match=r"fps: dataset 20 vs env 10 \(--env.fps\)"):
+        check_env_matches(ds.meta, dataclasses.replace(cfg, fps=10))
 
 
 def test_collect_rgb_images_exact(tmp_path):
@@ -280,13 +282,17 @@ def test_collect_cli_config_path_gives_the_same_config_as_flags(tmp_path):
         (["--expert=human"], "--expert must be one of ['scripted', 'sac'], got 'human'"),
     ],
 )
-def test_collect_cli_bad_value_is_one_line(tmp_path, args, message):
+def test_collect_cli_bad_value_is_one_line(tmp_path, capsys, args, message):
     from lerobot_flowmpc.datasets.cli import collect_main
 
+    capsys.readouterr()
     with pytest.raises(SystemExit) as err:
         collect_main([f"--dataset.root={tmp_path / 'ds'}", *args])
     code = err.value.code
-    assert isinstance(code, str) and code.startswith("error: ") and message in code and "\n" not in code
+    # the env config's own checks print their line while draccus parses (compat.reports_errors), then exit 1
+    text = code if isinstance(code, str) else capsys.readouterr().err.rstrip("\n")
+    assert code == 1 or isinstance(code, str)
+    assert text.startswith("error: ") and message in text and "\n" not in text
     assert not (tmp_path / "ds").exists()
     with pytest.raises(SystemExit, match="^error: --dataset.root is required"):
         collect_main([])

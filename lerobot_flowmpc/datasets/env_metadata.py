@@ -14,7 +14,7 @@ from typing import Any
 
 ENV_META_FILE = "meta/maniskill_env.json"
 # Keys of the sidecar that must agree between a dataset and an env.
-MATCH_KEYS: tuple[str, ...] = ("env_id", "obs_mode", "control_mode", "reward_mode", "camera_size")
+MATCH_KEYS: tuple[str, ...] = ("env_id", "obs_mode", "control_mode", "reward_mode", "camera_size", "fps")
 
 
 def env_metadata(env_cfg: Any, source: str, **extra: Any) -> dict[str, Any]:
@@ -71,6 +71,8 @@ def check_env_matches(dataset_meta: Any, env_cfg: Any) -> None:
     flag = {"env_id": "task", "camera_size": "camera_height/--env.camera_width"}
     problems = []
     for key in MATCH_KEYS:
+        if key == "fps" and key not in recorded:  # sidecars written before fps was recorded
+            continue
         if recorded.get(key) != wanted[key]:
             problems.append(
                 f"{key}: dataset {recorded.get(key)!r} vs env {wanted[key]!r} (--env.{flag.get(key, key)})"
