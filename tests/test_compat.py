@@ -57,7 +57,7 @@ def test_installed_versions_are_supported():
         ("mani-skill", "3.0.0", "fatal"),
         ("mani-skill", "3.1.0", "fatal"),
         ("mani-skill", "not-a-version", "fatal"),
-        ("mani-skill", None, "fatal"),
+        ("mani-skill", None, None),  # optional: the policies and planner run without the simulator
     ],
 )
 def test_version_ranges(package, installed, expected):

@@ -4,7 +4,7 @@ What depends on how a release of these libraries is built inside (private functi
 module globals swapped while LeRobot writes, CLI parser state, the layout of saved policy configs) lives
 here, behind named functions, so that an upgrade that moves one of them fails here, by name:
 
-- `versions`: `SUPPORTED` (lerobot >=0.6.1,<0.7, datasets >=4.0,<5, mani-skill ==3.0.1), checked on
+- `versions`: `SUPPORTED` (lerobot >=0.6.1,<0.7, datasets >=4.0,<5, mani-skill ==3.0.1 if installed), checked on
   import (`check_versions`): outside a range `UnsupportedVersionError`, a newer patch release of the tested
   version `UntestedVersionWarning`, each one line naming the package, the versions and the pin.
 - `writer`: `episode_write_shortcuts()` swaps `lerobot.datasets.dataset_writer.embed_images` and
@@ -32,6 +32,7 @@ before any of them is loaded (`lerobot_flowmpc` imports this package first).
 from lerobot_flowmpc.compat.config_errors import already_reported, parse_failure, reports_errors
 from lerobot_flowmpc.compat.envs import (
     ROLLOUT_EPISODE_LENGTH_ATTR,
+    import_maniskill_tasks,
     maniskill_state_dict,
     rollout,
     set_rollout_episode_length,
@@ -79,6 +80,7 @@ __all__ = [
     "config_dict_features",
     "config_dict_normalization",
     "episode_write_shortcuts",
+    "import_maniskill_tasks",
     "installed_version",
     "maniskill_state_dict",
     "normalizer_stats",

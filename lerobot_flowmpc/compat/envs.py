@@ -1,5 +1,5 @@
 """Envs as LeRobot's evaluation loop and ManiSkill see them: `rollout` itself, the private attribute it
-reads an episode's length from, and ManiSkill's private state dict."""
+reads an episode's length from, ManiSkill's private state dict, and the (optional) ManiSkill import."""
 
 from __future__ import annotations
 
@@ -16,6 +16,18 @@ def rollout(*args: Any, **kwargs: Any) -> dict:
     from lerobot.scripts.lerobot_eval import rollout as lerobot_rollout
 
     return lerobot_rollout(*args, **kwargs)
+
+
+def import_maniskill_tasks() -> None:
+    """Import `mani_skill.envs` (registers its tasks with gymnasium); mani-skill is optional for the
+    policies and planner, so a missing install is one line naming the pin."""
+    from lerobot_flowmpc.compat.versions import SUPPORTED
+
+    try:
+        import mani_skill.envs  # noqa: F401
+    except ImportError as e:
+        pin = next(f"{s.package}{s.specifier}" for s in SUPPORTED if s.package == "mani-skill")
+        raise ImportError(f"the ManiSkill envs need mani-skill ({e}): pip install '{pin}'") from e
 
 
 def set_rollout_episode_length(env: Any, steps: int) -> None:

@@ -124,6 +124,8 @@ def shim_problems() -> list[str]:
     """One line per shim whose target the installed libraries no longer have where it is expected."""
     problems = []
     for shim, package, check in SHIM_CHECKS:
+        if installed_version(package) is None:  # an optional library that is not installed: nothing to shim
+            continue
         try:
             missing = check()
         except (ImportError, AttributeError) as err:

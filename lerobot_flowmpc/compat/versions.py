@@ -21,12 +21,13 @@ class SupportedVersion:
     package: str  # distribution name, as pip spells it
     specifier: str  # supported versions, e.g. ">=0.6.1,<0.7"
     tested: str  # the version the test suite passed with
+    required: bool = True  # False: only some features need it (checked when installed)
 
 
 SUPPORTED: tuple[SupportedVersion, ...] = (
     SupportedVersion("lerobot", ">=0.6.1,<0.7", "0.6.1"),
     SupportedVersion("datasets", ">=4.0,<5", "4.8.5"),
-    SupportedVersion("mani-skill", "==3.0.1", "3.0.1"),
+    SupportedVersion("mani-skill", "==3.0.1", "3.0.1", required=False),  # envs, experts, datasets only
 )
 
 
@@ -54,6 +55,8 @@ def version_problem(supported: SupportedVersion, installed: str | None) -> tuple
     """
     name, spec = supported.package, supported.specifier
     pin = f"pip install '{name}{spec}'"
+    if installed is None and not supported.required:
+        return None
     if installed is None:
         return True, f"{name} is not installed; lerobot_flowmpc needs {name}{spec}: {pin}"
     try:

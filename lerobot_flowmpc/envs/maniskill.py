@@ -106,7 +106,7 @@ def _is_vulkan_error(err: BaseException) -> bool:
 
 def make_maniskill_env(cfg: ManiSkillEnvConfig, num_envs: int = 1, sim_backend: str = "cpu") -> gym.Env:
     """The raw ManiSkill env (torch, batched) for `cfg`; sim_backend is "cpu" or "gpu"."""
-    import mani_skill.envs  # noqa: F401  (registers the ManiSkill tasks with gymnasium)
+    compat.import_maniskill_tasks()
 
     _check_assets(cfg.task)
     kwargs = maniskill_make_kwargs(cfg, num_envs=num_envs, sim_backend=sim_backend)

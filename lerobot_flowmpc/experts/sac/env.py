@@ -9,7 +9,10 @@ from torch import Tensor
 
 def _check_env_id(env_id: str) -> None:
     import gymnasium as gym
-    import mani_skill.envs  # noqa: F401  (registers the ManiSkill tasks)
+
+    from lerobot_flowmpc.compat import import_maniskill_tasks
+
+    import_maniskill_tasks()
 
     if env_id not in gym.registry:
         raise ValueError(
