@@ -23,6 +23,7 @@ from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD
 
 from ..checks import check_checkpoint_fits, check_dataset_stats, check_finite_batch, check_finite_loss
 from .configuration_flowmpc import FlowMPCConfig, fm_config_from_dict
+from .latent_cache import FM_LATENT, check_latent_cache
 from .planner import plan, plan_length, rank_proposals
 from .world_model import LatentWorldModel, StateWorldModel, WorldModelLossWeights
 
@@ -77,6 +78,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
         self.fm.requires_grad_(False)
         self.fm.eval()
         self.fm_config = fm_cfg
+        if not _from_checkpoint:  # a checkpoint's FM weights are loaded after __init__: from_pretrained checks
+            check_latent_cache(dataset_meta, self.fm, self.name)
         if fm_cfg.horizon < config.plan_length and config.effective_num_fm_samples > 0:
             raise ValueError(
                 f"FM chunks have horizon {fm_cfg.horizon} < the {config.plan_length} planned actions "
@@ -122,7 +125,9 @@ class FlowMPCPolicy(PreTrainedPolicy):
         """Load a FlowMPC checkpoint; the FM weights come from it, not from ``fm_policy_path``."""
         check_checkpoint_fits(pretrained_name_or_path, kwargs.get("config"))
         kwargs["_from_checkpoint"] = True
-        return super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
+        policy = super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
+        check_latent_cache(kwargs.get("dataset_meta"), policy.fm, policy.name)
+        return policy
 
     # ---- bookkeeping -------------------------------------------------------------------------
     def train(self, mode: bool = True):
@@ -169,11 +174,18 @@ class FlowMPCPolicy(PreTrainedPolicy):
         return self.fm.encode_observations(frames)  # (B, T, viz_dim)
 
     def model_states(self, batch: dict[str, Tensor]) -> Tensor:
-        """x = [s, z_viz] for every frame of a batch: observation.state (B, T, Ds) -> (B, T, Dx)."""
-        frames = {k: batch[k] for k in [OBS_STATE, *self.image_keys]}
+        """x = [s, z_viz] for every frame of a batch: observation.state (B, T, Ds) -> (B, T, Dx). z_viz is
+        the batch's cached observation.fm_latent (B, T, viz_dim) when it has one, else the encoded images."""
+        cached = self.viz_dim > 0 and FM_LATENT in batch
+        frames = {k: batch[k] for k in [OBS_STATE, *([FM_LATENT] if cached else self.image_keys)]}
         if frames[OBS_STATE].dim() == 2:
             frames = {k: v.unsqueeze(1) for k, v in frames.items()}  # (B, 1, ...)
-        z_viz = self.encode_viz(frames)
+        z_viz = frames[FM_LATENT] if cached else self.encode_viz(frames)  # (B, T, viz_dim) or None
+        if cached and z_viz.shape[-1] != self.viz_dim:
+            raise ValueError(
+                f"{FM_LATENT} has width {z_viz.shape[-1]}, the FM's viz_dim is {self.viz_dim}: re-create the "
+                "cache with python -m lerobot_flowmpc.datasets.latents and this FM checkpoint"
+            )
         state = frames[OBS_STATE]
         x = state if z_viz is None else torch.cat([state, z_viz.to(state.dtype)], -1)  # (B, T, Dx)
         return self.clip_states(x)
