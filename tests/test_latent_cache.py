@@ -3,6 +3,7 @@ the same model states and world-model loss as from images, and refused when anot
 
 import json
 import shutil
+from functools import partial
 
 import pytest
 import torch
@@ -144,3 +145,51 @@ def test_writer_cli(cached, tmp_path, capsys):
     ]:
         with pytest.raises(SystemExit, match=msg):
             main(argv)
+
+
+def test_online_replay_holds_the_latent_not_the_images(cached, tmp_path):
+    from types import SimpleNamespace
+
+    from lerobot_flowmpc.online.checkpoint import write_rollouts_dataset
+    from lerobot_flowmpc.online.collect import episodes_from_collection, replay_keys
+    from lerobot_flowmpc.online.replay import replay_from_dataset
+
+    src, fm_dir, no_img, _ = cached
+    policy = FlowMPCPolicy(small_cfg(fm_dir), dataset_meta=no_img.meta)
+    pre, _ = make_flowmpc_pre_post_processors(policy.config)
+    encode = partial(encode_frames, policy.fm, pre)
+    keys = replay_keys(policy.config, no_img.meta.features, latent=True)
+    assert keys == [OBS_STATE, FM_LATENT, ACTION, "next.reward", "next.done", "next.success"]
+    # Expert data: the cached column as stored, or the images encoded once (the same latent, see ATOL).
+    from_cache = replay_from_dataset(no_img, keys)
+    from_images = replay_from_dataset(src, keys, [CAM], encode)
+    assert from_cache.keys == from_images.keys == keys
+    assert torch.equal(torch.from_numpy(from_cache.column(FM_LATENT)), latents(no_img))
+    torch.testing.assert_close(torch.from_numpy(from_images.column(FM_LATENT)), latents(no_img), atol=ATOL, rtol=0)
+    batch = from_cache.sample(4, torch.Generator().manual_seed(0), [0, 1], [0], [0])
+    assert batch[FM_LATENT].shape == (4, 2, policy.viz_dim) and CAM not in batch  # (B, T+1, viz_dim)
+    policy.forward(pre(batch))
+    # Collected frames: encoded once from the frames as the replay would store them (uint8).
+    g = torch.Generator().manual_seed(0)
+    steps = 5
+    data = {
+        "observation": {OBS_STATE: torch.rand(2, steps + 1, D_S, generator=g),
+                        CAM: torch.rand(2, steps + 1, 3, 32, 32, generator=g)},  # (B, T+1, C, H, W)
+        ACTION: torch.rand(2, steps, 4, generator=g), "reward": torch.zeros(2, steps),
+        "done": torch.tensor([[False] * 4 + [True], [False] * 5]), "success": torch.zeros(2, steps, dtype=torch.bool),
+    }
+    eps = episodes_from_collection(data, keys, [CAM], encode)
+    assert [len(ep[ACTION]) for ep in eps] == [5, 5] and all(CAM not in ep for ep in eps)
+    stored = (data["observation"][CAM][0, :5] * 255).round() / 255  # the uint8 frames the replay used to keep
+    want = encode({OBS_STATE: data["observation"][OBS_STATE][0, :5], CAM: stored})
+    torch.testing.assert_close(torch.from_numpy(eps[0][FM_LATENT]), want, atol=ATOL, rtol=0)
+    # The online episodes written as a LeRobotDataset: a cached dataset FlowMPC accepts.
+    for ep in eps:
+        from_images.add_episode(ep)
+    cfg = SimpleNamespace(output_dir=tmp_path, dataset=SimpleNamespace(repo_id="local/x"),
+                          env=SimpleNamespace(task="PickCube-v1", task_description="pick"))
+    meta = json.loads((no_img.root / LATENT_META_FILE).read_text())
+    out = write_rollouts_dataset(cfg, from_images, src.meta, meta)
+    rollouts = LeRobotDataset("local/x_online", root=out)
+    assert rollouts.num_frames == 10 and CAM not in rollouts.meta.features
+    FlowMPCPolicy(small_cfg(fm_dir), dataset_meta=rollouts.meta)

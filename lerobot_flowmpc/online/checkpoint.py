@@ -29,6 +29,7 @@ from lerobot.utils.constants import (
 from lerobot_flowmpc.atomic import atomic_dir, atomic_symlink
 from lerobot_flowmpc.online.config import OnlineTrainConfig
 from lerobot_flowmpc.online.replay import IMAGE_PREFIX, ReplayBuffer
+from lerobot_flowmpc.policies.flowmpc.latent_cache import FM_LATENT, write_latent_metadata
 
 ONLINE_STATE = "online_state.json"
 GENERATOR_STATE = "online_generators.safetensors"
@@ -144,14 +145,20 @@ def load_online_checkpoint(ckpt: Path, optimizer, scheduler, generators: dict[st
     return counters, optimizer, scheduler, replay
 
 
-def write_rollouts_dataset(cfg: OnlineTrainConfig, replay: ReplayBuffer, ds_meta) -> Path | None:
-    """The online episodes of the replay as a LeRobotDataset at output_dir/online_rollouts (atomic)."""
+def write_rollouts_dataset(
+    cfg: OnlineTrainConfig, replay: ReplayBuffer, ds_meta, latent_meta: dict | None = None
+) -> Path | None:
+    """The online episodes of the replay as a LeRobotDataset at output_dir/online_rollouts (atomic); a
+    replay holding the FM latent gives a cached dataset (the latent, its ``latent_meta`` sidecar, no images)."""
     if replay.n_online_frames == 0:
         return None
     out = Path(cfg.output_dir) / "online_rollouts"
     features = {}
     for key in replay.keys:
-        ft = dict(ds_meta.features[key])
+        if key == FM_LATENT and key not in ds_meta.features:
+            ft = {"dtype": "float32", "shape": replay.column(key).shape[1:], "names": None}
+        else:
+            ft = dict(ds_meta.features[key])
         features[key] = {"dtype": ft["dtype"], "shape": tuple(ft["shape"]), "names": ft.get("names")}
     with atomic_dir(out, replace=True, create=False) as tmp:
         ds = LeRobotDataset.create(
@@ -170,4 +177,6 @@ def write_rollouts_dataset(cfg: OnlineTrainConfig, replay: ReplayBuffer, ds_meta
                 ds.add_frame(frame)
             ds.save_episode()
         ds.finalize()
+        if latent_meta is not None:
+            write_latent_metadata(tmp, latent_meta)
     return out

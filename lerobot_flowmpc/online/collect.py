@@ -7,12 +7,16 @@ import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.utils.constants import ACTION, DONE, OBS_PREFIX, REWARD, SUCCESS
 
-from lerobot_flowmpc.online.replay import IMAGE_PREFIX
+from lerobot_flowmpc.online.replay import IMAGE_PREFIX, latent_from_images
+from lerobot_flowmpc.policies.flowmpc.latent_cache import FM_LATENT
 
 
-def replay_keys(policy_cfg: PreTrainedConfig, ds_features: dict) -> list[str]:
-    """The policy's observation keys, the action, reward and done, and success when the dataset has it."""
+def replay_keys(policy_cfg: PreTrainedConfig, ds_features: dict, latent: bool = False) -> list[str]:
+    """The policy's observation keys (with ``latent``: the FM latent instead of the images), the action,
+    reward and done, and success when the dataset has it."""
     keys = [k for k in policy_cfg.input_features if k.startswith(OBS_PREFIX)]
+    if latent:
+        keys = [k for k in keys if not k.startswith(IMAGE_PREFIX)] + [FM_LATENT]
     keys += [ACTION, REWARD, DONE]
     if SUCCESS in ds_features:
         keys.append(SUCCESS)
@@ -33,8 +37,19 @@ class NoisyPostprocessor:
         return action
 
 
-def episodes_from_collection(data: dict, keys: list[str]) -> list[dict[str, np.ndarray]]:
-    """Split one ``rollout(return_observations=True)`` batch into per-env episodes in replay layout."""
+def episodes_from_collection(
+    data: dict, keys: list[str], image_keys: list[str] = (), encode=None
+) -> list[dict[str, np.ndarray]]:
+    """Split one ``rollout(return_observations=True)`` batch into per-env episodes in replay layout; an
+    ``observation.fm_latent`` key is the ``image_keys`` frames encoded once by ``encode`` (``latent_from_images``)."""
+    if FM_LATENT in keys:
+        with_images = [k for k in keys if k != FM_LATENT] + list(image_keys)
+        episodes = episodes_from_collection(data, with_images)
+        for ep in episodes:
+            ep[FM_LATENT] = latent_from_images(ep, list(image_keys), encode)  # (T, viz_dim)
+            for k in image_keys:
+                del ep[k]
+        return episodes
     done = data["done"]  # (B, T)
     obs = data["observation"]  # {key: (B, T+1, ...)}
     episodes = []

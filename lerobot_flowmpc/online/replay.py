@@ -5,7 +5,9 @@ Frames are stored flat, episode after episode. Sampling frame ``i`` with delta i
 rule of ``lerobot.datasets.dataset_reader._get_query_indices``; keys starting with ``observation.`` take
 the policy's observation deltas, ``action`` its action deltas and ``next.reward`` its reward deltas
 (``lerobot.datasets.factory.resolve_delta_timestamps``). Images are kept uint8 HWC and returned float
-CHW in [0, 1], as the dataset returns decoded frames.
+CHW in [0, 1], as the dataset returns decoded frames. A FlowMPC replay holds the frozen FM's latent
+``observation.fm_latent`` of each frame instead of its images (``encode_images``), so updates never
+re-encode: from a cached dataset's column, or encoded once when frames are added.
 """
 
 from __future__ import annotations
@@ -21,8 +23,27 @@ from tqdm import tqdm
 from lerobot.utils.constants import ACTION, OBS_PREFIX, REWARD
 
 from lerobot_flowmpc.atomic import atomic_file
+from lerobot_flowmpc.policies.flowmpc.latent_cache import FM_LATENT
 
 IMAGE_PREFIX = "observation.images."
+
+
+def image_floats(images: torch.Tensor) -> torch.Tensor:
+    """Stored uint8 frames (..., H, W, C) -> float (..., C, H, W) in [0, 1], as the dataset decodes them."""
+    return images.movedim(-1, -3).float() / 255.0
+
+
+def latent_from_images(frames: dict[str, np.ndarray], image_keys: list[str], encode, batch_size: int = 256):
+    """(N, viz_dim) float32 latent of N replay-layout frames (state, uint8 images); ``encode`` maps raw
+    frames {state (n, Ds), images (n, C, H, W) in [0, 1]} to (n, viz_dim) (``latent_cache.encode_frames``)."""
+    keys = [k for k in frames if k.startswith(OBS_PREFIX) and not k.startswith(IMAGE_PREFIX)] + list(image_keys)
+    n = len(frames[image_keys[0]])
+    out = []
+    for s in range(0, n, batch_size):
+        batch = {k: torch.from_numpy(np.ascontiguousarray(frames[k][s : s + batch_size])) for k in keys}
+        batch.update({k: image_floats(batch[k]) for k in image_keys})  # (n, C, H, W)
+        out.append(encode(batch).cpu().numpy())
+    return np.concatenate(out).astype(np.float32)
 
 
 class ReplayBuffer:
@@ -136,10 +157,18 @@ class ReplayBuffer:
                 out[f"{key}_is_pad"] = torch.from_numpy(pad)
             t = torch.from_numpy(np.ascontiguousarray(values))
             if key.startswith(IMAGE_PREFIX):
-                t = t.movedim(-1, -3).float() / 255.0  # (..., H, W, C) uint8 -> (..., C, H, W) in [0, 1]
+                t = image_floats(t)  # (..., H, W, C) uint8 -> (..., C, H, W) in [0, 1]
             out[key] = t
         out["index"] = torch.from_numpy(idx)
         return out
+
+    def encode_images(self, image_keys: list[str], encode, batch_size: int = 256) -> None:
+        """Replace the image columns by the latent of every frame (``latent_from_images``), encoded once."""
+        cols = {k: self.column(k) for k in self.keys}
+        cols[FM_LATENT] = latent_from_images(cols, image_keys, encode, batch_size)
+        self.keys = [k for k in self.keys if k not in image_keys and k != FM_LATENT] + [FM_LATENT]
+        self._cache = {k: cols[k] for k in self.keys}
+        self._chunks = {k: [v] for k, v in self._cache.items()}
 
     # ---- persistence ---------------------------------------------------------------------------
     def save(self, directory: Path) -> None:
@@ -179,8 +208,15 @@ class ReplayBuffer:
         return buf
 
 
-def replay_from_dataset(dataset, keys: list[str]) -> ReplayBuffer:
-    """Preload a ``LeRobotDataset``'s episodes (as expert data); video frames are decoded once."""
+def replay_from_dataset(dataset, keys: list[str], image_keys: list[str] = (), encode=None) -> ReplayBuffer:
+    """Preload a ``LeRobotDataset``'s episodes (as expert data); video frames are decoded once. A
+    ``observation.fm_latent`` key is the dataset's cached column, or else the ``image_keys`` frames encoded
+    once by ``encode`` (see ``latent_from_images``)."""
+    if FM_LATENT in keys and FM_LATENT not in dataset.meta.features:
+        buf = replay_from_dataset(dataset, [k for k in keys if k != FM_LATENT] + list(image_keys))
+        buf.encode_images(list(image_keys), encode)
+        buf.keys = list(keys)  # the same columns, in the order asked for
+        return buf
     missing = [k for k in keys if k not in dataset.meta.features]
     if missing:
         raise ValueError(

@@ -22,6 +22,7 @@ loop's steps.
 import logging
 import math
 import time
+from functools import partial
 from pathlib import Path
 
 import draccus
@@ -55,6 +56,7 @@ from lerobot_flowmpc.online.config import OnlineTrainConfig, check_config_path
 from lerobot_flowmpc.online.curve import SuccessCurve
 from lerobot_flowmpc.online.evaluation import evaluate_planner
 from lerobot_flowmpc.online.replay import replay_from_dataset
+from lerobot_flowmpc.policies.flowmpc.latent_cache import FM_LATENT, encode_frames, latent_metadata
 
 
 def _crossed(now: int, prev: int, freq: int) -> bool:
@@ -99,8 +101,11 @@ class OnlineTrainer:
         torch.set_num_threads(max(1, torch.get_num_threads()))
 
         self.dataset = self._load_dataset()
-        self.keys = replay_keys(cfg.policy, self.dataset.meta.features)
         self._build_policy()
+        # FlowMPC with a camera FM: the replay holds each frame's FM latent, encoded once, not its images.
+        self.image_keys = list(self.policy.config.image_features) if getattr(self.policy, "viz_dim", 0) else []
+        self.encode = partial(encode_frames, self.policy.fm, self.preprocessor) if self.image_keys else None
+        self.keys = replay_keys(self.policy.config, self.dataset.meta.features, latent=bool(self.image_keys))
         self._build_optimizer()
         self.generators = {
             "sample": torch.Generator().manual_seed(cfg.seed),
@@ -182,6 +187,8 @@ class OnlineTrainer:
         self.counters, self.optimizer, self.scheduler, self.replay = load_online_checkpoint(
             last_ckpt, self.optimizer, self.scheduler, self.generators
         )
+        if FM_LATENT in self.keys and FM_LATENT not in self.replay.keys:  # a replay saved with images
+            self.replay.encode_images(self.image_keys, self.encode)
         counters, replay = self.counters, self.replay
         print(
             f"Resumed from {last_ckpt.resolve()}: {counters['env_steps']} env steps, {counters['episodes']} "
@@ -192,7 +199,7 @@ class OnlineTrainer:
         )
 
     def _preload(self) -> None:
-        self.replay = replay_from_dataset(self.dataset, self.keys)
+        self.replay = replay_from_dataset(self.dataset, self.keys, self.image_keys, self.encode)
         self.output_dir.mkdir(parents=True, exist_ok=True)
         print(f"Replay preloaded with {len(self.replay)} expert frames ({self.replay.n_expert_episodes} "
               f"episodes) from {self.dataset.repo_id}", flush=True)
@@ -265,7 +272,7 @@ class OnlineTrainer:
         with torch.no_grad():
             data = rollout(self.vec_env, policy, self.env_pre, self.env_post, self.preprocessor,
                            self.noisy_post, seeds=seeds, return_observations=True)
-        new_eps = episodes_from_collection(data, self.keys)
+        new_eps = episodes_from_collection(data, self.keys, self.image_keys, self.encode)
         for ep in new_eps:
             self.replay.add_episode(ep)
         self.counters["env_steps"] += sum(len(ep[ACTION]) for ep in new_eps)
@@ -325,7 +332,10 @@ class OnlineTrainer:
         if not (self.output_dir / CHECKPOINTS_DIR / f"{self.counters['env_steps']:06d}").exists():
             self.save()
         if self.cfg.save_rollouts:
-            rollouts = write_rollouts_dataset(self.cfg, self.replay, self.dataset.meta)
+            latent_meta = None
+            if self.image_keys:  # the rollouts dataset is a cached one: the latent, no images
+                latent_meta = latent_metadata(self.policy.fm, self.policy.config.fm_policy_path)
+            rollouts = write_rollouts_dataset(self.cfg, self.replay, self.dataset.meta, latent_meta)
             if rollouts is not None:
                 tqdm.write(f"online rollouts written as a LeRobotDataset to {rollouts}")
 
