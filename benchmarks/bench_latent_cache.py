@@ -30,8 +30,9 @@ from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_
 STATE_DIM = 7
 
 
-def updates_per_s(dataset, fm_dir: Path, args) -> float:
-    """World-model updates/s on ``dataset`` (first ``args.warmup`` updates not timed)."""
+def updates_per_s(dataset, fm_dir: Path, args) -> tuple[float, float, float]:
+    """World-model updates/s on ``dataset``, and the ms per update spent loading the batch and in the update
+    (preprocessor, forward, backward, step); the first ``args.warmup`` updates are not timed."""
     torch.manual_seed(0)
     cfg = FlowMPCConfig(fm_policy_path=str(fm_dir), device=args.device, world_model=args.world_model,
                         horizon=args.horizon, hidden_dim=256, push_to_hub=False)
@@ -41,22 +42,26 @@ def updates_per_s(dataset, fm_dir: Path, args) -> float:
     loader = torch.utils.data.DataLoader(ds, batch_size=args.batch_size, shuffle=True, drop_last=True,
                                          num_workers=args.num_workers, generator=torch.Generator().manual_seed(0))
     opt = torch.optim.Adam(policy.get_optim_params(), lr=3e-4)
-    done, t0, it = 0, None, iter(loader)
+    done, t0, it, load_s, step_s = 0, None, iter(loader), 0.0, 0.0
     while done < args.warmup + args.updates:
+        t_load = time.perf_counter()
         try:
             batch = next(it)
         except StopIteration:
             it = iter(loader)
             continue
+        t_step = time.perf_counter()
         loss, _ = policy.forward(pre(batch))
         opt.zero_grad()
         loss.backward()
         opt.step()
         policy.update()
         done += 1
+        if done > args.warmup:
+            load_s, step_s = load_s + t_step - t_load, step_s + time.perf_counter() - t_step
         if done == args.warmup:
             t0 = time.perf_counter()
-    return args.updates / (time.perf_counter() - t0)
+    return args.updates / (time.perf_counter() - t0), 1e3 * load_s / args.updates, 1e3 * step_s / args.updates
 
 
 def main() -> None:
@@ -87,10 +92,10 @@ def main() -> None:
     print(f"\n{src.num_frames} frames of {IMG}x{IMG} RGB, FM encoder {args.vision_backbone}, world model "
           f"{args.world_model} H={args.horizon}, batch {args.batch_size}, {args.updates} timed updates, "
           f"device {args.device}, torch threads {torch.get_num_threads()}; caching took {cache_s:.1f} s\n")
-    print(f"| {'training data':<30} | {'updates/s':>9} | {'speed-up':>8} |")
-    print(f"|{'-' * 32}|{'-' * 11}|{'-' * 10}|")
-    for name, ups in rows:
-        print(f"| {name:<30} | {ups:>9.2f} | {ups / rows[0][1]:>7.2f}x |")
+    print(f"| {'training data':<30} | {'updates/s':>9} | {'speed-up':>8} | {'load ms':>7} | {'update ms':>9} |")
+    print(f"|{'-' * 32}|{'-' * 11}|{'-' * 10}|{'-' * 9}|{'-' * 11}|")
+    for name, (ups, load_ms, step_ms) in rows:
+        print(f"| {name:<30} | {ups:>9.2f} | {ups / rows[0][1][0]:>7.2f}x | {load_ms:>7.1f} | {step_ms:>9.1f} |")
 
 
 if __name__ == "__main__":
