@@ -8,23 +8,41 @@ from pathlib import Path
 
 
 def check_new_output_dir(path: str | Path, flag: str = "--output_dir") -> Path:
-    """`path` as a Path, after checking that it is new (or an empty folder) and that it can be created and
-    written; else `SystemExit` with one line. Creates nothing."""
+    """`path` as a Path, after checking that it is new (or an empty folder) and that it can be made and
+    renamed onto (results are written next to it first: `atomic.atomic_dir`); else `SystemExit` with one
+    line. Creates nothing."""
     path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise SystemExit(f"{flag}={path} is a file, not a folder: pass a new folder")
     if path.is_dir() and any(path.iterdir()):
         raise SystemExit(f"{flag}={path} exists and is not empty: pass a new {flag}")
-    # Results are written next to `path` and renamed onto it (`atomic.atomic_dir`): its parent must be
-    # writable, or the first ancestor that exists when the parents are still to be made.
+    _check_can_make(path, flag)
+    return path
+
+
+def check_writable_dir(path: str | Path, flag: str = "--output_dir") -> Path:
+    """`path` as a Path, after checking that files can be made in it (an existing folder) or that it can be
+    made; else `SystemExit` with one line. Creates nothing."""
+    path = Path(path)
+    if path.is_dir():
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise SystemExit(f"{flag}={path}: cannot write in it (permission denied): pass a writable {flag}")
+        return path
+    _check_can_make(path, flag)
+    return path
+
+
+def _check_can_make(path: Path, flag: str) -> None:
+    """`SystemExit` unless `path` (not a file) can be made: its first existing ancestor is a writable folder."""
+    if path.exists() and not path.is_dir():
+        raise SystemExit(f"{flag}={path} is a file, not a folder: pass a new folder")
     ancestor = path.absolute().parent
     while not ancestor.exists():
         ancestor = ancestor.parent
     if not ancestor.is_dir():
         raise SystemExit(f"{flag}={path}: {ancestor} is a file, not a folder: pass another {flag}")
     if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise SystemExit(f"{flag}={path}: cannot write in {ancestor} (permission denied): pass a writable {flag}")
-    return path
+        raise SystemExit(
+            f"{flag}={path}: cannot write in {ancestor} (permission denied): pass a writable {flag}"
+        )
 
 
 def hub_id_like(name: str | Path) -> bool:

@@ -19,7 +19,7 @@ from lerobot_flowmpc import FlowMPCConfig
 from lerobot_flowmpc.compat import reports_errors
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.envs.matching import policy_env_mismatch
-from lerobot_flowmpc.paths import check_new_output_dir, missing_path_message
+from lerobot_flowmpc.paths import check_new_output_dir, check_writable_dir, missing_path_message
 from lerobot_flowmpc.policies.checks import (
     NonFiniteTrainingError,
     check_checkpoint_fits,
@@ -195,6 +195,8 @@ def test_output_folders_are_checked_before_the_work(tmp_path, monkeypatch):
         f"--output_dir={tmp_path / 'new'}: cannot write in {tmp_path} (permission denied): pass a writable "
         "--output_dir"
     )
+    with pytest.raises(SystemExit, match=r"full: cannot write in it \(permission denied\)"):
+        check_writable_dir(tmp_path / "full")  # an online run's existing folder
     assert (tmp_path / "full" / "x").read_text() == "kept"
 
 

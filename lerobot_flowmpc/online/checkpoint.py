@@ -29,6 +29,7 @@ from lerobot.utils.constants import (
 from lerobot_flowmpc.atomic import atomic_dir, atomic_symlink
 from lerobot_flowmpc.online.config import OnlineTrainConfig
 from lerobot_flowmpc.online.replay import IMAGE_PREFIX, ReplayBuffer
+from lerobot_flowmpc.paths import check_writable_dir
 from lerobot_flowmpc.policies.flowmpc.latent_cache import FM_LATENT, write_latent_metadata
 
 ONLINE_STATE = "online_state.json"
@@ -98,6 +99,7 @@ def prepare_run_dir(cfg: OnlineTrainConfig) -> Path:
         cfg.policy.pretrained_path = last_ckpt / PRETRAINED_MODEL_DIR
     elif last_ckpt.exists():
         raise SystemExit(f"{output_dir} already holds checkpoints: pass --resume=true or a new --output_dir")
+    check_writable_dir(output_dir)  # before the dataset, the policy and the envs are loaded
     return last_ckpt
 
 
