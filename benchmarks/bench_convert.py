@@ -11,10 +11,10 @@ Wall time (process start to exit, imports included) gives frames/s; `os.wait4` g
 and peak RSS.
 
 What each writes (compare like with like):
-- ours h264: `flowmpc-convert` (`datasets_scripts/convert_maniskill.py`) defaults: H.264 (x264 "ultrafast", CRF 26) streamed to
-  an encoder process per camera; writes state, action, next.reward, next.done, next.success, full LeRobot stats
-  (quantiles over every frame), env metadata. The codec closest in speed to ManiSkill's mp4v among those
-  LeRobot accepts (mp4v / MPEG-4 part 2 is not one of them).
+- ours h264: `flowmpc-convert` (`datasets_scripts/convert_maniskill.py`) defaults: H.264 (x264 "ultrafast",
+  CRF 26) streamed to an encoder process per camera; writes state, action, next.reward, next.done,
+  next.success, full LeRobot stats (quantiles over every frame), env metadata. The codec closest in speed to
+  ManiSkill's mp4v among those LeRobot accepts (mp4v / MPEG-4 part 2 is not one of them).
 - ours av1: the same with `--dataset.writer.vcodec=libsvtav1` (LeRobot's default codec, preset 12, CRF 30).
 - ours image: the same with `--dataset.video=false` (PNG frames embedded in the parquet files, lossless).
 - before (with `--before DIR`): the converter of another checkout with its own defaults.
@@ -79,7 +79,8 @@ def record(path: Path, episodes: int, camera: int, steps: int) -> Path:
 
 
 def first_k(src: Path, k: int, dst: Path) -> Path:
-    """Copy of trajectory file `src` holding its first k episodes (recorded ones repeated when k is larger)."""
+    """Copy of trajectory file `src` holding its first k episodes (recorded ones repeated when k is
+    larger)."""
     import h5py
 
     meta = json.loads(src.with_suffix(".json").read_text())
@@ -112,7 +113,8 @@ def converters(
 ) -> dict[str, list[str]]:
     """Command line of each converter ("{out}" = output folder); `before`: another checkout of this repo;
     `only`: names to keep (maniskill, the reference, and before are always kept)."""
-    ours = [sys.executable, "datasets_scripts/convert_maniskill.py", f"--traj_path={h5}", "--dataset.root={out}"]
+    ours = [sys.executable, "datasets_scripts/convert_maniskill.py", f"--traj_path={h5}",
+            "--dataset.root={out}"]
     # `before` takes the flags of this checkout (flowmpc-convert's, not the older argparse ones).
     old = {} if before is None else {"before": [sys.executable, str(before / ours[1])] + ours[2:]}
     cmds = old | {

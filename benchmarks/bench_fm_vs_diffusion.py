@@ -17,9 +17,11 @@ Settings aligned on diffusion (everything else is LeRobot's default: DDPM, 100 t
 ``drop_n_last_frames`` = 0 (as FM: both sample every frame), and MIN_MAX normalisation of
 ``observation.environment_state`` (diffusion's default mapping has no ENV entry, so it would stay raw).
 
-    python benchmarks/bench_fm_vs_diffusion.py --collect_episodes=60 --output_dir=outputs/bench_fm_vs_diffusion
+    python benchmarks/bench_fm_vs_diffusion.py --collect_episodes=60 \\
+        --output_dir=outputs/bench_fm_vs_diffusion
     python benchmarks/bench_fm_vs_diffusion.py --dataset.repo_id=local/pickcube_priv \\
-        --dataset.root=outputs/datasets/pickcube_priv --fm_checkpoint=outputs/fm/checkpoints/last/pretrained_model \\
+        --dataset.root=outputs/datasets/pickcube_priv \\
+        --fm_checkpoint=outputs/fm/checkpoints/last/pretrained_model \\
         --output_dir=outputs/bench_fm_vs_diffusion
 
 About 15-25 min of training per policy and a few minutes of evaluation per policy on a 2-core CPU.
@@ -39,8 +41,8 @@ from pathlib import Path
 CKPT = Path("checkpoints") / "last" / "pretrained_model"
 ENV_STATE = "observation.environment_state"
 # Fields of a reused FM checkpoint's config.json that must equal this run's settings.
-FM_CHECKED = ("horizon", "n_obs_steps", "n_action_steps", "down_dims", "time_embed_dim", "num_inference_steps",
-              "optimizer_lr", "scheduler_warmup_steps")
+FM_CHECKED = ("horizon", "n_obs_steps", "n_action_steps", "down_dims", "time_embed_dim",
+              "num_inference_steps", "optimizer_lr", "scheduler_warmup_steps")
 
 
 def _cpu_seconds() -> float:
@@ -78,8 +80,8 @@ def policy_args(kind: str, a: argparse.Namespace) -> list[str]:
                          f"--policy.num_inference_steps={a.fm_inference_steps}"]
     if kind == "diffusion":
         norm = '{"VISUAL":"MEAN_STD","STATE":"MIN_MAX","ENV":"MIN_MAX","ACTION":"MIN_MAX"}'
-        return shared + [f"--policy.diffusion_step_embed_dim={a.time_embed_dim}", "--policy.drop_n_last_frames=0",
-                         f"--policy.normalization_mapping={norm}"]
+        return shared + [f"--policy.diffusion_step_embed_dim={a.time_embed_dim}",
+                         "--policy.drop_n_last_frames=0", f"--policy.normalization_mapping={norm}"]
     raise ValueError(f"unknown policy kind {kind!r}: use flow_matching or diffusion")
 
 
@@ -93,7 +95,8 @@ def train_cmd(kind: str, a: argparse.Namespace, out: Path) -> list[str]:
 
 
 def eval_cmd(ckpt: Path, label: str, a: argparse.Namespace, out: Path) -> list[str]:
-    """``flowmpc-eval`` of one checkpoint; the env carries environment_state (diffusion needs it, FM ignores it)."""
+    """``flowmpc-eval`` of one checkpoint; the env carries environment_state (diffusion needs it, FM
+    ignores it)."""
     return [sys.executable, "-m", "lerobot_flowmpc.eval.cli", "--env.type=maniskill", "--env.obs_mode=state",
             f"--env.episode_length={a.episode_length}", "--env.sim_backend=cpu", "--env.render=false",
             "--env.privileged_state=true", f"--policy.path={ckpt}", f"--label={label}",
@@ -102,11 +105,12 @@ def eval_cmd(ckpt: Path, label: str, a: argparse.Namespace, out: Path) -> list[s
 
 
 def collect_cmd(a: argparse.Namespace) -> list[str]:
-    """Scripted-expert episodes with ``observation.state`` + ``observation.environment_state`` into ``a.root``."""
+    """Scripted-expert episodes with ``observation.state`` + ``observation.environment_state`` into
+    ``a.root``."""
     script = Path(__file__).resolve().parents[1] / "datasets_scripts" / "collect_demos.py"
     return [sys.executable, str(script), f"--n_episodes={a.collect_episodes}", "--env.obs_mode=state",
-            "--env.privileged_state=true", f"--env.episode_length={a.episode_length}", f"--seed={a.collect_seed}",
-            f"--dataset.root={a.root}", f"--dataset.repo_id={a.repo_id}"]
+            "--env.privileged_state=true", f"--env.episode_length={a.episode_length}",
+            f"--seed={a.collect_seed}", f"--dataset.root={a.root}", f"--dataset.repo_id={a.repo_id}"]
 
 
 def dataset_features(root: Path) -> dict:
@@ -123,15 +127,16 @@ def check_dataset(features: dict) -> None:
     if "observation.state" not in features:
         raise SystemExit("dataset has no observation.state: record it with obs_mode=state")
     if ENV_STATE not in features and not any(k.startswith("observation.images.") for k in features):
-        raise SystemExit(f"dataset has no {ENV_STATE} (LeRobot's diffusion needs it or an image): record it with "
-                         "privileged_state=True, e.g. --collect_episodes=60")
+        raise SystemExit(f"dataset has no {ENV_STATE} (LeRobot's diffusion needs it or an image): "
+                         "record it with privileged_state=True, e.g. --collect_episodes=60")
 
 
 def fm_mismatches(config: dict, a: argparse.Namespace) -> list[str]:
     """Settings of a reused FM checkpoint's ``config.json`` that differ from this run's (empty: all agree)."""
     want = {"horizon": a.horizon, "n_obs_steps": a.n_obs_steps, "n_action_steps": a.n_action_steps,
             "down_dims": list(a.down_dims), "time_embed_dim": a.time_embed_dim,
-            "num_inference_steps": a.fm_inference_steps, "optimizer_lr": a.lr, "scheduler_warmup_steps": a.warmup}
+            "num_inference_steps": a.fm_inference_steps, "optimizer_lr": a.lr,
+            "scheduler_warmup_steps": a.warmup}
     bad = [f"{k}={config.get(k)!r} (this run: {want[k]!r})" for k in FM_CHECKED
            if (list(config[k]) if isinstance(config.get(k), list | tuple) else config.get(k)) != want[k]]
     if config.get("type") != "flow_matching":
@@ -140,9 +145,11 @@ def fm_mismatches(config: dict, a: argparse.Namespace) -> list[str]:
 
 
 def fm_train_mismatches(train_config: dict, a: argparse.Namespace) -> list[str]:
-    """Training settings (steps, batch, seed) of a reused FM checkpoint's ``train_config.json`` that differ."""
+    """Training settings (steps, batch, seed) of a reused FM checkpoint's ``train_config.json`` that
+    differ."""
     want = {"steps": a.steps, "batch_size": a.batch_size, "seed": a.seed}
-    return [f"{k}={train_config.get(k)!r} (this run: {v!r})" for k, v in want.items() if train_config.get(k) != v]
+    return [f"{k}={train_config.get(k)!r} (this run: {v!r})" for k, v in want.items()
+            if train_config.get(k) != v]
 
 
 def _cell(r: dict) -> str:
@@ -151,13 +158,14 @@ def _cell(r: dict) -> str:
 
 def table(rows: list[dict]) -> str:
     """Markdown table of the benchmark rows."""
-    lines = ["| policy | episodes | anytime success [95% CI] | end success [95% CI] | train wall / CPU | eval wall / CPU |",
+    lines = ["| policy | episodes | anytime success [95% CI] | end success [95% CI] | train wall / CPU | "
+             "eval wall / CPU |",
              "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
         train = ("reused checkpoint" if r["train_s"] is None
                  else f"{r['train_s'] / 60:.1f} min / {r['train_cpu_s'] / 60:.1f} CPU-min")
-        lines.append(f"| {r['label']} | {r['n_episodes']} | {_cell(r['anytime'])} | {_cell(r['end'])} | {train} | "
-                     f"{r['eval_s'] / 60:.1f} min / {r['eval_cpu_s'] / 60:.1f} CPU-min |")
+        lines.append(f"| {r['label']} | {r['n_episodes']} | {_cell(r['anytime'])} | {_cell(r['end'])} | "
+                     f"{train} | {r['eval_s'] / 60:.1f} min / {r['eval_cpu_s'] / 60:.1f} CPU-min |")
     return "\n".join(lines)
 
 
@@ -166,13 +174,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output_dir", type=Path, required=True, help="new (or empty) folder for all outputs")
     p.add_argument("--dataset.repo_id", dest="repo_id", default="local/pickcube_state_priv")
     p.add_argument("--dataset.root", dest="root", type=Path, default=None,
-                   help="dataset with observation.state + observation.environment_state (see --collect_episodes)")
+                   help="dataset with observation.state + observation.environment_state "
+                        "(see --collect_episodes)")
     p.add_argument("--collect_episodes", type=int, default=0,
                    help="record this many scripted-expert episodes into <output_dir>/data first")
     p.add_argument("--collect_seed", type=int, default=0, help="first env seed of the recorded episodes")
     p.add_argument("--fm_checkpoint", type=Path, default=None,
                    help="reuse this trained FM pretrained_model folder instead of training FM")
-    p.add_argument("--skip", choices=("fm", "diffusion"), action="append", default=[], help="leave a policy out")
+    p.add_argument("--skip", choices=("fm", "diffusion"), action="append", default=[],
+                   help="leave a policy out")
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--batch_size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3)
@@ -203,11 +213,13 @@ def validate(a: argparse.Namespace) -> None:
     if a.n_action_steps > a.horizon:
         raise SystemExit(f"--n_action_steps={a.n_action_steps} exceeds --horizon={a.horizon}")
     if a.horizon % 2 ** len(a.down_dims):
-        raise SystemExit(f"--horizon={a.horizon} must be a multiple of 2**len(down_dims)={2 ** len(a.down_dims)}")
+        raise SystemExit(f"--horizon={a.horizon} must be a multiple of "
+                         f"2**len(down_dims)={2 ** len(a.down_dims)}")
     if a.collect_episodes < 0:
         raise SystemExit(f"--collect_episodes must be >= 0, got {a.collect_episodes}")
     if a.collect_episodes and a.root is not None:
-        raise SystemExit("pass either --dataset.root (existing dataset) or --collect_episodes (record one), not both")
+        raise SystemExit("pass either --dataset.root (existing dataset) or --collect_episodes (record one), "
+                         "not both")
     if not a.collect_episodes and a.root is None:
         raise SystemExit("no dataset: pass --dataset.root=<dataset> or --collect_episodes=N")
     if set(a.skip) == {"fm", "diffusion"}:
@@ -215,7 +227,8 @@ def validate(a: argparse.Namespace) -> None:
     if a.fm_checkpoint is not None and "fm" in a.skip:
         raise SystemExit("--fm_checkpoint and --skip=fm contradict each other")
     if a.fm_checkpoint is not None and not (a.fm_checkpoint / "config.json").is_file():
-        raise SystemExit(f"--fm_checkpoint {a.fm_checkpoint} has no config.json: pass a pretrained_model folder")
+        raise SystemExit(f"--fm_checkpoint {a.fm_checkpoint} has no config.json: "
+                         "pass a pretrained_model folder")
     if a.output_dir.exists() and any(a.output_dir.iterdir()):
         raise SystemExit(f"output folder {a.output_dir} exists and is not empty: pass a new --output_dir")
 
@@ -254,12 +267,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
         eval_s, eval_cpu = _run(eval_cmd(ckpt, label, a, eval_dir), logs / f"{kind}_eval.log")
         res = json.loads((eval_dir / "results.json").read_text())["results"][label]
         rows.append({"label": label, "checkpoint": str(ckpt), "n_episodes": res["n_episodes"],
-                     "anytime": res["anytime"], "end": res["end"], "train_s": train_s, "train_cpu_s": train_cpu,
-                     "eval_s": eval_s, "eval_cpu_s": eval_cpu})
+                     "anytime": res["anytime"], "end": res["end"], "train_s": train_s,
+                     "train_cpu_s": train_cpu, "eval_s": eval_s, "eval_cpu_s": eval_cpu})
     md = table(rows)
     (a.output_dir / "results.md").write_text(md + "\n")
     (a.output_dir / "summary.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(a).items()},
-                                                           "cpu_count": os.cpu_count(), "rows": rows}, indent=2))
+                                                           "cpu_count": os.cpu_count(), "rows": rows},
+                                                          indent=2))
     print("\n" + md)
     return rows
 

@@ -38,9 +38,11 @@ def updates_per_s(dataset, fm_dir: Path, args) -> tuple[float, float, float]:
                         horizon=args.horizon, hidden_dim=256, push_to_hub=False)
     policy = FlowMPCPolicy(cfg, dataset_meta=dataset.meta).to(args.device).train()
     pre, _ = make_flowmpc_pre_post_processors(cfg)
-    ds = LeRobotDataset(dataset.repo_id, root=dataset.root, delta_timestamps=resolve_delta_timestamps(cfg, dataset.meta))
+    ds = LeRobotDataset(dataset.repo_id, root=dataset.root,
+                        delta_timestamps=resolve_delta_timestamps(cfg, dataset.meta))
     loader = torch.utils.data.DataLoader(ds, batch_size=args.batch_size, shuffle=True, drop_last=True,
-                                         num_workers=args.num_workers, generator=torch.Generator().manual_seed(0))
+                                         num_workers=args.num_workers,
+                                         generator=torch.Generator().manual_seed(0))
     opt = torch.optim.Adam(policy.get_optim_params(), lr=3e-4)
     done, t0, it, load_s, step_s = 0, None, iter(loader), 0.0, 0.0
     while done < args.warmup + args.updates:
@@ -92,10 +94,12 @@ def main() -> None:
     print(f"\n{src.num_frames} frames of {IMG}x{IMG} RGB, FM encoder {args.vision_backbone}, world model "
           f"{args.world_model} H={args.horizon}, batch {args.batch_size}, {args.updates} timed updates, "
           f"device {args.device}, torch threads {torch.get_num_threads()}; caching took {cache_s:.1f} s\n")
-    print(f"| {'training data':<30} | {'updates/s':>9} | {'speed-up':>8} | {'load ms':>7} | {'update ms':>9} |")
+    print(f"| {'training data':<30} | {'updates/s':>9} | {'speed-up':>8} | {'load ms':>7} | "
+          f"{'update ms':>9} |")
     print(f"|{'-' * 32}|{'-' * 11}|{'-' * 10}|{'-' * 9}|{'-' * 11}|")
     for name, (ups, load_ms, step_ms) in rows:
-        print(f"| {name:<30} | {ups:>9.2f} | {ups / rows[0][1][0]:>7.2f}x | {load_ms:>7.1f} | {step_ms:>9.1f} |")
+        print(f"| {name:<30} | {ups:>9.2f} | {ups / rows[0][1][0]:>7.2f}x | {load_ms:>7.1f} | "
+              f"{step_ms:>9.1f} |")
 
 
 if __name__ == "__main__":

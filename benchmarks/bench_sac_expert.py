@@ -27,7 +27,8 @@ def print_curve(run_dir: Path) -> None:
         return
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     rows = [r for r in rows if r.get("type") == "eval"]
-    print(f"\nTraining curve ({rows[0]['episodes'] if rows else 0} eval episodes per point, deterministic policy)")
+    print(f"\nTraining curve ({rows[0]['episodes'] if rows else 0} eval episodes per point, "
+          "deterministic policy)")
     print(f"{'env steps':>10} {'train s':>8} {'success_once':>13} {'success_at_end':>15} {'return':>8}")
     for r in rows:
         print(f"{r['env_steps']:>10} {r['train_seconds']:>8.0f} {r['success_once']:>13.2f} "
@@ -35,7 +36,8 @@ def print_curve(run_dir: Path) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", required=True, help="run folder or checkpoint folder")
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed_start", type=int, default=0)
@@ -56,8 +58,9 @@ def main() -> None:
                    sim_backend=args.sim_backend, progress=True)
     dt = time.perf_counter() - t0
     n = len(seeds)
-    print(f"\nSAC expert {expert.env_id} ({expert.control_mode}), trained {expert.counters.get('env_steps')} env "
-          f"steps; {n} episodes, seeds {seeds[0]}..{seeds[-1]}, {dt:.1f}s")
+    print(f"\nSAC expert {expert.env_id} ({expert.control_mode}), trained "
+          f"{expert.counters.get('env_steps')} env steps; {n} episodes, seeds {seeds[0]}..{seeds[-1]}, "
+          f"{dt:.1f}s")
     print(f"{'metric':<16} {'rate':>6} {'95% Wilson CI':>17} {'k/n':>9}")
     for key in ("success_once", "success_at_end"):
         k = int(res[key].sum())

@@ -1,4 +1,5 @@
-"""Where episodes fail: each policy's episodes split by the last task phase they reached (PickCube-style tasks).
+"""Where episodes fail: each policy's episodes split by the last task phase they reached (PickCube-style
+tasks).
 
 Every episode falls in the first class that matches, from ManiSkill's per-step task flags (``is_grasped``,
 ``is_obj_placed``; success also needs ``is_robot_static``) recorded by the CPU env:
@@ -10,9 +11,9 @@ Every episode falls in the first class that matches, from ManiSkill's per-step t
 - ``never grasped``.
 
 Same flags as ``flowmpc-eval`` (``--policy.path``/``--label`` pairs, ``--modes``, ``--policy.<field>``
-overrides for every checkpoint, ``--env.*``, ``--n_episodes``, ``--seed``, ``--batch_size``); every policy runs
-on the same seeds. Prints a table (counts per class) and, with ``--output_dir``, writes ``failure_modes.json``
-with every episode's class and per-step flags.
+overrides for every checkpoint, ``--env.*``, ``--n_episodes``, ``--seed``, ``--batch_size``); every policy
+runs on the same seeds. Prints a table (counts per class) and, with ``--output_dir``, writes
+``failure_modes.json`` with every episode's class and per-step flags.
 
     python benchmarks/failure_modes.py --env.type=maniskill --env.obs_mode=state --env.sim_backend=cpu \\
         --n_episodes=100 --batch_size=10 --seed=200000 \\
@@ -32,7 +33,8 @@ from lerobot_flowmpc.atomic import atomic_dir
 from lerobot_flowmpc.eval.cli import build_variants, parse_args
 from lerobot_flowmpc.eval.rollouts import evaluate_policy, load_policy
 
-CLASSES = ("end success", "reached, then lost", "placed, never at rest", "grasped, never placed", "never grasped")
+CLASSES = ("end success", "reached, then lost", "placed, never at rest", "grasped, never placed",
+           "never grasped")
 
 
 def classify(success: list[bool], flags: list[dict[str, bool]]) -> str:
@@ -85,7 +87,8 @@ def run(argv: list[str] | None = None) -> dict[str, list[dict]]:
         print(f"| {label} | " + " | ".join(f"{k}/{len(episodes)}" for k in counts) + " |")
     if args.output_dir is not None:
         with atomic_dir(args.output_dir) as tmp:
-            (tmp / "failure_modes.json").write_text(json.dumps({"argv": argv or sys.argv[1:], "results": results}))
+            (tmp / "failure_modes.json").write_text(json.dumps({"argv": argv or sys.argv[1:],
+                                                                "results": results}))
     return results
 
 

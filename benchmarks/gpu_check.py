@@ -4,8 +4,8 @@ both world-model variants, written as one JSON and one markdown table.
 Needs only torch, LeRobot and this package (no simulator, no network: random weights, random inputs of the
 paper's shapes). Sizes: the FM at its defaults (ResNet-18 encoder, 128x128 camera, U-Net 256/512/1024,
 horizon 16, 10 Euler steps), the paper's planner (K=512 samples, 24 FM proposals, 6 iterations, 64 elites),
-state world model H=1 hidden 512 and latent world model H=3 hidden 384, env batches 1/8/64. Sized for about 8 minutes
-on one recent CUDA GPU; `--tiny` shrinks everything so the test suite runs it on a CPU in seconds.
+state world model H=1 hidden 512 and latent world model H=3 hidden 384, env batches 1/8/64. Sized for about
+8 minutes on one recent CUDA GPU; `--tiny` shrinks everything so the test suite runs it on a CPU in seconds.
 
     python benchmarks/gpu_check.py --output_dir outputs/gpu_check             # cuda if available
     python benchmarks/gpu_check.py --output_dir outputs/gpu_check --tiny --device cpu --threads 1

@@ -1,5 +1,6 @@
 #!/usr/bin/env python
-"""`flowmpc-collect`: expert demonstrations -> LeRobotDataset (options: --help; lerobot_flowmpc.datasets.cli)."""
+"""`flowmpc-collect`: expert demonstrations -> LeRobotDataset (options: --help;
+lerobot_flowmpc.datasets.cli)."""
 
 import sys
 

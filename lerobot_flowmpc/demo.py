@@ -132,7 +132,8 @@ def _train_cmd(args: list[str], steps: int, batch: int, workers: int, seed: int,
     """``lerobot-train`` with the stage's own ``args`` and the flags every training stage shares."""
     return [sys.executable, "-m", "lerobot.scripts.lerobot_train", *args, f"--steps={steps}",
             f"--batch_size={batch}", f"--num_workers={workers}", f"--save_freq={steps}",
-            f"--log_freq={max(1, steps // 20)}", "--wandb.enable=false", f"--seed={seed}", f"--output_dir={out}"]
+            f"--log_freq={max(1, steps // 20)}", "--wandb.enable=false", f"--seed={seed}",
+            f"--output_dir={out}"]
 
 
 def _env_args(obs_mode: str, size: DemoSize) -> list[str]:
@@ -244,7 +245,8 @@ def run_demo(
     _banner(5, n, f"evaluation: FM vs FlowMPC on the same {size.eval_episodes} seeds", t0)
     t = time.perf_counter()
     eval_dir = output_dir / "eval"
-    variants = [evaluate.Variant("FM", str(fm_dir / CKPT)), evaluate.Variant("FlowMPC", str(online_dir / CKPT))]
+    variants = [evaluate.Variant("FM", str(fm_dir / CKPT)),
+                evaluate.Variant("FlowMPC", str(online_dir / CKPT))]
     if flowmpc_mode == "flowmpc":  # the paper's planner and the chunk reranker from the same checkpoint
         variants.append(evaluate.Variant("FlowMPC rerank", str(online_dir / CKPT), ["--mode=rerank"]))
     ablation_variants = []
@@ -260,9 +262,11 @@ def run_demo(
     results = evaluate.evaluate_variants(variants, env_cfg, size.eval_episodes, size.eval_batch, EVAL_SEED)
     if ablation_variants:
         n_abl = min(size.ablation_episodes, size.eval_episodes)
-        results.update(evaluate.evaluate_variants(ablation_variants, env_cfg, n_abl, size.eval_batch, EVAL_SEED))
+        results.update(evaluate.evaluate_variants(ablation_variants, env_cfg, n_abl, size.eval_batch,
+                                                  EVAL_SEED))
     meta = {"env": evaluate.config_metadata(env_cfg), "n_episodes": size.eval_episodes,
-            "seeds": [EVAL_SEED, EVAL_SEED + size.eval_episodes - 1], "confidence": 0.95, "interval": "wilson"}
+            "seeds": [EVAL_SEED, EVAL_SEED + size.eval_episodes - 1], "confidence": 0.95,
+            "interval": "wilson"}
     evaluate.write_outputs(eval_dir, results, None, meta)
     out = {"results": results, "output_dir": str(eval_dir)}
     stage_done("eval", t)
@@ -320,10 +324,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of demonstrations and training")
     p.add_argument("--flowmpc_mode", choices=("flowmpc", "rerank"), default="flowmpc",
                    help="FlowMPC planner for collection and evaluation: flowmpc (the paper's MPPI over FM + "
-                   "Gaussian samples, with PLANNER_FLAGS) or rerank (the world model picks the best FM chunk)")
+                   "Gaussian samples, with PLANNER_FLAGS) or rerank (the world model picks the best FM "
+                   "chunk)")
     p.add_argument("--ablations", action="store_true",
-                   help="also evaluate mppi (no FM proposals), the offline world model and the planner without "
-                   "its constraint, on the first ablation_episodes seeds")
+                   help="also evaluate mppi (no FM proposals), the offline world model and the planner "
+                   "without its constraint, on the first ablation_episodes seeds")
     p.add_argument("--quiet", action="store_true",
                    help="do not echo the training CLIs' output (logs/ keeps it)")
     args = p.parse_args(argv)

@@ -23,7 +23,8 @@ def check_new_output_dir(path: str | Path, flag: str = "--output_dir") -> Path:
     if not ancestor.is_dir():
         raise SystemExit(f"{flag}={path}: {ancestor} is a file, not a folder: pass another {flag}")
     if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise SystemExit(f"{flag}={path}: cannot write in {ancestor} (permission denied): pass a writable {flag}")
+        raise SystemExit(f"{flag}={path}: cannot write in {ancestor} (permission denied): "
+                         f"pass a writable {flag}")
     return path
 
 

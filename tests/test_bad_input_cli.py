@@ -83,8 +83,8 @@ def test_env_and_policy_configs_report_through_draccus(capsys):
         ({"num_elites": 64, "num_samples": 32},
          "FlowMPCConfig: num_elites=64, num_samples=32: need 1 <= num_elites <= num_samples; "
          "fix --policy.num_elites / --policy.num_samples"),
-        ({"mode": "plan"}, "FlowMPCConfig: mode='plan': must be one of ('flowmpc', 'mppi', 'fm_only', 'rerank'); "
-         "fix --policy.mode"),
+        ({"mode": "plan"}, "FlowMPCConfig: mode='plan': must be one of ('flowmpc', 'mppi', 'fm_only', "
+         "'rerank'); fix --policy.mode"),
     ],
 )
 def test_flowmpc_config_errors_name_the_fields_their_values_and_the_flags(bad, message):
@@ -171,9 +171,9 @@ def test_lerobot_eval_on_another_control_mode_fails_at_load_naming_it():
     with pytest.raises(ValueError) as info:
         FlowMatchingPolicy.from_pretrained(ARTIFACTS / "flow_matching", config=other)
     assert str(info.value) == (
-        f"the checkpoint '{ARTIFACTS / 'flow_matching'}' was trained with 'action' of shape (3,) but this run "
-        "gives (4,) (from the env or dataset): use the settings it was trained with (its training data's "
-        "action space)"
+        f"the checkpoint '{ARTIFACTS / 'flow_matching'}' was trained with 'action' of shape (3,) "
+        "but this run gives (4,) (from the env or dataset): use the settings it was trained with "
+        "(its training data's action space)"
     )
 
 
@@ -188,7 +188,8 @@ def test_output_folders_are_checked_before_the_work(tmp_path, monkeypatch):
     (tmp_path / "file").write_text("")
     with pytest.raises(SystemExit, match="is a file, not a folder"):
         check_new_output_dir(tmp_path / "file" / "sub")
-    monkeypatch.setattr("lerobot_flowmpc.paths.os.access", lambda path, mode: False)  # root may write anywhere
+    # root may write anywhere
+    monkeypatch.setattr("lerobot_flowmpc.paths.os.access", lambda path, mode: False)
     with pytest.raises(SystemExit) as info:
         check_new_output_dir(tmp_path / "new", flag="--output_dir")
     assert str(info.value) == (
@@ -208,12 +209,14 @@ def test_a_non_finite_batch_names_its_dataset_episodes():
     with pytest.raises(NonFiniteTrainingError) as info:
         check_finite_batch(batch, "flow_matching")
     assert str(info.value).startswith(
-        "flow_matching: the training batch's 'action' holds NaN/inf (episodes [5, 7] dataset frames [260, 371])"
+        "flow_matching: the training batch's 'action' holds NaN/inf "
+        "(episodes [5, 7] dataset frames [260, 371])"
     )
     with pytest.raises(NonFiniteTrainingError, match=r"'action' holds NaN/inf \(episodes \[5, 7\]"):
         check_finite_loss(torch.tensor(float("nan")), batch, "flow_matching")  # the data is blamed first
     clean = {STATE: torch.zeros(2, 5)}
-    with pytest.raises(NonFiniteTrainingError, match="became nan on finite inputs .* no checkpoint holds NaN"):
+    with pytest.raises(NonFiniteTrainingError,
+                       match="became nan on finite inputs .* no checkpoint holds NaN"):
         check_finite_loss(torch.tensor([0.5, float("nan")]), clean, "flowmpc")
 
 
@@ -247,8 +250,8 @@ def test_online_evaluation_seeds_may_not_overlap_the_collection_seeds():
     with pytest.raises(ValueError) as info:
         cfg(seed=99_990)
     assert str(info.value) == (
-        "evaluation seeds 100000-100009 overlap the collection seeds 99990-100149, so the run would be evaluated "
-        "on its own training episodes: pass --eval_seed=100150 or more (or a --seed above 100009)"
+        "evaluation seeds 100000-100009 overlap the collection seeds 99990-100149, so the run would be "
+        "evaluated on its own training episodes: pass --eval_seed=100150 or more (or a --seed above 100009)"
     )
     assert cfg(seed=99_990, eval_freq=-1).seed_overlap() is None  # no evaluation, nothing to leak into
 
@@ -289,15 +292,16 @@ def test_a_policy_built_on_a_dataset_with_nan_actions_names_the_episode(tmp_path
 
 @pytest.mark.slow
 def test_lerobot_train_on_nan_actions_stops_naming_the_episode_and_saves_nothing(tmp_path):
-    """Real `lerobot-train`: episode 1's actions are NaN; the run stops before its first step, no checkpoint."""
+    """Real `lerobot-train`: episode 1's actions are NaN; the run stops before its first step, no
+    checkpoint."""
     from test_flow_matching_train import TINY_POLICY, run
 
     root = tmp_path / "nan_ds"
     _nan_dataset(root)
     out = tmp_path / "train"
     proc = run("lerobot.scripts.lerobot_train", *TINY_POLICY, "--dataset.repo_id=local/nan",
-               f"--dataset.root={root}", f"--output_dir={out}", "--steps=5", "--save_freq=5", "--batch_size=8",
-               "--num_workers=0", "--wandb.enable=false")
+               f"--dataset.root={root}", f"--output_dir={out}", "--steps=5", "--save_freq=5",
+               "--batch_size=8", "--num_workers=0", "--wandb.enable=false")
     assert proc.returncode != 0
     assert f"ValueError: {NAN_DATASET_ERROR.format(root=root)}" in proc.stderr.splitlines()
     assert not (out / "checkpoints").exists()

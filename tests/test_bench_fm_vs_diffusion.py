@@ -30,12 +30,14 @@ def test_both_policies_train_with_the_same_shared_settings(tmp_path):
               "--policy.horizon", "--policy.n_obs_steps", "--policy.n_action_steps", "--policy.down_dims",
               "--policy.optimizer_lr", "--policy.scheduler_warmup_steps", "--policy.device"]
     assert {k: fm[k] for k in shared} == {k: df[k] for k in shared}
-    assert fm["--policy.down_dims"] == "[32,64,128]" and fm["--steps"] == "2000" and fm["--batch_size"] == "32"
+    assert (fm["--policy.down_dims"] == "[32,64,128]" and fm["--steps"] == "2000"
+            and fm["--batch_size"] == "32")
     assert fm["--policy.n_action_steps"] == "4" and fm["--policy.horizon"] == "16"
     assert df["--policy.diffusion_step_embed_dim"] == fm["--policy.time_embed_dim"] == "64"
     assert df["--policy.drop_n_last_frames"] == "0"
     assert '"ENV":"MIN_MAX"' in df["--policy.normalization_mapping"]
-    assert not any(k.startswith(("--policy.num_inference_steps", "--policy.noise_scheduler_type")) for k in df)
+    assert not any(k.startswith(("--policy.num_inference_steps", "--policy.noise_scheduler_type"))
+                   for k in df)
     assert fm["--policy.type"] == "flow_matching" and df["--policy.type"] == "diffusion"
 
 
@@ -44,7 +46,8 @@ def test_eval_command_is_the_same_for_both_but_the_checkpoint(tmp_path):
     fm = _flags(bench.eval_cmd(tmp_path / "a", "FM", a, tmp_path / "e1"))
     df = _flags(bench.eval_cmd(tmp_path / "b", "diffusion", a, tmp_path / "e2"))
     differ = {"--policy.path", "--label", "--output_dir"}
-    assert {k: v for k, v in fm.items() if k not in differ} == {k: v for k, v in df.items() if k not in differ}
+    assert ({k: v for k, v in fm.items() if k not in differ}
+            == {k: v for k, v in df.items() if k not in differ})
     assert fm["--env.privileged_state"] == "true" and fm["--seed"] == "100000" and fm["--n_episodes"] == "100"
 
 
@@ -85,8 +88,9 @@ def test_state_only_dataset_is_refused_with_the_fix():
 
 def test_reused_fm_checkpoint_must_match_the_run(tmp_path):
     a = _args(tmp_path)
-    cfg = {"type": "flow_matching", "horizon": 16, "n_obs_steps": 2, "n_action_steps": 4, "down_dims": [32, 64, 128],
-           "time_embed_dim": 64, "num_inference_steps": 10, "optimizer_lr": 0.001, "scheduler_warmup_steps": 100}
+    cfg = {"type": "flow_matching", "horizon": 16, "n_obs_steps": 2, "n_action_steps": 4,
+           "down_dims": [32, 64, 128], "time_embed_dim": 64, "num_inference_steps": 10, "optimizer_lr": 0.001,
+           "scheduler_warmup_steps": 100}
     assert bench.fm_mismatches(cfg, a) == []
     bad = bench.fm_mismatches({**cfg, "n_action_steps": 8, "down_dims": [64, 128, 256]}, a)
     assert bad == ["n_action_steps=8 (this run: 4)", "down_dims=[64, 128, 256] (this run: [32, 64, 128])"]
@@ -119,5 +123,6 @@ def test_table_rows():
             {"label": "diffusion", "n_episodes": 100, "anytime": ci, "end": ci, "train_s": 900.0,
              "train_cpu_s": 600.0, "eval_s": 600.0, "eval_cpu_s": 300.0}]
     lines = bench.table(rows).splitlines()
-    assert lines[2] == "| FM | 100 | 41/100 [0.32, 0.51] | 41/100 [0.32, 0.51] | reused checkpoint | 2.0 min / 1.0 CPU-min |"
+    assert lines[2] == ("| FM | 100 | 41/100 [0.32, 0.51] | 41/100 [0.32, 0.51] | reused checkpoint | "
+                        "2.0 min / 1.0 CPU-min |")
     assert lines[3].endswith("| 15.0 min / 10.0 CPU-min | 10.0 min / 5.0 CPU-min |")

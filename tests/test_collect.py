@@ -206,7 +206,8 @@ def test_collect_with_sac_checkpoint_cli(tmp_path, capsys):
     assert read_env_metadata(ds)["expert"] == "sac"
     # a checkpoint trained with another control mode is refused before anything is written
     with pytest.raises(SystemExit, match="control_mode=pd_ee_delta_pos"):
-        collect_main(args[:-1] + [f"--dataset.root={tmp_path / 'ds2'}", "--env.control_mode=pd_ee_delta_pose"])
+        collect_main(args[:-1] + [f"--dataset.root={tmp_path / 'ds2'}",
+                                  "--env.control_mode=pd_ee_delta_pose"])
     assert not (tmp_path / "ds2").exists()
 
 
@@ -241,9 +242,10 @@ def test_collect_cli_help_lists_every_option_with_its_default(capsys):
     assert "--dataset.root [str] Folder the dataset is written to" in text
     assert "--dataset.writer.vcodec str Video codec" in text and "(default: h264)" in text
     for name in ("seed", "expert", "expert_path", "only_successful", "success_criterion", "max_attempts",
-                 "action_noise", "env.obs_mode", "env.control_mode", "env.reward_mode", "env.privileged_state",
-                 "env.camera_width", "env.episode_length", "dataset.repo_id", "dataset.video",
-                 "dataset.push_to_hub", "dataset.private", "dataset.writer.crf", "dataset.writer.streaming"):
+                 "action_noise", "env.obs_mode", "env.control_mode", "env.reward_mode",
+                 "env.privileged_state", "env.camera_width", "env.episode_length", "dataset.repo_id",
+                 "dataset.video", "dataset.push_to_hub", "dataset.private", "dataset.writer.crf",
+                 "dataset.writer.streaming"):
         assert f"--{name} " in text, name
 
 
@@ -253,13 +255,16 @@ def test_collect_cli_config_path_gives_the_same_config_as_flags(tmp_path):
     from lerobot_flowmpc.cli_config import parse_cli
     from lerobot_flowmpc.datasets.cli import CollectConfig
 
-    flags = ["--env.obs_mode=state", "--env.privileged_state=true", "--n_episodes=3", "--only_successful=true",
-             "--dataset.root=out", "--dataset.video=false", "--dataset.writer.preset=8", "--seed=5"]
+    flags = ["--env.obs_mode=state", "--env.privileged_state=true", "--n_episodes=3",
+             "--only_successful=true", "--dataset.root=out", "--dataset.video=false",
+             "--dataset.writer.preset=8", "--seed=5"]
     from_flags = parse_cli(CollectConfig, flags)
     assert from_flags.env.obs_mode == "state" and from_flags.env.privileged_state
-    assert from_flags.dataset.writer.preset == 8 and not from_flags.dataset.video and from_flags.only_successful
-    config = {"env": {"obs_mode": "state", "privileged_state": True}, "n_episodes": 3, "only_successful": True,
-              "dataset": {"root": "out", "video": False, "writer": {"preset": 8}}, "seed": 5}
+    assert (from_flags.dataset.writer.preset == 8 and not from_flags.dataset.video
+            and from_flags.only_successful)
+    config = {"env": {"obs_mode": "state", "privileged_state": True}, "n_episodes": 3,
+              "only_successful": True, "dataset": {"root": "out", "video": False, "writer": {"preset": 8}},
+              "seed": 5}
     (tmp_path / "collect.json").write_text(json.dumps(config))
     assert parse_cli(CollectConfig, [f"--config_path={tmp_path / 'collect.json'}"]) == from_flags
     (tmp_path / "collect.yaml").write_text(

@@ -33,7 +33,8 @@ PIN = {
 
 # ------------------------------------------------------------------------------------------------ versions
 def test_installed_versions_are_supported():
-    problems = {s.package: compat.version_problem(s, compat.installed_version(s.package)) for s in compat.SUPPORTED}
+    problems = {s.package: compat.version_problem(s, compat.installed_version(s.package))
+                for s in compat.SUPPORTED}
     assert problems == {"lerobot": None, "datasets": None, "mani-skill": None}
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # an untested patch release would fail here
@@ -111,7 +112,8 @@ def test_import_fails_with_one_line_on_an_unsupported_version():
                          timeout=60)  # fmt: skip
     assert out.returncode == 1
     assert out.stderr.strip().splitlines()[-1] == (
-        "lerobot_flowmpc.compat.versions.UnsupportedVersionError: " + compat.version_problem(SUPPORTED["lerobot"], "0.7.0")[1]
+        "lerobot_flowmpc.compat.versions.UnsupportedVersionError: "
+        + compat.version_problem(SUPPORTED["lerobot"], "0.7.0")[1]
     )
 
 
@@ -124,11 +126,13 @@ def test_a_moved_target_is_reported(monkeypatch):
     version = compat.installed_version("lerobot")
     fix = "update lerobot_flowmpc/compat/ for this release or install a supported one (compat.SUPPORTED)"
     monkeypatch.delattr(dataset_writer, "embed_images")
-    monkeypatch.setattr(LeRobotDataset, "_build_streaming_encoder", staticmethod(lambda fps, rgb_encoder: None))
+    monkeypatch.setattr(LeRobotDataset, "_build_streaming_encoder",
+                        staticmethod(lambda fps, rgb_encoder: None))
     assert compat.shim_problems() == [
         f"compat.episode_write_shortcuts: lerobot.datasets.dataset_writer.embed_images is gone in lerobot "
         f"{version}; {fix}",
-        "compat.uses_streaming_encoder: LeRobotDataset._build_streaming_encoder takes ('fps', 'rgb_encoder'), "
+        "compat.uses_streaming_encoder: LeRobotDataset._build_streaming_encoder takes "
+        "('fps', 'rgb_encoder'), "
         "not ('fps', 'rgb_encoder', 'depth_encoder', 'encoder_queue_maxsize', 'encoder_threads') in lerobot "
         f"{version}; {fix}",
     ]
@@ -198,7 +202,8 @@ def test_policy_config_from_cli(monkeypatch, fm_checkpoint):
     monkeypatch.setattr(sys, "argv", ["prog", "--output_dir=x"])
     assert compat.policy_config_from_cli() is None
     steps = compat.read_policy_config(path).num_inference_steps + 1  # differs from the checkpoint's
-    monkeypatch.setattr(sys, "argv", ["prog", f"--policy.path={path}", f"--policy.num_inference_steps={steps}"])
+    monkeypatch.setattr(sys, "argv", ["prog", f"--policy.path={path}",
+                                      f"--policy.num_inference_steps={steps}"])
     cfg = compat.policy_config_from_cli()
     assert (cfg.type, cfg.num_inference_steps, cfg.pretrained_path) == ("flow_matching", steps, Path(path))
 

@@ -226,12 +226,14 @@ def test_writer_options_errors_and_cli_flags():
     enc = opts.rgb_encoder()  # defaults: fastest x264 preset, at the PSNR of x264's default preset and CRF
     assert (enc.vcodec, enc.preset, enc.crf) == ("h264", "ultrafast", 26)
     # the output dataset options are one config (DatasetOutputConfig) in both dataset CLIs
-    out = ["--dataset.root=out", "--dataset.video=false", "--dataset.push_to_hub=true", "--dataset.private=true"]
+    out = ["--dataset.root=out", "--dataset.video=false", "--dataset.push_to_hub=true",
+           "--dataset.private=true"]
     for cfg in (parse_cli(ConvertConfig, ["--traj_path=x.h5", *out]), parse_cli(CollectConfig, out)):
         assert not cfg.dataset.video and cfg.dataset.push_to_hub and cfg.dataset.private
     cfg = parse()
     assert cfg.dataset.video and not (cfg.dataset.push_to_hub or cfg.dataset.private)
-    assert cfg.dataset.repo_id == "local/maniskill_demos" and cfg.env.obs_mode is None and cfg.n_episodes is None
+    assert (cfg.dataset.repo_id == "local/maniskill_demos" and cfg.env.obs_mode is None
+            and cfg.n_episodes is None)
 
 
 def test_convert_cli_help_lists_every_option_with_its_default(capsys):
@@ -244,7 +246,8 @@ def test_convert_cli_help_lists_every_option_with_its_default(capsys):
     assert "--config_path" in text
     assert "--traj_path [str] ManiSkill .h5 trajectory file" in text
     assert "--env.reward_mode str sparse: binary" in text and "(default: sparse)" in text
-    assert "--only_successful bool Keep only the episodes successful at their last step. (default: False)" in text
+    assert ("--only_successful bool Keep only the episodes successful at their last step. "
+            "(default: False)") in text
     for name in ("n_episodes", "env.obs_mode", "env.privileged_state", "dataset.repo_id", "dataset.root",
                  "dataset.video", "dataset.push_to_hub", "dataset.private", "dataset.writer.vcodec",
                  "dataset.writer.gop", "dataset.writer.encoder_threads", "dataset.writer.video_file_mb"):
@@ -365,7 +368,8 @@ def test_cli_converts_quietly(traj_files, tmp_path, capfd):
     hands logging back to libav after every episode)."""
     from lerobot_flowmpc.datasets.cli import convert_main
 
-    args = [f"--traj_path={traj_files['rgb_state']}", f"--dataset.root={tmp_path / 'ds'}", "--dataset.repo_id=local/cli"]
+    args = [f"--traj_path={traj_files['rgb_state']}", f"--dataset.root={tmp_path / 'ds'}",
+            "--dataset.repo_id=local/cli"]
     assert convert_main(args) == 0
     out, err = capfd.readouterr()
     assert "wrote 2 episodes / 16 frames" in out

@@ -22,10 +22,12 @@ def test_demo_toy_pipeline(tmp_path, capsys):
     res = json.loads((out / "results.json").read_text())["results"]
     assert list(res) == ["FM", "FlowMPC", "FlowMPC rerank", "mppi (no FM proposals)", "no online data",
                          "no constraint"]
-    assert res["no constraint"]["overrides"] == ["--trust_radius=null", "--trust_scale=null", "--anchor_margin=null"]
+    assert res["no constraint"]["overrides"] == ["--trust_radius=null", "--trust_scale=null",
+                                                 "--anchor_margin=null"]
     online_cfg = json.loads((out / "flowmpc_online" / "checkpoints" / "last" / "pretrained_model" /
                              "config.json").read_text())
-    assert (online_cfg["mode"], online_cfg["trust_scale"], online_cfg["anchor_margin"]) == ("flowmpc", 1.0, 0.5)
+    assert ((online_cfg["mode"], online_cfg["trust_scale"], online_cfg["anchor_margin"])
+            == ("flowmpc", 1.0, 0.5))
     curve = json.loads((out / "flowmpc_online" / "curve.json").read_text())
     one_round = TOY.online_envs * TOY.episode_length  # the first collection round passes online_steps
     assert [p["env_steps"] for p in curve["points"]] == [0, one_round] and curve["fm"] is not None

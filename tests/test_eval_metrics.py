@@ -231,5 +231,6 @@ def test_evaluate_namespace_console_script_and_library_imports():
         return {m for m in found if m.startswith("lerobot_flowmpc.eval")}
 
     library = {"lerobot_flowmpc.eval.rollouts", "lerobot_flowmpc.eval.metrics"}
-    for path in [*(repo / "lerobot_flowmpc" / "online").glob("*.py"), repo / "lerobot_flowmpc/eval/rollouts.py"]:
+    for path in [*(repo / "lerobot_flowmpc" / "online").glob("*.py"),
+                 repo / "lerobot_flowmpc/eval/rollouts.py"]:
         assert eval_imports(path) <= library, path.name

@@ -24,5 +24,5 @@ def test_each_episode_falls_in_the_first_matching_class():
     ]
     for success, flags, expected in cases:
         assert fm.classify([bool(s) for s in success], flags) == expected
-    assert fm.CLASSES == ("end success", "reached, then lost", "placed, never at rest", "grasped, never placed",
-                          "never grasped")
+    assert fm.CLASSES == ("end success", "reached, then lost", "placed, never at rest",
+                          "grasped, never placed", "never grasped")

@@ -86,11 +86,14 @@ def test_video_encoder_imports_no_lerobot_and_the_adapter_is_lerobots_encoder():
     # what LeRobot's writer calls on its streaming encoder (compat checks LeRobot's side), LeRobot's quantiles
     assert compat.streaming_encoder_methods(EpisodeVideoEncoder) == compat.STREAMING_ENCODER_METHODS
     assert video_encoder.QUANTILES == tuple(DEFAULT_QUANTILES)
-    enc = EpisodeVideoEncoder(fps=20, rgb_encoder=RGBEncoderConfig(vcodec="h264", crf=23, g=2, preset="ultrafast"),
+    enc = EpisodeVideoEncoder(fps=20,
+                              rgb_encoder=RGBEncoderConfig(vcodec="h264", crf=23, g=2, preset="ultrafast"),
                               encoder_threads=1)  # fmt: skip
     assert enc.quantiles == tuple(DEFAULT_QUANTILES)
-    assert enc.codec == VideoCodec("h264", "yuv420p", {"g": "2", "crf": "23", "preset": "ultrafast", "threads": "1"})
-    assert video_codec(enc.rgb_encoder) == VideoCodec("h264", "yuv420p", {"g": "2", "crf": "23", "preset": "ultrafast"})
+    assert enc.codec == VideoCodec("h264", "yuv420p",
+                                   {"g": "2", "crf": "23", "preset": "ultrafast", "threads": "1"})
+    assert video_codec(enc.rgb_encoder) == VideoCodec("h264", "yuv420p",
+                                                      {"g": "2", "crf": "23", "preset": "ultrafast"})
     enc.close()
 
 

@@ -243,7 +243,8 @@ def test_forward_maps_done_and_padding_to_the_world_model(fm_dirs):
     seen = {}
 
     def capture(x, action, reward, done, valid, next_valid, value_valid):
-        seen.update(x=x, reward=reward, done=done, valid=valid, next_valid=next_valid, value_valid=value_valid)
+        seen.update(x=x, reward=reward, done=done, valid=valid, next_valid=next_valid,
+                    value_valid=value_valid)
         return x.sum() * 0, {}
 
     policy.world_model.loss = capture
@@ -255,7 +256,8 @@ def test_forward_maps_done_and_padding_to_the_world_model(fm_dirs):
     assert seen["next_valid"].tolist() == [[True, True], [True, True], [True, False], [True, True]]
     assert seen["valid"].tolist() == [[True, True], [True, True], [True, True], [True, False]]
     assert seen["value_valid"].tolist() == [[True, True], [True, True], [True, False], [True, False]]
-    terminal = FlowMPCPolicy(small_cfg(fm_dirs[False], world_model="latent", horizon=2, done_is_terminal=True))
+    terminal = FlowMPCPolicy(small_cfg(fm_dirs[False], world_model="latent", horizon=2,
+                                       done_is_terminal=True))
     terminal.world_model.loss = capture
     terminal.forward(batch)
     assert seen["done"].tolist() == [[False, False], [True, False], [False, False], [False, False]]
@@ -340,7 +342,8 @@ def test_rerank_executes_the_best_fm_chunk_open_loop(fm_dirs):
 
 
 def test_trust_radius_zero_executes_the_fm_chunks_as_the_fm_does(fm_dirs):
-    policy = FlowMPCPolicy(small_cfg(fm_dirs[False], mode="flowmpc", num_fm_samples=5, trust_radius=0.0)).eval()
+    policy = FlowMPCPolicy(small_cfg(fm_dirs[False], mode="flowmpc", num_fm_samples=5,
+                                     trust_radius=0.0)).eval()
     n, hf = policy.fm_config.n_action_steps, policy.fm_config.horizon
     g = torch.Generator().manual_seed(0)
     draws = [torch.rand(2, 5, hf, ACTION_DIM, generator=g) * 2 - 1 for _ in range(2 * n)]  # one per step

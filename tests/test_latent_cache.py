@@ -1,5 +1,6 @@
-"""The cached FM latent (``python -m lerobot_flowmpc.datasets.latents``): equal to the frozen encoder's output,
-the same model states and world-model loss as from images, and refused when another FM encoder made it."""
+"""The cached FM latent (``python -m lerobot_flowmpc.datasets.latents``): equal to the frozen encoder's
+output, the same model states and world-model loss as from images, and refused when another FM encoder made
+it."""
 
 import json
 import shutil
@@ -67,7 +68,8 @@ def test_cached_latent_is_the_frozen_encoders_output(cached):
     first = torch.utils.data.default_collate([src[i] for i in range(WRITE_BATCH)])
     assert torch.equal(encode_frames(fm, pre, first), cache[:WRITE_BATCH])
     # Every frame one at a time (other batch sizes: see ATOL).
-    each = torch.cat([encode_frames(fm, pre, torch.utils.data.default_collate([src[i]])) for i in range(len(src))])
+    each = torch.cat([encode_frames(fm, pre, torch.utils.data.default_collate([src[i]]))
+                      for i in range(len(src))])
     torch.testing.assert_close(each, cache, atol=ATOL, rtol=0)
     assert torch.equal(cache, latents(with_img))
     stats = no_img.meta.stats[FM_LATENT]
@@ -165,7 +167,8 @@ def test_online_replay_holds_the_latent_not_the_images(cached, tmp_path):
     from_images = replay_from_dataset(src, keys, [CAM], encode)
     assert from_cache.keys == from_images.keys == keys
     assert torch.equal(torch.from_numpy(from_cache.column(FM_LATENT)), latents(no_img))
-    torch.testing.assert_close(torch.from_numpy(from_images.column(FM_LATENT)), latents(no_img), atol=ATOL, rtol=0)
+    torch.testing.assert_close(torch.from_numpy(from_images.column(FM_LATENT)), latents(no_img),
+                               atol=ATOL, rtol=0)
     batch = from_cache.sample(4, torch.Generator().manual_seed(0), [0, 1], [0], [0])
     assert batch[FM_LATENT].shape == (4, 2, policy.viz_dim) and CAM not in batch  # (B, T+1, viz_dim)
     policy.forward(pre(batch))
@@ -176,7 +179,8 @@ def test_online_replay_holds_the_latent_not_the_images(cached, tmp_path):
         "observation": {OBS_STATE: torch.rand(2, steps + 1, D_S, generator=g),
                         CAM: torch.rand(2, steps + 1, 3, 32, 32, generator=g)},  # (B, T+1, C, H, W)
         ACTION: torch.rand(2, steps, 4, generator=g), "reward": torch.zeros(2, steps),
-        "done": torch.tensor([[False] * 4 + [True], [False] * 5]), "success": torch.zeros(2, steps, dtype=torch.bool),
+        "done": torch.tensor([[False] * 4 + [True], [False] * 5]),
+        "success": torch.zeros(2, steps, dtype=torch.bool),
     }
     eps = episodes_from_collection(data, keys, [CAM], encode)
     assert [len(ep[ACTION]) for ep in eps] == [5, 5] and all(CAM not in ep for ep in eps)

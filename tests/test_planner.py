@@ -360,7 +360,8 @@ def test_hold_reward_keeps_the_fm_action_where_it_already_earns_reward():
     anchors = torch.tensor([[0.2, 0.0], [-0.4, 0.4]])[:, None, None]  # (2, 1, 1, 2)
     proposals = torch.cat([anchors, goal[:, None, None]], 1)  # (2, 2, 1, 2)
     r0 = torch.sigmoid(torch.tensor(-0.08)).item()
-    for hold, expected in ((None, goal), (r0 + 1e-4, goal), (r0 - 1e-4, torch.stack([anchors[0, 0, 0], goal[1]]))):
+    for hold, expected in ((None, goal), (r0 + 1e-4, goal),
+                           (r0 - 1e-4, torch.stack([anchors[0, 0, 0], goal[1]]))):
         cfg = PlannerConfig(horizon=0, num_samples=2, num_elites=2, iterations=1, hold_reward=hold,
                             action_selection="best")
         action, _ = plan(wm, torch.zeros(2, 2), proposals, None, cfg, torch.Generator().manual_seed(0))

@@ -52,7 +52,8 @@ def test_tanh_gaussian_log_prob_matches_torch_distributions():
     g = torch.Generator().manual_seed(1)
     action, logp = actor.sample(obs, g)
     mean, log_std = actor._dist_params(obs)
-    # Reference in float64: same noise, Normal log-density of u minus log|da/du| = log(scale * (1 - tanh^2 u)).
+    # Reference in float64: same noise, Normal log-density of u minus
+    # log|da/du| = log(scale * (1 - tanh^2 u)).
     eps = torch.randn(mean.shape, generator=torch.Generator().manual_seed(1))
     u = (mean + log_std.exp() * eps).double()
     normal = torch.distributions.Normal(mean.double(), log_std.exp().double())
@@ -62,7 +63,8 @@ def test_tanh_gaussian_log_prob_matches_torch_distributions():
     assert torch.all(action >= torch.as_tensor(low, dtype=torch.float32))
     assert torch.all(action <= torch.as_tensor(high, dtype=torch.float32))
     # Deterministic action is the squashed mean, exactly.
-    torch.testing.assert_close(actor.deterministic(obs), torch.tanh(mean) * actor.action_scale + actor.action_bias,
+    torch.testing.assert_close(actor.deterministic(obs),
+                               torch.tanh(mean) * actor.action_scale + actor.action_bias,
                                atol=0, rtol=0)
 
 
@@ -340,7 +342,8 @@ def test_cli_help_lists_every_option_with_its_default(capsys):
     assert err.value.code == 0
     text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
     assert "--config_path" in text
-    assert "--env.task str ManiSkill task id (registered by `mani_skill.envs`). (default: PickCube-v1)" in text
+    assert ("--env.task str ManiSkill task id (registered by `mani_skill.envs`). "
+            "(default: PickCube-v1)") in text
     assert "--env.reward_mode str" in text and "(default: normalized_dense)" in text
     assert "--gamma float Discount factor" in text and "(default: 0.8)" in text
     for name in ("num_envs", "output_dir", "resume", "hidden_dims", "eval_episodes", "seed"):

@@ -4,8 +4,8 @@ What depends on how a release of these libraries is built inside (private functi
 module globals swapped while LeRobot writes, CLI parser state, the layout of saved policy configs) lives
 here, behind named functions, so that an upgrade that moves one of them fails here, by name:
 
-- `versions`: `SUPPORTED` (lerobot >=0.6.1,<0.7, datasets >=4.0,<5, mani-skill ==3.0.1 if installed), checked on
-  import (`check_versions`): outside a range `UnsupportedVersionError`, a newer patch release of the tested
+- `versions`: `SUPPORTED` (lerobot >=0.6.1,<0.7, datasets >=4.0,<5, mani-skill ==3.0.1 if installed), checked
+  on import (`check_versions`): outside a range `UnsupportedVersionError`, a newer patch release of the tested
   version `UntestedVersionWarning`, each one line naming the package, the versions and the pin.
 - `writer`: `episode_write_shortcuts()` swaps `lerobot.datasets.dataset_writer.embed_images` and
   `datasets.arrow_dataset.generate_fingerprint` while a `save_episode` runs (see `datasets/fast_writer.py`);

@@ -77,7 +77,8 @@ def _check_normalizer() -> str | None:
 def _check_parser() -> str | None:
     from lerobot.configs import parser
 
-    missing = [f for f in ("get_path_arg", "get_yaml_overrides", "get_cli_overrides") if not hasattr(parser, f)]
+    missing = [f for f in ("get_path_arg", "get_yaml_overrides", "get_cli_overrides")
+               if not hasattr(parser, f)]
     return f"lerobot.configs.parser lacks {missing}" if missing else None
 
 
@@ -87,8 +88,8 @@ def _check_rollout() -> str | None:
     func = getattr(lerobot_eval, "rollout", None)
     if func is None:
         return "lerobot.scripts.lerobot_eval.rollout is gone"
-    used = ("env", "policy", "env_preprocessor", "env_postprocessor", "preprocessor", "postprocessor", "seeds",
-            "return_observations")  # fmt: skip
+    used = ("env", "policy", "env_preprocessor", "env_postprocessor", "preprocessor", "postprocessor",
+            "seeds", "return_observations")  # fmt: skip
     missing = [p for p in used if p not in inspect.signature(func).parameters]
     if missing:
         return f"lerobot.scripts.lerobot_eval.rollout no longer takes {missing}"

@@ -72,7 +72,8 @@ def uses_streaming_encoder(build: Callable[..., Any]) -> Callable[[type], type]:
 
     def decorate(cls: type) -> type:
         def build_streaming_encoder(
-            fps: int, rgb_encoder: Any, depth_encoder: Any, encoder_queue_maxsize: int, encoder_threads: int | None
+            fps: int, rgb_encoder: Any, depth_encoder: Any, encoder_queue_maxsize: int,
+            encoder_threads: int | None
         ) -> Any:
             return build(
                 fps=fps, rgb_encoder=rgb_encoder, queue_maxsize=encoder_queue_maxsize,

@@ -101,9 +101,11 @@ class ConvertConfig:
             raise ValueError("--traj_path is required: the ManiSkill .h5 trajectory file to convert")
         self.dataset.validate()
         if self.env.obs_mode is not None and self.env.obs_mode not in OBS_MODES:
-            raise ValueError(f"--env.obs_mode must be one of {list(OBS_MODES)} or null, got {self.env.obs_mode!r}")
+            raise ValueError(f"--env.obs_mode must be one of {list(OBS_MODES)} or null, "
+                             f"got {self.env.obs_mode!r}")
         if self.env.reward_mode not in REWARD_MODES:
-            raise ValueError(f"--env.reward_mode must be one of {list(REWARD_MODES)}, got {self.env.reward_mode!r}")
+            raise ValueError(f"--env.reward_mode must be one of {list(REWARD_MODES)}, "
+                             f"got {self.env.reward_mode!r}")
         if self.n_episodes is not None and self.n_episodes < 1:
             raise ValueError(f"--n_episodes must be >= 1 (or null: all), got {self.n_episodes}")
 

@@ -201,7 +201,8 @@ def collect_demos(
         )
     root = Path(root)
     if root.exists():
-        raise FileExistsError(f"Output folder {root} already exists; pick another --dataset.root or remove it first.")
+        raise FileExistsError(f"Output folder {root} already exists; pick another --dataset.root "
+                              "or remove it first.")
     from lerobot_flowmpc.envs.maniskill import ManiSkillLeRobotEnv
 
     policy = make_expert(expert, env_cfg, expert_path)

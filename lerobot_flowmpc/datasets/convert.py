@@ -398,7 +398,8 @@ def convert_maniskill(
             "out to convert every episode."
         )
     if root.exists():
-        raise FileExistsError(f"Output folder {root} already exists; pick another --dataset.root or remove it first.")
+        raise FileExistsError(f"Output folder {root} already exists; pick another --dataset.root "
+                              "or remove it first.")
     if not h5_path.is_file():
         raise ConversionError(f"Trajectory file {h5_path} not found; pass the path of a ManiSkill .h5 file.")
     meta = load_trajectory_json(h5_path)

@@ -78,8 +78,8 @@ class EpisodeVideoEncoder(StreamingEpisodeEncoder):
         """Start an episode: each camera writes into its own temp folder under `temp_dir`."""
         if depth_video_keys:
             raise ValueError(
-                f"Depth cameras {depth_video_keys} are not supported by EpisodeVideoEncoder (8-bit RGB only); "
-                "write them with streaming=False."
+                f"Depth cameras {depth_video_keys} are not supported by EpisodeVideoEncoder "
+                "(8-bit RGB only); write them with streaming=False."
             )
         super().start_episode(video_keys, temp_dir)
 

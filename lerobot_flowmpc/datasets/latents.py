@@ -55,7 +55,8 @@ class LatentCacheConfig:
     output_root: str | None = None
     # Repo id of the new dataset (null: the input's + '_fm_latent').
     output_repo_id: str | None = None
-    # Leave the camera columns out of the new dataset (training reads no video; evaluation still uses the env's).
+    # Leave the camera columns out of the new dataset (training reads no video; evaluation still uses the
+    # env's).
     drop_images: bool = False
     # Frames encoded per forward pass.
     batch_size: int = 256
@@ -73,7 +74,8 @@ class LatentCacheConfig:
         if not self.dataset.root and not self.dataset.repo_id:
             raise ValueError("pass --dataset.root=<LeRobotDataset folder> (or --dataset.repo_id)")
         if self.batch_size < 1 or self.num_workers < 0:
-            raise ValueError(f"need --batch_size >= 1 and --num_workers >= 0, got {self.batch_size}, {self.num_workers}")
+            raise ValueError(f"need --batch_size >= 1 and --num_workers >= 0, "
+                             f"got {self.batch_size}, {self.num_workers}")
 
 
 def load_frozen_fm(fm_policy_path: str, device: str = "cpu"):
@@ -88,7 +90,8 @@ def load_frozen_fm(fm_policy_path: str, device: str = "cpu"):
     )
 
     cfg = fm_config_from_dict(load_fm_config_dict(fm_policy_path), device=device)
-    fm = FlowMatchingPolicy.from_pretrained(fm_policy_path, config=cfg).to(device).eval().requires_grad_(False)
+    fm = (FlowMatchingPolicy.from_pretrained(fm_policy_path, config=cfg).to(device).eval()
+          .requires_grad_(False))
     pre = PolicyProcessorPipeline.from_pretrained(
         fm_policy_path, config_filename=f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json",
         overrides={"device_processor": {"device": device}},
@@ -98,7 +101,8 @@ def load_frozen_fm(fm_policy_path: str, device: str = "cpu"):
 
 def dataset_latents(dataset, fm, preprocessor, batch_size: int = 256, num_workers: int = 0) -> np.ndarray:
     """FM latent of every frame of ``dataset`` in index order: (N, viz_dim) float32."""
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, num_workers=num_workers, shuffle=False)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, num_workers=num_workers,
+                                         shuffle=False)
     out, seen = [], []
     for batch in tqdm(loader, desc="encoding frames with the FM encoder", unit="batch"):
         out.append(encode_frames(fm, preprocessor, batch).cpu().numpy())
@@ -119,8 +123,8 @@ def cache_fm_latents(
     num_workers: int = 0,
     device: str = "cpu",
 ):
-    """Write ``dataset`` + ``observation.fm_latent`` (minus its cameras with ``drop_images``) to ``output_root``
-    with LeRobot's ``modify_features``; returns the new LeRobotDataset."""
+    """Write ``dataset`` + ``observation.fm_latent`` (minus its cameras with ``drop_images``) to
+    ``output_root`` with LeRobot's ``modify_features``; returns the new LeRobotDataset."""
     from lerobot.datasets.compute_stats import get_feature_stats
     from lerobot.datasets.dataset_tools import modify_features
     from lerobot.datasets.io_utils import write_stats
@@ -130,13 +134,16 @@ def cache_fm_latents(
     if output_root.exists():
         raise ValueError(f"--output_root={output_root} exists: pass a new folder for the cached dataset")
     if FM_LATENT in dataset.meta.features:
-        raise ValueError(f"dataset {dataset.root} already has {FM_LATENT}: pass the dataset without the cache")
+        raise ValueError(f"dataset {dataset.root} already has {FM_LATENT}: "
+                         "pass the dataset without the cache")
     fm, pre = load_frozen_fm(fm_policy_path, device)
     missing = [k for k in fm.image_keys if k not in dataset.meta.features]
     if not fm.image_keys or missing:
         raise ValueError(
-            f"the FM policy at {fm_policy_path} encodes cameras {fm.image_keys}, dataset {dataset.root} lacks "
-            f"{missing or 'nothing: a state-only FM has no visual latent'}; pass an RGB FM policy and its dataset"
+            f"the FM policy at {fm_policy_path} encodes cameras {fm.image_keys}, "
+            f"dataset {dataset.root} lacks "
+            f"{missing or 'nothing: a state-only FM has no visual latent'}; "
+            "pass an RGB FM policy and its dataset"
         )
     latents = dataset_latents(dataset, fm, pre, batch_size, num_workers)  # (N, viz_dim)
     repo_id = repo_id or f"{dataset.repo_id}_fm_latent"
@@ -170,7 +177,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                cfg.batch_size, cfg.num_workers, cfg.device)
     except (ValueError, FileExistsError) as err:
         raise SystemExit(f"error: {err}") from None
-    print(f"wrote {new.num_frames} frames with {FM_LATENT} {new.meta.features[FM_LATENT]['shape']} to {new.root}")
+    print(f"wrote {new.num_frames} frames with {FM_LATENT} {new.meta.features[FM_LATENT]['shape']} "
+          f"to {new.root}")
     return 0
 
 

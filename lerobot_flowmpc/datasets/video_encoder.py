@@ -156,7 +156,8 @@ class _CameraThread(threading.Thread):
             self.video.close(flush=False)
 
     def put(self, img: np.ndarray | None) -> None:
-        """Queue a frame (None: end of episode), waiting while the queue is full; raises if the thread died."""
+        """Queue a frame (None: end of episode), waiting while the queue is full; raises if the thread
+        died."""
         while True:
             if self.error is not None or not self.is_alive():
                 raise RuntimeError(f"Video encoder for {self.path.name} stopped: {self.error!r}")
@@ -246,7 +247,8 @@ class _CameraProcess:
     def put(self, img: np.ndarray) -> None:
         """Copy a frame into the ring (waiting while every slot is in use) and queue it."""
         if img.shape != self.shape:
-            raise ValueError(f"camera frame has shape {img.shape}, but this dataset's frames are {self.shape}.")
+            raise ValueError(f"camera frame has shape {img.shape}, "
+                             f"but this dataset's frames are {self.shape}.")
         while not self.free.acquire(timeout=0.5):
             self._check_alive()
         self.ring[self.next_slot] = img

@@ -65,8 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n_episodes", type=int, default=50, help="episodes per checkpoint")
     p.add_argument("--batch_size", type=int, default=1, help="parallel envs per rollout")
     p.add_argument("--seed", type=int, default=100_000,
-                   help="first env seed (episode i uses seed + i); the default keeps evaluation disjoint from "
-                   "demonstration (0+) and online collection (1000+ / 10000+) seeds")
+                   help="first env seed (episode i uses seed + i); the default keeps evaluation disjoint "
+                   "from demonstration (0+) and online collection (1000+ / 10000+) seeds")
     p.add_argument("--device", default=None, help="policy device (default: the checkpoint's)")
     p.add_argument("--output_dir", type=Path, default=None, help="where results go (must be new or empty)")
     return p

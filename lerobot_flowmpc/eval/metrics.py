@@ -142,7 +142,8 @@ def paired_sign_test(a: Sequence[bool], b: Sequence[bool]) -> dict:
     """Exact two-sided sign test on paired outcomes (same seeds): does ``b`` succeed more often than ``a``?
 
     Only discordant pairs count: n_b = episodes where only b succeeds, n_a = only a. Under H0 each discordant
-    pair goes either way with probability 1/2, so p = min(1, 2 * P[Binomial(n_a + n_b, 1/2) <= min(n_a, n_b)]).
+    pair goes either way with probability 1/2, so
+    p = min(1, 2 * P[Binomial(n_a + n_b, 1/2) <= min(n_a, n_b)]).
     """
     if len(a) != len(b):
         raise ValueError(f"paired_sign_test needs outcomes on the same episodes, got {len(a)} and {len(b)}")

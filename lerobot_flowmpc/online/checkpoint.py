@@ -149,7 +149,8 @@ def write_rollouts_dataset(
     cfg: OnlineTrainConfig, replay: ReplayBuffer, ds_meta, latent_meta: dict | None = None
 ) -> Path | None:
     """The online episodes of the replay as a LeRobotDataset at output_dir/online_rollouts (atomic); a
-    replay holding the FM latent gives a cached dataset (the latent, its ``latent_meta`` sidecar, no images)."""
+    replay holding the FM latent gives a cached dataset (the latent, its ``latent_meta`` sidecar, no
+    images)."""
     if replay.n_online_frames == 0:
         return None
     out = Path(cfg.output_dir) / "online_rollouts"

@@ -41,7 +41,8 @@ def episodes_from_collection(
     data: dict, keys: list[str], image_keys: list[str] = (), encode=None
 ) -> list[dict[str, np.ndarray]]:
     """Split one ``rollout(return_observations=True)`` batch into per-env episodes in replay layout; an
-    ``observation.fm_latent`` key is the ``image_keys`` frames encoded once by ``encode`` (``latent_from_images``)."""
+    ``observation.fm_latent`` key is the ``image_keys`` frames encoded once by ``encode``
+    (``latent_from_images``)."""
     if FM_LATENT in keys:
         with_images = [k for k in keys if k != FM_LATENT] + list(image_keys)
         episodes = episodes_from_collection(data, with_images)

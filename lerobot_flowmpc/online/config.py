@@ -109,7 +109,8 @@ class OnlineTrainConfig:
         """Why the evaluation seeds overlap the collection seeds (None when disjoint or no evaluation)."""
         if self.eval_freq < 0:
             return None
-        (c0, c1), (e0, e1) = self.collection_seeds(), (self.eval_seed, self.eval_seed + self.eval_n_episodes - 1)
+        (c0, c1), (e0, e1) = (self.collection_seeds(),
+                              (self.eval_seed, self.eval_seed + self.eval_n_episodes - 1))
         if c0 > e1 or e0 > c1:
             return None
         return (f"evaluation seeds {e0}-{e1} overlap the collection seeds {c0}-{c1}, so the run would be "

@@ -18,7 +18,8 @@ def rng_preserved(policy) -> Iterator[None]:
     and ``random`` states when the block ends: an evaluation then draws nothing from the run, and the
     collection of a run with periodic evaluations is the same as without them."""
     gen = getattr(policy, "generator", None)
-    saved = torch.get_rng_state(), np.random.get_state(), random.getstate(), None if gen is None else gen.get_state()
+    saved = (torch.get_rng_state(), np.random.get_state(), random.getstate(),
+             None if gen is None else gen.get_state())
     try:
         yield
     finally:

@@ -36,7 +36,8 @@ def image_floats(images: torch.Tensor) -> torch.Tensor:
 def latent_from_images(frames: dict[str, np.ndarray], image_keys: list[str], encode, batch_size: int = 256):
     """(N, viz_dim) float32 latent of N replay-layout frames (state, uint8 images); ``encode`` maps raw
     frames {state (n, Ds), images (n, C, H, W) in [0, 1]} to (n, viz_dim) (``latent_cache.encode_frames``)."""
-    keys = [k for k in frames if k.startswith(OBS_PREFIX) and not k.startswith(IMAGE_PREFIX)] + list(image_keys)
+    keys = ([k for k in frames if k.startswith(OBS_PREFIX) and not k.startswith(IMAGE_PREFIX)]
+            + list(image_keys))
     n = len(frames[image_keys[0]])
     out = []
     for s in range(0, n, batch_size):

@@ -103,7 +103,8 @@ class OnlineTrainer:
         self.dataset = self._load_dataset()
         self._build_policy()
         # FlowMPC with a camera FM: the replay holds each frame's FM latent, encoded once, not its images.
-        self.image_keys = list(self.policy.config.image_features) if getattr(self.policy, "viz_dim", 0) else []
+        self.image_keys = (list(self.policy.config.image_features) if getattr(self.policy, "viz_dim", 0)
+                           else [])
         self.encode = partial(encode_frames, self.policy.fm, self.preprocessor) if self.image_keys else None
         self.keys = replay_keys(self.policy.config, self.dataset.meta.features, latent=bool(self.image_keys))
         self._build_optimizer()
@@ -138,7 +139,8 @@ class OnlineTrainer:
         self.metrics: dict = {}  # mean losses of the last updates
         self.last_eval: dict | None = None
         config = self.policy.config
-        meta = {"label": f"FlowMPC ({getattr(config, 'mode', config.type)})", "n_episodes": cfg.eval_n_episodes,
+        meta = {"label": f"FlowMPC ({getattr(config, 'mode', config.type)})",
+                "n_episodes": cfg.eval_n_episodes,
                 "seeds": [cfg.eval_seed, cfg.eval_seed + cfg.eval_n_episodes - 1]}
         self.curve = SuccessCurve(self.output_dir, meta, cfg.resume, self.counters["env_steps"])
 

@@ -1,6 +1,6 @@
 """Checks both policies run on what they are given, each failing with one line that names the problem and the
-fix: a dataset whose statistics are NaN/inf (naming the episodes that hold such values; checked when the policy
-is built, before the first step), a training batch with NaN/inf values, a loss that turned non-finite
+fix: a dataset whose statistics are NaN/inf (naming the episodes that hold such values; checked when the
+policy is built, before the first step), a training batch with NaN/inf values, a loss that turned non-finite
 (raised before the optimizer step, so no checkpoint with NaN weights is ever written), and a checkpoint
 loaded for features of other shapes (e.g. `lerobot-eval` on an env with another control mode)."""
 
@@ -37,14 +37,17 @@ def _batch_rows(batch: dict, rows: Tensor) -> str:
 
 
 def nonfinite_episodes(root: str | Path, keys: list[str]) -> list[int]:
-    """Episodes of the LeRobotDataset at `root` whose frames hold NaN/inf in one of `keys` (its data files)."""
+    """Episodes of the LeRobotDataset at `root` whose frames hold NaN/inf in one of `keys` (its data
+    files)."""
     bad: set[int] = set()
     for path in sorted(Path(root).glob("data/**/*.parquet")):
-        table = pq.read_table(path, columns=[k for k in keys if k in pq.read_schema(path).names] + ["episode_index"])
+        table = pq.read_table(path, columns=[k for k in keys if k in pq.read_schema(path).names]
+                              + ["episode_index"])
         episode = table.column("episode_index").to_numpy()
         for key in table.column_names[:-1]:
             values = np.stack(table.column(key).to_numpy(zero_copy_only=False)).reshape(len(episode), -1)
-            bad.update(int(e) for e in np.unique(episode[~np.isfinite(values.astype(np.float64)).all(axis=1)]))
+            bad.update(int(e) for e in np.unique(
+                episode[~np.isfinite(values.astype(np.float64)).all(axis=1)]))
     return sorted(bad)
 
 
@@ -55,7 +58,8 @@ def check_dataset_stats(dataset_meta, policy: str) -> None:
         return
     bad = [
         key for key in CHECKED_KEYS if key in dataset_meta.stats
-        and not all(np.isfinite(np.asarray(v, dtype=np.float64)).all() for v in dataset_meta.stats[key].values())
+        and not all(np.isfinite(np.asarray(v, dtype=np.float64)).all()
+                    for v in dataset_meta.stats[key].values())
     ]
     if bad:
         episodes = nonfinite_episodes(dataset_meta.root, bad)
@@ -70,13 +74,14 @@ def check_finite_batch(batch: dict, policy: str) -> None:
     """Raise `NonFiniteTrainingError` when a float entry of `CHECKED_KEYS` holds NaN/inf."""
     for key in CHECKED_KEYS:
         value = batch.get(key)
-        if not isinstance(value, Tensor) or not value.is_floating_point() or bool(torch.isfinite(value).all()):
+        if (not isinstance(value, Tensor) or not value.is_floating_point()
+                or bool(torch.isfinite(value).all())):
             continue
         rows = ~torch.isfinite(value.reshape(value.shape[0], -1)).all(dim=1)  # (B,)
         raise NonFiniteTrainingError(
             f"{policy}: the training batch's '{key}' holds NaN/inf ({_batch_rows(batch, rows)}): the dataset "
-            "is corrupt there; re-create it (the project's converter and collector refuse such values) or drop "
-            "those episodes"
+            "is corrupt there; re-create it (the project's converter and collector refuse such values) "
+            "or drop those episodes"
         )
 
 
@@ -87,9 +92,9 @@ def check_finite_loss(loss: Tensor, batch: dict, policy: str) -> None:
     check_finite_batch(batch, policy)  # a corrupt input is the likelier cause: name its episodes
     flat = loss.detach().flatten()
     raise NonFiniteTrainingError(
-        f"{policy}: the training loss became {flat[~torch.isfinite(flat)][0].item()} on finite inputs (the run "
-        "diverged); stopped before the update so no checkpoint holds NaN weights: lower --policy.optimizer_lr "
-        "or resume from the last checkpoint"
+        f"{policy}: the training loss became {flat[~torch.isfinite(flat)][0].item()} on finite inputs "
+        "(the run diverged); stopped before the update so no checkpoint holds NaN weights: "
+        "lower --policy.optimizer_lr or resume from the last checkpoint"
     )
 
 
@@ -113,6 +118,7 @@ def check_checkpoint_fits(pretrained_name_or_path: str | Path, config) -> None:
             if key in mine and tuple(mine[key].shape) != tuple(ft.shape):
                 raise ValueError(
                     f"the checkpoint {str(pretrained_name_or_path)!r} was trained with '{key}' of shape "
-                    f"{tuple(ft.shape)} but this run gives {tuple(mine[key].shape)} (from the env or dataset): "
+                    f"{tuple(ft.shape)} but this run gives {tuple(mine[key].shape)} "
+                    "(from the env or dataset): "
                     f"use the settings it was trained with ({_hint(key, tuple(ft.shape))})"
                 )

@@ -12,7 +12,8 @@ import torch
 # Config fields (dotted: nested) that must agree between a checkpoint and a resumed run (they fix the env or
 # the network).
 IDENTITY_FIELDS = (
-    "env.task", "env.control_mode", "env.reward_mode", "hidden_dims", "num_q", "critic_layer_norm", "obs_norm",
+    "env.task", "env.control_mode", "env.reward_mode", "hidden_dims", "num_q", "critic_layer_norm",
+    "obs_norm",
 )
 # Flat keys of checkpoints written before the env settings were nested -> their `SACEnvConfig` field.
 _FLAT_ENV_KEYS = {"env_id": "task", "control_mode": "control_mode", "reward_mode": "reward_mode",

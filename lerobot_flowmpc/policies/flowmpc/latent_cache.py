@@ -31,7 +31,8 @@ def encoder_hash(fm: nn.Module) -> str:
     settings (camera keys, resize, crop) that shape the latent."""
     cfg = fm.config
     h = hashlib.sha256()
-    settings = (list(fm.image_keys), cfg.resize_shape, cfg.crop_shape, cfg.use_separate_rgb_encoder_per_camera)
+    settings = (list(fm.image_keys), cfg.resize_shape, cfg.crop_shape,
+                cfg.use_separate_rgb_encoder_per_camera)
     h.update(repr(settings).encode())
     encoder = getattr(fm, "rgb_encoder", None)
     for name, t in sorted((encoder.state_dict() if encoder is not None else {}).items()):
@@ -75,7 +76,8 @@ def check_latent_cache(dataset_meta: Any, fm: nn.Module, policy: str = "flowmpc"
            "checkpoint>, or train on the dataset without the cache")
     meta = read_latent_metadata(dataset_meta.root)
     if meta is None:
-        raise ValueError(f"{policy}: dataset {dataset_meta.root} has {FM_LATENT} but no {LATENT_META_FILE}: {fix}")
+        raise ValueError(f"{policy}: dataset {dataset_meta.root} has {FM_LATENT} "
+                         f"but no {LATENT_META_FILE}: {fix}")
     mine, theirs = encoder_hash(fm), meta.get("encoder_hash")
     if mine != theirs:
         raise ValueError(

@@ -78,7 +78,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
         self.fm.requires_grad_(False)
         self.fm.eval()
         self.fm_config = fm_cfg
-        if not _from_checkpoint:  # a checkpoint's FM weights are loaded after __init__: from_pretrained checks
+        # a checkpoint's FM weights are loaded after __init__: from_pretrained checks
+        if not _from_checkpoint:
             check_latent_cache(dataset_meta, self.fm, self.name)
         if fm_cfg.horizon < config.plan_length and config.effective_num_fm_samples > 0:
             raise ValueError(

@@ -92,8 +92,10 @@ class PlannerConfig:
     state_clip: float = 0.0  # predicted model states clipped to [-c, c] in the rollout (0: off)
     trust_radius: float | None = None  # candidates within +-r of the anchor proposals[:, 0] (None: off)
     trust_scale: float | None = None  # region radius = k * std of the proposals (None: fixed trust_radius)
-    anchor_margin: float | None = None  # keep the anchor's action unless J beats the anchor's by m (None: off)
-    hold_reward: float | None = None  # keep the anchor's action where its predicted reward >= this (None: off)
+    # keep the anchor's action unless J beats the anchor's by m (None: off)
+    anchor_margin: float | None = None
+    # keep the anchor's action where its predicted reward >= this (None: off)
+    hold_reward: float | None = None
 
 
 def plan_length(cfg: PlannerConfig) -> int:
@@ -280,17 +282,20 @@ def plan(
         pick = _categorical(score, generator)  # (B,)
         action, chosen_value = elite_actions[rows, pick, 0], elite_value[rows, pick]  # (B, A), (B,)
     elif cfg.action_selection == "best":
-        action, chosen_value = elite_actions[:, 0, 0], elite_value[:, 0]  # the highest J of the last iteration
+        # the highest J of the last iteration
+        action, chosen_value = elite_actions[:, 0, 0], elite_value[:, 0]
     else:
         action = mean[:, 0]  # (B, A)
-        chosen_value = evaluate_trajectories(world_model, z[:, :1], mean[:, None], cfg)[:, 0] if gated else None
+        chosen_value = (evaluate_trajectories(world_model, z[:, :1], mean[:, None], cfg)[:, 0] if gated
+                        else None)
     if gated:
         # Deviate only for a clear predicted gain of the executed sequence; NaN keeps the FM's action.
         deviate = (chosen_value - anchor_value) >= cfg.anchor_margin  # (B,)
         action = torch.where(deviate[:, None], action, fixed[:, 0, 0])  # (B, A)
     if cfg.hold_reward is not None and fixed is not None:
         r_fm = torch.sigmoid(world_model.reward(z[:, :1], fixed[:, :1, 0]))[:, 0]  # (B,) r_hat(x_t, a_t^FM)
-        action = torch.where((r_fm >= cfg.hold_reward)[:, None], fixed[:, 0, 0], action)  # (B, A); NaN: no hold
+        # (B, A); NaN: no hold
+        action = torch.where((r_fm >= cfg.hold_reward)[:, None], fixed[:, 0, 0], action)
     if explore:
         noise_std = torch.full_like(std[:, 0], cfg.residual_std) if residual else std[:, 0]  # (B, A)
         action = action + noise_std * _randn((a_dim,), generator, x)

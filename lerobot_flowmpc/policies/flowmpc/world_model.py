@@ -288,7 +288,8 @@ class LatentWorldModel(_WorldModelBase):
         )
         self._encoder_target = copy.deepcopy(self._encoder).requires_grad_(False)
         self._dynamics = mlp(
-            latent_dim + action_dim, hidden, latent_dim, nn.Mish, layer_norm=True, out_act=SimNorm(simnorm_dim)
+            latent_dim + action_dim, hidden, latent_dim, nn.Mish, layer_norm=True,
+            out_act=SimNorm(simnorm_dim)
         )
 
     def _target_pairs(self) -> list[tuple[nn.Module, nn.Module]]:
