@@ -31,7 +31,8 @@ def check_writable_dir(path: str | Path, flag: str = "--output_dir") -> Path:
 
 
 def _check_can_make(path: Path, flag: str) -> None:
-    """`SystemExit` unless `path` (not a file) can be made: its first existing ancestor is a writable folder."""
+    """`SystemExit` unless `path` (not a file) can be made: its first existing ancestor is a writable
+    folder."""
     if path.exists() and not path.is_dir():
         raise SystemExit(f"{flag}={path} is a file, not a folder: pass a new folder")
     ancestor = path.absolute().parent
