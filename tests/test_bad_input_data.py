@@ -453,3 +453,23 @@ def test_a_sound_checkpoint_passes_the_check(online_run):
 
     check_checkpoint_files(online_run["out"] / "checkpoints" / "last")
     check_checkpoint_files(online_run["out"] / "checkpoints" / "000008")
+
+
+def test_online_training_of_a_non_flowmpc_checkpoint_names_the_fix(online_run, tmp_path):
+    from lerobot_flowmpc.online.train_online import train_online
+
+    fm = Path(__file__).parent / "artifacts" / "flow_matching"
+    out = tmp_path / "run"
+    args = [f"--output_dir={out}" if a.startswith("--output_dir") else a
+            for a in online_run["args"] if not a.startswith("--policy.")]
+    from lerobot.configs.policies import PreTrainedConfig
+
+    cfg = _online_cfg([*args, f"--online_steps={EPISODE_LENGTH}"])
+    cfg.policy = PreTrainedConfig.from_pretrained(fm)  # what --policy.path=<the FM checkpoint> resolves to
+    with pytest.raises(SystemExit) as err:
+        train_online(cfg)
+    assert str(err.value.code) == (
+        "--policy is a 'flow_matching' policy, but online training trains a FlowMPC world model: pass "
+        "--policy.path=<flowmpc checkpoint>, or --policy.type=flowmpc --policy.fm_policy_path=<this "
+        "flow_matching checkpoint>"
+    )

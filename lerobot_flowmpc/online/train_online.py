@@ -96,6 +96,12 @@ class OnlineTrainer:
             raise SystemExit(
                 "no policy: pass --policy.path=<FlowMPC checkpoint> or --policy.type=flowmpc ..."
             )
+        if cfg.policy.type != "flowmpc":  # e.g. --policy.path of the FM checkpoint itself
+            raise SystemExit(
+                f"--policy is a {cfg.policy.type!r} policy, but online training trains a FlowMPC world "
+                "model: pass --policy.path=<flowmpc checkpoint>, or --policy.type=flowmpc "
+                f"--policy.fm_policy_path=<this {cfg.policy.type} checkpoint>"
+            )
         cfg.policy.push_to_hub = False if cfg.policy.repo_id is None else cfg.policy.push_to_hub
         set_seed(cfg.seed)
         torch.set_num_threads(max(1, torch.get_num_threads()))
