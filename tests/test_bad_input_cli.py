@@ -307,3 +307,16 @@ def test_lerobot_train_on_nan_actions_stops_naming_the_episode_and_saves_nothing
     assert proc.returncode != 0
     assert f"ValueError: {NAN_DATASET_ERROR.format(root=root)}" in proc.stderr.splitlines()
     assert not (out / "checkpoints").exists()
+
+
+def test_planning_on_an_observation_without_the_camera_names_what_is_missing():
+    from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
+
+    policy = FlowMPCPolicy.from_pretrained(ARTIFACTS / "flowmpc")  # its FM reads a state and a camera
+    policy.reset()
+    with pytest.raises(ValueError) as info:  # what lerobot-eval on a state-only env hands it
+        policy.select_action({STATE: torch.zeros(1, 5)})
+    assert str(info.value).startswith(
+        "flowmpc: the observation lacks ['observation.images.base_camera'] that the policy reads (it "
+        "has ['observation.state']): evaluate on an env that gives them"
+    )

@@ -98,6 +98,19 @@ def check_finite_loss(loss: Tensor, batch: dict, policy: str) -> None:
     )
 
 
+def check_observation(batch: dict, input_features: dict, policy: str) -> None:
+    """Raise `ValueError` when an observation lacks an input the policy reads (e.g. `lerobot-eval` of an RGB
+    policy on an env without a camera)."""
+    missing = [key for key in input_features if key not in batch]
+    if missing:
+        raise ValueError(
+            f"{policy}: the observation lacks {missing} that the policy reads (it has "
+            f"{sorted(k for k in batch if k.startswith('observation'))}): evaluate on an env that gives "
+            "them, for maniskill the obs mode, camera and privileged state the policy was trained with "
+            "(--env.obs_mode=rgb for a camera, --env.privileged_state=true for the environment state)"
+        )
+
+
 def _hint(key: str, shape: tuple[int, ...]) -> str:
     """The env setting that gives `key` this shape, as far as this package knows it."""
     if key == ACTION:

@@ -34,7 +34,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import get_dtype_from_parameters, populate_queues
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
-from ..checks import check_checkpoint_fits, check_dataset_stats, check_finite_batch, check_finite_loss
+from .. import checks
 from .configuration_flow_matching import SMALL_CONV_BACKBONE, FlowMatchingConfig
 
 ACTION_IS_PAD = "action_is_pad"
@@ -139,7 +139,7 @@ class FlowMatchingPolicy(PreTrainedPolicy):
         normalization lives in the processors."""
         super().__init__(config)
         config.validate_features()
-        check_dataset_stats(kwargs.get("dataset_meta"), self.name)
+        checks.check_dataset_stats(kwargs.get("dataset_meta"), self.name)
         self.config = config
         self.image_keys: list[str] = list(config.image_features)
         self.use_env_state = bool(config.use_env_state and config.env_state_feature is not None)
@@ -165,7 +165,7 @@ class FlowMatchingPolicy(PreTrainedPolicy):
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
         """LeRobot's loader, after a one-line error if ``config`` gives a feature another shape."""
-        check_checkpoint_fits(pretrained_name_or_path, config)
+        checks.check_checkpoint_fits(pretrained_name_or_path, config)
         return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
 
     def reset(self) -> None:
@@ -196,7 +196,7 @@ class FlowMatchingPolicy(PreTrainedPolicy):
         for key in (OBS_STATE, ACTION):
             if key not in batch:
                 raise ValueError(f"The training batch lacks {key!r}; the flow_matching policy needs it.")
-        check_finite_batch(batch, self.name)
+        checks.check_finite_batch(batch, self.name)
         actions = batch[ACTION]  # (B, horizon, A)
         is_pad = batch.get(ACTION_IS_PAD)
         if is_pad is not None:
@@ -221,7 +221,7 @@ class FlowMatchingPolicy(PreTrainedPolicy):
             mask = torch.ones_like(err[..., :1])  # (B, horizon, 1)
         valid = mask.sum(dim=(1, 2)) * err.shape[-1]  # (B,)
         per_sample = (err * mask).sum(dim=(1, 2)) / valid.clamp_min(1)  # (B,)
-        check_finite_loss(per_sample, batch, self.name)  # before backward: no NaN weights get saved
+        checks.check_finite_loss(per_sample, batch, self.name)  # before backward: no NaN weights get saved
         if reduction == "none":
             return per_sample, {}
         loss = (err * mask).sum() / valid.sum().clamp_min(1)

@@ -21,7 +21,7 @@ from torch import Tensor
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD
 
-from ..checks import check_checkpoint_fits, check_dataset_stats, check_finite_batch, check_finite_loss
+from .. import checks
 from .configuration_flowmpc import FlowMPCConfig, fm_config_from_dict
 from .latent_cache import FM_LATENT, check_latent_cache
 from .planner import plan, plan_length, rank_proposals
@@ -63,7 +63,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
         config.validate_features()
         if dataset_meta is not None:
             check_dataset_features(dataset_meta.features)
-            check_dataset_stats(dataset_meta, self.name)
+            checks.check_dataset_stats(dataset_meta, self.name)
         fm_cls = _flow_matching_policy_class()
         fm_cfg = fm_config_from_dict(config.fm_config, device=config.device)
         if _from_checkpoint:
@@ -124,7 +124,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, strict: bool = True, **kwargs):
         """Load a FlowMPC checkpoint; the FM weights come from it, not from ``fm_policy_path``."""
-        check_checkpoint_fits(pretrained_name_or_path, kwargs.get("config"))
+        checks.check_checkpoint_fits(pretrained_name_or_path, kwargs.get("config"))
         kwargs["_from_checkpoint"] = True
         policy = super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
         check_latent_cache(kwargs.get("dataset_meta"), policy.fm, policy.name)
@@ -205,7 +205,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
         missing = [k for k in (REWARD, DONE) if k not in batch]
         if missing:
             raise ValueError(f"FlowMPC world-model training needs {missing} in the batch: {COLLECT_HINT}")
-        check_finite_batch(batch, self.name)
+        checks.check_finite_batch(batch, self.name)
         t = self.config.train_horizon
         b = batch[ACTION].shape[0]
         x = self.model_states(batch)  # (B, T+1, Dx)
@@ -231,7 +231,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
         # stored (an episode's last frame) is left out of the Q loss instead of being treated as terminal.
         value_valid = valid if self.config.done_is_terminal else valid & next_valid
         loss, info = self.world_model.loss(x, action, reward, done, valid, next_valid, value_valid)
-        check_finite_loss(loss, batch, self.name)  # before backward: no NaN weights get saved
+        checks.check_finite_loss(loss, batch, self.name)  # before backward: no NaN weights get saved
         return loss, info
 
     # ---- acting ------------------------------------------------------------------------------
@@ -245,6 +245,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
         """Plan the next normalized action (B, A) from normalized observations (state (B, Ds), images)."""
         if self.config.mode == "fm_only":
             return self.fm.select_action(batch)
+        checks.check_observation(batch, self.config.input_features, self.name)
         frame = {k: batch[k].unsqueeze(1) for k in [OBS_STATE, *self.image_keys]}  # (B, 1, ...)
         z_viz = self.encode_viz(frame)  # (B, 1, viz) or None
         if not self._history:
