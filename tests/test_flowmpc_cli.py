@@ -85,3 +85,15 @@ def test_lerobot_train_then_lerobot_eval(tmp_path, tiny_dataset, fm_checkpoint):
     metrics = info["per_task"][0]["metrics"]
     assert (metrics["successes"], metrics["sum_rewards"]) == ([False], [0.0])
     assert (info["overall"]["n_episodes"], info["overall"]["pc_success"]) == (1, 0.0)
+
+
+def test_flowmpc_eval_help_shows_every_default():
+    from lerobot_flowmpc.eval.cli import build_parser
+
+    text = " ".join(build_parser().format_help().split())
+    for shown in ("episodes per checkpoint (default: 50)", "parallel envs per rollout (default: 1)",
+                  "online collection (1000+ / 10000+) seeds (default: 100000)",
+                  "policy device (default: the checkpoint's)",
+                  "(default: outputs/eval/<date>/<time>_flowmpc_eval)", "95% Wilson CIs"):
+        assert shown in text, shown
+    assert "(default: None)" not in text and "%%" not in text

@@ -46,29 +46,35 @@ from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import MODES as PLAN
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="flowmpc-eval",
-        description="Evaluate LeRobot policy checkpoints with anytime/end success and 95%% Wilson CIs. "
+        description="Evaluate LeRobot policy checkpoints with anytime/end success and 95% Wilson CIs. "
         "Unrecognised --env.<field>=... arguments configure the env (default --env.type=maniskill); "
         "--policy.<field>=... arguments override every checkpoint's config.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,  # every option's line shows its default
     )
     p.add_argument("--config_path", default=None,
                    help="JSON file with these settings (keys: " + ", ".join(CONFIG_KEYS) + "); "
-                   "flags given beside it override it (see configs/README.md)")
+                   "flags given beside it override it (see configs/README.md) (default: none)%(default).0s")
     p.add_argument("--policy.path", dest="paths", action="append", default=[],
-                   help="checkpoint (pretrained_model dir or Hub id); repeat to compare several")
+                   help="checkpoint (pretrained_model dir or Hub id); repeat to compare several (default: "
+                   "none)%(default).0s")
     p.add_argument("--label", dest="labels", action="append", default=[],
-                   help="name of the matching --policy.path in tables (default: derived from the path)")
+                   help="name of the matching --policy.path in tables (default: derived from the path)"
+                   "%(default).0s")  # %(default).0s prints nothing: the default is said in words
     p.add_argument("--modes", default="",
                    help=f"comma list of FlowMPC planner modes {PLANNER_MODES}: each flowmpc checkpoint is "
-                   "evaluated once per mode (--policy.mode=<mode>)")
+                   "evaluated once per mode (--policy.mode=<mode>) (default: none, the checkpoint's own mode)"
+                   "%(default).0s")
     p.add_argument("--train_dir", action="append", default=[],
-                   help="lerobot-train output dir: evaluate every checkpoints/<step> and draw curves.png")
+                   help="lerobot-train output dir: evaluate every checkpoints/<step> and draw curves.png "
+                   "(default: none)%(default).0s")
     p.add_argument("--n_episodes", type=int, default=50, help="episodes per checkpoint")
     p.add_argument("--batch_size", type=int, default=1, help="parallel envs per rollout")
     p.add_argument("--seed", type=int, default=100_000,
                    help="first env seed (episode i uses seed + i); the default keeps evaluation disjoint "
                    "from demonstration (0+) and online collection (1000+ / 10000+) seeds")
-    p.add_argument("--device", default=None, help="policy device (default: the checkpoint's)")
-    p.add_argument("--output_dir", type=Path, default=None, help="where results go (must be new or empty)")
+    p.add_argument("--device", default=None, help="policy device (default: the checkpoint's)%(default).0s")
+    p.add_argument("--output_dir", type=Path, default=None, help="where results go, a new or empty folder "
+                   "(default: outputs/eval/<date>/<time>_flowmpc_eval)%(default).0s")
     return p
 
 
