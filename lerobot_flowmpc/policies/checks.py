@@ -71,18 +71,20 @@ def check_dataset_stats(dataset_meta, policy: str) -> None:
 
 
 def check_finite_batch(batch: dict, policy: str) -> None:
-    """Raise `NonFiniteTrainingError` when a float entry of `CHECKED_KEYS` holds NaN/inf."""
-    for key in CHECKED_KEYS:
-        value = batch.get(key)
-        if (not isinstance(value, Tensor) or not value.is_floating_point()
-                or bool(torch.isfinite(value).all())):
-            continue
+    """Raise `NonFiniteTrainingError` when a float entry of `CHECKED_KEYS` holds NaN/inf (one device sync per
+    batch: this runs at every training step)."""
+    values = {k: v for k in CHECKED_KEYS
+              if isinstance(v := batch.get(k), Tensor) and v.is_floating_point()}
+    if not values or bool(torch.stack([torch.isfinite(v).all() for v in values.values()]).all()):
+        return
+    for key, value in values.items():
         rows = ~torch.isfinite(value.reshape(value.shape[0], -1)).all(dim=1)  # (B,)
-        raise NonFiniteTrainingError(
-            f"{policy}: the training batch's '{key}' holds NaN/inf ({_batch_rows(batch, rows)}): the dataset "
-            "is corrupt there; re-create it (the project's converter and collector refuse such values) "
-            "or drop those episodes"
-        )
+        if bool(rows.any()):
+            raise NonFiniteTrainingError(
+                f"{policy}: the training batch's '{key}' holds NaN/inf ({_batch_rows(batch, rows)}): the "
+                "dataset is corrupt there; re-create it (the project's converter and collector refuse such "
+                "values) or drop those episodes"
+            )
 
 
 def check_finite_loss(loss: Tensor, batch: dict, policy: str) -> None:
