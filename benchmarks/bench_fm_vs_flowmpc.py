@@ -8,8 +8,13 @@ FM, FlowMPC, FlowMPC in ``rerank`` mode, and the ablations (first ``ablation_epi
 no FM proposals (``mppi``), no online data (the offline checkpoint), no constraint (trust region and gate
 off). ``results.md`` has the paired sign tests against FM; ``curve.png`` the online curve.
 
+``--expert=sac`` is the paper's data path: demonstrations from a SAC agent on the privileged state
+(``--expert_path``, or trained first with the demo's ``SAC_RECIPE``, 80k env steps) instead of the scripted
+expert, then the same FM, world model, online phase and evaluation.
+
     python benchmarks/bench_fm_vs_flowmpc.py --output_dir outputs/bench_fm_vs_flowmpc
     python benchmarks/bench_fm_vs_flowmpc.py --output_dir outputs/bench_rerank --flowmpc_mode=rerank
+    python benchmarks/bench_fm_vs_flowmpc.py --output_dir outputs/bench_sac --expert=sac --no_ablations
 """
 
 import argparse
@@ -32,12 +37,18 @@ def main() -> None:
     p.add_argument("--flowmpc_mode", choices=("flowmpc", "rerank"), default="flowmpc",
                    help="FlowMPC planner for collection and evaluation (see lerobot_flowmpc.demo)")
     p.add_argument("--no_ablations", action="store_true", help="evaluate FM and FlowMPC only")
+    p.add_argument("--expert", choices=("scripted", "sac"), default="scripted", help="demonstrator")
+    p.add_argument("--expert_path", type=Path, default=None,
+                   help="trained SAC run folder for --expert=sac (default: train one first)")
     args = p.parse_args()
     size = apply_overrides(BENCH, args.overrides)
+    if args.expert_path is not None and args.expert != "sac":
+        raise SystemExit("--expert_path is only used with --expert=sac: add --expert=sac or drop it")
     if size.eval_episodes < 200:
         raise SystemExit(f"the benchmark needs >= 200 eval episodes per policy, got {size.eval_episodes}")
     run_demo(args.output_dir, size, obs_mode=args.obs_mode, seed=args.seed, quiet=True,
-             flowmpc_mode=args.flowmpc_mode, ablations=not args.no_ablations)
+             flowmpc_mode=args.flowmpc_mode, ablations=not args.no_ablations, expert=args.expert,
+             expert_path=args.expert_path)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,9 @@
 
 Stages (each prints its progress; heavy ones run LeRobot's own CLIs as subprocesses):
 
-1. scripted privileged expert -> LeRobotDataset (``lerobot_flowmpc.datasets.collect``);
+1. scripted privileged expert -> LeRobotDataset (``lerobot_flowmpc.datasets.collect``); with
+   ``--expert=sac`` the paper's expert instead: a SAC agent on the privileged state trained first with
+   ``SAC_RECIPE`` (``flowmpc-train-sac``, ``sac_steps`` env steps), or the one at ``--expert_path``;
 2. Flow Matching policy: ``lerobot-train --policy.type=flow_matching``;
 3. FlowMPC world model, offline: ``lerobot-train --policy.type=flowmpc --policy.fm_policy_path=<FM>``;
 4. short online phase: ``flowmpc-train-online`` (replay preloaded with the demonstrations; collection
@@ -40,7 +42,8 @@ CKPT = Path("checkpoints") / "last" / "pretrained_model"
 class DemoSize:
     """Sizes of every stage."""
 
-    episodes: int  # scripted demonstrations
+    episodes: int  # expert demonstrations (every episode kept, failed ones too, as in the paper)
+    sac_steps: int  # SAC expert env steps when --expert=sac trains one (SAC_RECIPE)
     episode_length: int  # env steps per episode (PickCube: 50)
     fm_steps: int  # FM gradient steps
     fm_batch: int  # FM batch size
@@ -70,7 +73,8 @@ class DemoSize:
 
 
 FULL = DemoSize(
-    episodes=60, episode_length=50, fm_steps=2000, fm_batch=32, fm_down_dims=(32, 64, 128), fm_horizon=16,
+    episodes=60, sac_steps=80_000, episode_length=50, fm_steps=2000, fm_batch=32, fm_down_dims=(32, 64, 128),
+    fm_horizon=16,
     fm_n_action_steps=4, fm_inference_steps=10, fm_lr=1e-3, wm_steps=600, wm_batch=64, wm_hidden=256,
     num_q=5, num_samples=128, num_fm_samples=24, iterations=3, num_elites=16, num_workers=1,
     online_warmup=0, online_steps=1500,
@@ -78,7 +82,7 @@ FULL = DemoSize(
     ablation_episodes=50, eval_batch=10,
 )
 TOY = DemoSize(
-    episodes=2, episode_length=6, fm_steps=2, fm_batch=4, fm_down_dims=(16, 32), fm_horizon=4,
+    episodes=2, sac_steps=40, episode_length=6, fm_steps=2, fm_batch=4, fm_down_dims=(16, 32), fm_horizon=4,
     fm_n_action_steps=2, fm_inference_steps=2, fm_lr=1e-3, wm_steps=2, wm_batch=4, wm_hidden=32,
     num_q=2, num_samples=16, num_fm_samples=4, iterations=1, num_elites=4, num_workers=0,
     online_warmup=2, online_steps=6,
@@ -92,6 +96,12 @@ TOY = DemoSize(
 PLANNER_FLAGS = (
     "--policy.sampling_init=residual", "--policy.residual_std=0.05", "--policy.trust_radius=0.2",
     "--policy.trust_scale=1.0", "--policy.anchor_margin=0.5", "--policy.action_selection=best",
+)
+# The SAC expert's CPU recipe (2 envs, 256x256 MLPs, one update per env step; 80k env steps take about 20 min
+# on one core); its size-dependent flags come from _sac_cmd.
+SAC_RECIPE = (
+    "--env.task=PickCube-v1", "--env.control_mode=pd_ee_delta_pos", "--num_envs=2", "--hidden_dims=[256,256]",
+    "--batch_size=128", "--utd=1.0", "--buffer_size=500000", "--eval_episodes=10",
 )
 # Seeds: demonstrations seed .. seed + episodes - 1, online collection 10000+, online evaluation 300000+,
 # the reported evaluation 100000+.
@@ -136,6 +146,16 @@ def _train_cmd(args: list[str], steps: int, batch: int, workers: int, seed: int,
             f"--output_dir={out}"]
 
 
+def _sac_cmd(size: DemoSize, seed: int, out: Path) -> list[str]:
+    """``flowmpc-train-sac`` with ``SAC_RECIPE``: random actions for the first 2000 steps (fewer at toy size),
+    a 10-episode evaluation and a checkpoint every 5000."""
+    every = min(5000, size.sac_steps)
+    return [sys.executable, "-m", "lerobot_flowmpc.experts.sac.cli", *SAC_RECIPE,
+            f"--total_steps={size.sac_steps}", f"--learning_starts={min(2000, size.sac_steps // 2)}",
+            f"--eval_every={every}", f"--checkpoint_every={every}", "--progress=false", f"--seed={seed}",
+            f"--output_dir={out}"]
+
+
 def _env_args(obs_mode: str, size: DemoSize) -> list[str]:
     return ["--env.type=maniskill", f"--env.obs_mode={obs_mode}",
             f"--env.episode_length={size.episode_length}", "--env.sim_backend=cpu", "--env.render=false"]
@@ -149,13 +169,16 @@ def run_demo(
     quiet: bool = False,
     flowmpc_mode: str = "flowmpc",
     ablations: bool = False,
+    expert: str = "scripted",
+    expert_path: Path | None = None,
 ) -> dict:
     """Run all stages into ``output_dir`` (must be new); returns the evaluation results.
 
     With ``flowmpc_mode="flowmpc"`` the online checkpoint is also evaluated in ``rerank`` mode. ``ablations``
     adds, on the first ``size.ablation_episodes`` of the same seeds: ``mppi`` (no FM proposals, no
     constraint), the offline checkpoint (no online data) and the online one without the trust region and
-    gate (no constraint)."""
+    gate (no constraint). ``expert="sac"`` collects the demonstrations with the SAC checkpoint at
+    ``expert_path``, or trains one first (``SAC_RECIPE``, ``size.sac_steps`` env steps) into ``sac/``."""
     import lerobot_flowmpc  # noqa: F401
     from lerobot_flowmpc.datasets.collect import collect_demos
     from lerobot_flowmpc.datasets.writing import quiet_writer_logs
@@ -179,22 +202,30 @@ def run_demo(
         now = _cpu_seconds()
         stage_cpu[name], cpu_mark[0] = now - cpu_mark[0], now
         print(f"[{name}] {stage_s[name]:.0f}s wall, {stage_cpu[name]:.0f} CPU-s", flush=True)
-    n = 5
+    train_sac = expert == "sac" and expert_path is None
+    n, i = 5 + train_sac, 1 + train_sac
     py = sys.executable
     data_root, repo_id = output_dir / "data", "local/flowmpc_demo_pickcube"
 
-    _banner(1, n, f"scripted expert -> LeRobotDataset ({size.episodes} episodes, obs_mode={obs_mode})", t0)
+    if train_sac:
+        _banner(1, n, f"SAC expert: flowmpc-train-sac ({size.sac_steps} env steps)", t0)
+        t = time.perf_counter()
+        expert_path = output_dir / "sac"
+        _run(_sac_cmd(size, seed, expert_path), logs / "sac_train.log", quiet)
+        stage_done("sac_train", t)
+    _banner(i, n, f"{expert} expert -> LeRobotDataset ({size.episodes} episodes, obs_mode={obs_mode})", t0)
     t = time.perf_counter()
     env_cfg = ManiSkillEnvConfig(obs_mode=obs_mode, episode_length=size.episode_length, sim_backend="cpu",
                                  camera_width=64, camera_height=64)
-    res = collect_demos(env_cfg, data_root, size.episodes, repo_id=repo_id, seed=seed, use_videos=True)
+    res = collect_demos(env_cfg, data_root, size.episodes, repo_id=repo_id, expert=expert,
+                        expert_path=expert_path, seed=seed, use_videos=True)
     print(f"{res.num_episodes} episodes, {res.num_frames} frames, expert end-success {res.success_rate:.0%}, "
           f"{res.seconds:.0f}s", flush=True)
     stage_done("collect", t)
     data_args = [f"--dataset.repo_id={repo_id}", f"--dataset.root={data_root}"]
     cam = [] if obs_mode == "state" else ["--env.camera_width=64", "--env.camera_height=64"]
 
-    _banner(2, n, f"Flow Matching policy: lerobot-train ({size.fm_steps} steps)", t0)
+    _banner(i + 1, n, f"Flow Matching policy: lerobot-train ({size.fm_steps} steps)", t0)
     t = time.perf_counter()
     fm_dir = output_dir / "fm"
     dims = ",".join(map(str, size.fm_down_dims))
@@ -211,7 +242,7 @@ def run_demo(
          logs / "fm_train.log", quiet)
     stage_done("fm_train", t)
 
-    _banner(3, n, f"FlowMPC world model, offline: lerobot-train ({size.wm_steps} steps)", t0)
+    _banner(i + 2, n, f"FlowMPC world model, offline: lerobot-train ({size.wm_steps} steps)", t0)
     t = time.perf_counter()
     wm_dir = output_dir / "flowmpc_offline"
     planner = [
@@ -229,7 +260,7 @@ def run_demo(
          logs / "flowmpc_offline_train.log", quiet)
     stage_done("flowmpc_offline_train", t)
 
-    _banner(4, n, f"FlowMPC online phase: flowmpc-train-online ({size.online_steps} env steps)", t0)
+    _banner(i + 3, n, f"FlowMPC online phase: flowmpc-train-online ({size.online_steps} env steps)", t0)
     t = time.perf_counter()
     online_dir = output_dir / "flowmpc_online"
     _run([py, "-m", "lerobot_flowmpc.online.train_online", f"--policy.path={wm_dir / CKPT}", *data_args,
@@ -242,7 +273,7 @@ def run_demo(
          logs / "flowmpc_online.log", quiet)
     stage_done("flowmpc_online", t)
 
-    _banner(5, n, f"evaluation: FM vs FlowMPC on the same {size.eval_episodes} seeds", t0)
+    _banner(i + 4, n, f"evaluation: FM vs FlowMPC on the same {size.eval_episodes} seeds", t0)
     t = time.perf_counter()
     eval_dir = output_dir / "eval"
     variants = [evaluate.Variant("FM", str(fm_dir / CKPT)),
@@ -276,6 +307,7 @@ def run_demo(
         shutil.copy2(online_dir / "curve.png", output_dir / "curve.png")
     total = time.perf_counter() - t0
     summary = {"size": asdict(size), "obs_mode": obs_mode, "seed": seed, "flowmpc_mode": flowmpc_mode,
+               "expert": expert, "expert_path": None if expert_path is None else str(expert_path),
                "stage_seconds": stage_s,
                "stage_cpu_seconds": stage_cpu,
                "total_seconds": total, "cpu_count": os.cpu_count(),
@@ -322,6 +354,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="override any size field, e.g. --set fm_steps=300 --set fm_batch=32 (see DemoSize)")
     p.add_argument("--seed", type=int, default=0, help="seed of demonstrations and training")
+    p.add_argument("--expert", choices=("scripted", "sac"), default="scripted",
+                   help="demonstrator: the scripted privileged expert, or SAC on the privileged state (the "
+                   "paper's; trained first with SAC_RECIPE unless --expert_path is given)")
+    p.add_argument("--expert_path", type=Path, default=None,
+                   help="trained SAC run folder (flowmpc-train-sac --output_dir) for --expert=sac")
     p.add_argument("--flowmpc_mode", choices=("flowmpc", "rerank"), default="flowmpc",
                    help="FlowMPC planner for collection and evaluation: flowmpc (the paper's MPPI over FM + "
                    "Gaussian samples, with PLANNER_FLAGS) or rerank (the world model picks the best FM "
@@ -340,9 +377,12 @@ def main(argv: list[str] | None = None) -> None:
                 raise SystemExit(f"--{name} must be >= 1, got {value}")
             size = replace(size, **{name: value})
     size = apply_overrides(size, args.overrides)
+    if args.expert_path is not None and args.expert != "sac":
+        raise SystemExit("--expert_path is only used with --expert=sac: add --expert=sac or drop it")
     output_dir = args.output_dir or Path("outputs/demo") / time.strftime("%Y-%m-%d_%H-%M-%S")
     run_demo(output_dir, size, obs_mode=args.obs_mode, seed=args.seed, quiet=args.quiet,
-             flowmpc_mode=args.flowmpc_mode, ablations=args.ablations)
+             flowmpc_mode=args.flowmpc_mode, ablations=args.ablations, expert=args.expert,
+             expert_path=args.expert_path)
 
 
 if __name__ == "__main__":

@@ -44,3 +44,22 @@ def test_demo_toy_pipeline(tmp_path, capsys):
     stages = {"collect", "fm_train", "flowmpc_offline_train", "flowmpc_online", "eval"}
     assert set(summary["stage_seconds"]) == stages == set(summary["stage_cpu_seconds"])
     assert result["results"]["FM"]["n_episodes"] == TOY.eval_episodes
+
+
+@pytest.mark.slow
+def test_demo_toy_pipeline_with_a_sac_expert(tmp_path, capsys):
+    out = tmp_path / "demo"
+    result = run_demo(out, TOY, quiet=True, expert="sac")
+    printed = capsys.readouterr().out
+    for stage in range(1, 7):
+        assert f"=== [{stage}/6]" in printed  # the SAC expert is trained first
+    assert "$ -m lerobot_flowmpc.experts.sac.cli --env.task=PickCube-v1" in printed
+    sac_metrics = [json.loads(line) for line in (out / "sac" / "metrics.jsonl").read_text().splitlines()]
+    assert max(m["env_steps"] for m in sac_metrics if "env_steps" in m) == TOY.sac_steps
+    info = json.loads((out / "data" / "meta" / "info.json").read_text())
+    assert info["total_episodes"] == TOY.episodes
+    summary = json.loads((out / "summary.json").read_text())
+    assert (summary["expert"], summary["expert_path"]) == ("sac", str(out / "sac"))
+    assert set(summary["stage_seconds"]) == {"sac_train", "collect", "fm_train", "flowmpc_offline_train",
+                                             "flowmpc_online", "eval"}
+    assert list(result["results"]) == ["FM", "FlowMPC", "FlowMPC rerank"]

@@ -42,3 +42,6 @@ def cli() -> None:
 
 
 __all__ = ["cli", "main"]
+
+if __name__ == "__main__":
+    cli()
