@@ -10,10 +10,10 @@ Every episode falls in the first class that matches, from ManiSkill's per-step t
 - ``grasped, never placed``: grasped at some step, never at the goal;
 - ``never grasped``.
 
-Same flags as ``flowmpc-eval`` (``--policy.path``/``--label`` pairs, ``--modes``, ``--policy.<field>``
-overrides for every checkpoint, ``--env.*``, ``--n_episodes``, ``--seed``, ``--batch_size``); every policy
-runs on the same seeds. Prints a table (counts per class) and, with ``--output_dir``, writes
-``failure_modes.json`` with every episode's class and per-step flags.
+Same options as ``flowmpc-eval`` (``EvalConfig``: ``--policy.path``/``--label`` pairs, ``--modes``,
+``--policy.<field>`` overrides for every checkpoint, ``--env.*``, ``--n_episodes``, ``--seed``,
+``--batch_size``); every policy runs on the same seeds. Prints a table (counts per class) and, with
+``--output_dir``, writes ``failure_modes.json`` with every episode's class and per-step flags.
 
     python benchmarks/failure_modes.py --env.type=maniskill --env.obs_mode=state --env.sim_backend=cpu \\
         --n_episodes=100 --batch_size=10 --seed=200000 \\
@@ -30,7 +30,8 @@ from lerobot.envs import close_envs, make_env
 from lerobot.utils.random_utils import set_seed
 
 from lerobot_flowmpc.atomic import atomic_dir
-from lerobot_flowmpc.eval.cli import build_variants, parse_args
+from lerobot_flowmpc.eval.cli import build_variants
+from lerobot_flowmpc.eval.config import parse_eval_cli
 from lerobot_flowmpc.eval.rollouts import evaluate_policy, load_policy
 
 CLASSES = ("end success", "reached, then lost", "placed, never at rest", "grasped, never placed",
@@ -51,10 +52,11 @@ def classify(success: list[bool], flags: list[dict[str, bool]]) -> str:
 
 
 def run(argv: list[str] | None = None) -> dict[str, list[dict]]:
-    args, env_cfg, overrides = parse_args(argv)
+    args = parse_eval_cli(argv)
+    env_cfg = args.env
     if env_cfg.sim_backend == "gpu":
         raise SystemExit("failure_modes reads per-step flags from the CPU env: pass --env.sim_backend=cpu")
-    variants = build_variants(args.paths, args.labels, [m for m in args.modes.split(",") if m], overrides)
+    variants = build_variants(args)
     if not variants:
         raise SystemExit("nothing to analyse: pass --policy.path=<checkpoint> (repeatable)")
     envs = make_env(env_cfg, n_envs=min(args.batch_size, args.n_episodes))

@@ -15,21 +15,6 @@ from pathlib import Path
 from lerobot_flowmpc import compat
 
 
-def _message(err: BaseException) -> str:
-    """The first line of what went wrong: a draccus decoding error names the flag; for a config that could
-    not be built ("Couldn't instantiate class ...") the error its `__post_init__` raised."""
-    import draccus
-
-    while (
-        isinstance(err, draccus.utils.ParsingError)
-        and not isinstance(err, draccus.utils.DecodingError)
-        and (err.__cause__ or err.__context__) is not None
-    ):
-        err = err.__cause__ or err.__context__
-    text = str(err).strip()
-    return text.splitlines()[0] if text else type(err).__name__
-
-
 def parse_cli[T](config_class: type[T], argv: Sequence[str] | None = None) -> T:
     """Parse `argv` (default `sys.argv[1:]`) into a `config_class` with draccus.
 
@@ -51,11 +36,10 @@ def parse_cli[T](config_class: type[T], argv: Sequence[str] | None = None) -> T:
             raise SystemExit(f"error: --config_path={config_path} is not a file")
         args = parser.filter_arg("config_path", args)
     try:
-        return draccus.parse(config_class=config_class, config_path=config_path, args=args)
+        return draccus.parse(config_class=config_class, config_path=config_path, args=args,
+                             exit_on_error=False)
     except (draccus.utils.DraccusException, yaml.YAMLError, ValueError, TypeError) as err:
-        if compat.already_reported(err):  # a config's __post_init__ message is out already, as one line
-            raise SystemExit(1) from None
-        raise SystemExit(f"error: {_message(err)}") from None
+        raise compat.parse_failure(err) from None  # one line (none more if __post_init__ printed it)
 
 
 __all__ = ["parse_cli"]

@@ -13,7 +13,7 @@ from lerobot.configs.train import TrainPipelineConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
-from lerobot_flowmpc.eval import cli as eval_cli
+from lerobot_flowmpc.eval.config import normalize_argv, parse_eval_cli
 from lerobot_flowmpc.online.config import OnlineTrainConfig
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
@@ -138,43 +138,74 @@ def test_online_config(name, monkeypatch, tmp_path, fm_checkpoint):
 @pytest.mark.parametrize("name", EVAL)
 def test_eval_config(name):
     data = json.loads((CONFIGS / name).read_text())
-    args, env_cfg, overrides = eval_cli.parse_args([f"--config_path={CONFIGS / name}"])
-    assert isinstance(env_cfg, ManiSkillEnvConfig) and env_cfg.episode_length == 50
-    assert args.paths == [p["path"] for p in data["policies"]] and args.labels == ["FM", "FlowMPC"]
+    cfg = parse_eval_cli([f"--config_path={CONFIGS / name}"])
+    assert isinstance(cfg.env, ManiSkillEnvConfig) and cfg.env.episode_length == 50
+    assert cfg.policy.path == data["policy"]["path"] and len(cfg.policy.path) == 2
+    assert cfg.label == ["FM", "FlowMPC"]
     keys = ("n_episodes", "batch_size", "seed")
-    assert [getattr(args, k) for k in keys] == [data[k] for k in keys]
-    assert str(args.output_dir) == data["output_dir"] and overrides == []
+    assert [getattr(cfg, k) for k in keys] == [data[k] for k in keys]
+    assert str(cfg.output_dir) == data["output_dir"] and cfg.policy.overrides == []
     setting = paper_setting(name)
     if setting:
-        assert env_cfg.task == setting[0] and env_cfg.obs_mode == "rgb"
-        assert args.n_episodes == 4096  # the paper's evaluation size
+        assert cfg.env.task == setting[0] and cfg.env.obs_mode == "rgb"
+        assert cfg.n_episodes == 4096  # the paper's evaluation size
     else:
-        assert env_cfg.sim_backend == "cpu"
+        assert cfg.env.sim_backend == "cpu"
 
 
-def test_eval_config_path_overrides_and_errors(tmp_path):
+def test_eval_config_path_overrides_and_errors(tmp_path, capsys):
     path = CONFIGS / "eval_pickcube_cpu.json"
-    args, env_cfg, overrides = eval_cli.parse_args([
-        f"--config_path={path}", "--policy.path=a/pretrained_model", "--n_episodes=5",
+    cfg = parse_eval_cli([
+        f"--config_path={path}", "--policy.path=a/pretrained_model", "--label=A", "--n_episodes=5",
         "--env.camera_width=64", "--policy.num_samples=32",
     ])
-    assert args.paths == ["a/pretrained_model"] and args.labels == []  # the command line's list replaces
-    assert args.n_episodes == 5 and args.batch_size == 10  # flags win, the rest comes from the file
-    assert env_cfg.camera_width == 64 and env_cfg.obs_mode == "state" and overrides == ["--num_samples=32"]
+    assert cfg.policy.path == ["a/pretrained_model"] and cfg.label == ["A"]  # the command line's lists win
+    assert cfg.n_episodes == 5 and cfg.batch_size == 10  # flags win, the rest comes from the file
+    assert cfg.env.camera_width == 64 and cfg.env.obs_mode == "state"
+    assert cfg.policy.overrides == ["--num_samples=32"]
 
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"n_episode": 3}))
-    with pytest.raises(SystemExit, match=r"unknown key\(s\) \['n_episode'\]"):
-        eval_cli.parse_args([f"--config_path={bad}"])
-    bad.write_text(json.dumps({"policies": [{"path": "x", "label": "a"}, {"path": "y"}]}))
-    with pytest.raises(SystemExit, match="every 'policies' entry a \"label\", or none"):
-        eval_cli.parse_args([f"--config_path={bad}"])
-    with pytest.raises(SystemExit, match="cannot read --config_path"):
-        eval_cli.parse_args([f"--config_path={tmp_path / 'missing.json'}"])
+    with pytest.raises(SystemExit, match=r"^error: .*n_episode") as err:
+        parse_eval_cli([f"--config_path={bad}"])
+    assert "\n" not in str(err.value.code)
+    bad.write_text(json.dumps({"policy": {"path": ["x", "y"]}, "label": ["a"]}))
+    with pytest.raises(SystemExit) as err:
+        parse_eval_cli([f"--config_path={bad}"])
+    assert err.value.code == 1 and capsys.readouterr().err == (
+        "error: EvalConfig: got 1 --label for 2 --policy.path: give one per path or none\n")
+    with pytest.raises(SystemExit, match="^error: --config_path=.*missing.json is not a file$"):
+        parse_eval_cli([f"--config_path={tmp_path / 'missing.json'}"])
     shutil.copy(path, tmp_path / "copy.json")
     copy = str(tmp_path / "copy.json")
-    args, _, _ = eval_cli.parse_args(["--config_path", copy, "--label=x", "--policy.path=p"])
-    assert (args.paths, args.labels) == (["p"], ["x"])
+    cfg = parse_eval_cli(["--config_path", copy, "--label=x", "--policy.path=p"])
+    assert (cfg.policy.path, cfg.label) == (["p"], ["x"])
+
+
+def test_eval_list_flags_repeated_comma_or_bracketed():
+    argv = ["--policy.path=a", "--label=A", "--policy.path=b", "--label=B", "--modes=flowmpc,mppi",
+            "--train_dir=[t1,t2]", "--policy.mode=rerank", "--env.task=PickCube-v1", "--n_episodes=3"]
+    assert normalize_argv(argv) == (
+        ["--env.type=maniskill", "--env.task=PickCube-v1", "--n_episodes=3", "--policy.path=[a,b]",
+         "--label=[A,B]", "--modes=[flowmpc,mppi]", "--train_dir=[t1,t2]"],
+        ["--mode=rerank"],
+    )
+    cfg = parse_eval_cli(argv)
+    assert (cfg.policy.path, cfg.label, cfg.modes, cfg.train_dir) == (
+        ["a", "b"], ["A", "B"], ["flowmpc", "mppi"], ["t1", "t2"])
+    assert cfg.policy.overrides == ["--mode=rerank"] and cfg.n_episodes == 3
+    assert parse_eval_cli([]).policy.path == []  # nothing given: the defaults
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--n_episodes=0"], "error: EvalConfig: n_episodes=0: must be >= 1; fix --n_episodes"),
+    (["--modes=flowmpc,planner"], "error: EvalConfig: unknown planner mode(s) ['planner'] in --modes: choose "
+     "from ('flowmpc', 'mppi', 'fm_only', 'rerank')"),
+])
+def test_eval_config_refuses_bad_values_in_one_line(argv, message, capsys):
+    with pytest.raises(SystemExit) as err:
+        parse_eval_cli(argv)
+    assert err.value.code == 1 and capsys.readouterr().err.splitlines() == [message]
 
 
 def test_online_config_path_errors(tmp_path):

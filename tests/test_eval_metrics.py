@@ -210,8 +210,8 @@ def test_evaluate_namespace_console_script_and_library_imports():
                      "parse_env_config"],
         "outputs": ["config_metadata", "write_outputs"],
         "plots": ["plot_comparison", "plot_curves"],
-        "config_file": ["CONFIG_KEYS", "config_file_argv", "expand_config_path"],
-        "cli": ["PLANNER_MODES", "build_parser", "build_variants", "cli", "main", "parse_args"],
+        "config": ["PLANNER_MODES", "EvalConfig", "EvalPolicyConfig", "parse_eval_cli"],
+        "cli": ["build_variants", "cli", "main"],
     }
     assert sorted(n for names in homes.values() for n in names) == sorted(evaluate.__all__)
     for module, names in homes.items():

@@ -87,13 +87,16 @@ def test_lerobot_train_then_lerobot_eval(tmp_path, tiny_dataset, fm_checkpoint):
     assert (info["overall"]["n_episodes"], info["overall"]["pc_success"]) == (1, 0.0)
 
 
-def test_flowmpc_eval_help_shows_every_default():
-    from lerobot_flowmpc.eval.cli import build_parser
+def test_flowmpc_eval_help_shows_every_default(capsys):
+    from lerobot_flowmpc.eval.cli import main
 
-    text = " ".join(build_parser().format_help().split())
-    for shown in ("episodes per checkpoint (default: 50)", "parallel envs per rollout (default: 1)",
-                  "online collection (1000+ / 10000+) seeds (default: 100000)",
-                  "policy device (default: the checkpoint's)",
-                  "(default: outputs/eval/<date>/<time>_flowmpc_eval)", "95% Wilson CIs"):
+    with pytest.raises(SystemExit) as info:
+        main(["--help"])  # the default env type's fields are listed
+    assert info.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    for shown in ("--n_episodes int Episodes per checkpoint. (default: 50)",
+                  "--batch_size int Parallel envs per rollout. (default: 1)",
+                  "online (10000+) seeds. (default: 100000)", "Policy device; None: the checkpoint's.",
+                  "None: outputs/eval/<date>/<time>_flowmpc_eval.", "--policy.path list[str]",
+                  "--env.task [str]", "--config_path str"):
         assert shown in text, shown
-    assert "(default: None)" not in text and "%%" not in text

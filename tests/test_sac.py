@@ -329,7 +329,8 @@ def test_cli_reports_bad_input_as_one_line(tmp_path: Path, capsys):
         main(["--gamma=1.5"])
     with pytest.raises(SystemExit, match="^error: sim_backend must be 'cpu' or 'gpu', got 'tpu'$") as err:
         main(["--env.sim_backend=tpu"])
-    with pytest.raises(SystemExit, match="^error: `num_q`: Couldn't parse 'two' into an int$") as err:
+    with pytest.raises(SystemExit, match=r"^error: `num_q`: Couldn't parse 'two' into an int \(invalid "
+                       r"literal for int\(\) with base 10: 'two'\)$") as err:
         main(["--num_q=two"])
     assert "\n" not in str(err.value.code) and err.value.code != 0  # one line, non-zero exit status
 

@@ -58,11 +58,25 @@ def already_reported(error: BaseException) -> bool:
     return False
 
 
-def parse_failure(error: Exception) -> SystemExit:
-    """The `SystemExit` for a failed draccus parse in this package's CLIs: a bare exit status 1 when
-    `reports_errors` already printed the cause, else one line with draccus's message and the cause it
-    hides."""
+def parse_failure(error: BaseException) -> SystemExit:
+    """The `SystemExit` for a failed parse in this package's CLIs: a bare exit status 1 when `reports_errors`
+    already printed the cause, else one line, ``error: <message>``. For a config that could not be built
+    ("Couldn't instantiate class ...") the message is that of the error its `__post_init__` raised; for a
+    value that could not be decoded, draccus's line naming the flag plus the reason it hides."""
+    import draccus
+
     if already_reported(error):
         return SystemExit(1)
-    cause = error.__cause__
-    return SystemExit(f"error: {error} ({cause})" if cause is not None else f"error: {error}")
+    err = error
+    while (
+        isinstance(err, draccus.utils.ParsingError)
+        and not isinstance(err, draccus.utils.DecodingError)
+        and (err.__cause__ or err.__context__) is not None
+    ):
+        err = err.__cause__ or err.__context__
+    text = str(err).strip()
+    line = text.splitlines()[0] if text else type(err).__name__
+    cause = err.__cause__ if isinstance(err, draccus.utils.DecodingError) else None
+    if cause is not None and str(cause) and str(cause) not in line:
+        line += f" ({str(cause).splitlines()[0]})"
+    return SystemExit(f"error: {line}")

@@ -19,7 +19,6 @@ from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import torch
 from tqdm import tqdm
 
@@ -31,7 +30,8 @@ from lerobot.utils.constants import CHECKPOINTS_DIR, PRETRAINED_MODEL_DIR
 from lerobot.utils.random_utils import set_seed
 
 import lerobot_flowmpc  # noqa: F401  (registers --env.type=maniskill and the policy types)
-from lerobot_flowmpc.compat import parse_failure, rollout
+from lerobot_flowmpc.cli_config import parse_cli
+from lerobot_flowmpc.compat import rollout
 from lerobot_flowmpc.envs.matching import policy_env_mismatch
 from lerobot_flowmpc.eval.metrics import EpisodeResult, aggregate, episodes_from_rollout, episodes_to_json
 from lerobot_flowmpc.paths import missing_path_message
@@ -55,10 +55,7 @@ def parse_env_config(env_args: list[str]) -> EnvConfig:
     """Build an ``EnvConfig`` from ``--env.type=... --env.<field>=...`` arguments with draccus."""
     if not any(a.startswith("--env.type") for a in env_args):
         env_args = ["--env.type=maniskill", *env_args]
-    try:
-        return draccus.parse(_EnvArgs, args=env_args, exit_on_error=False).env
-    except draccus.utils.DraccusException as e:
-        raise parse_failure(e) from None
+    return parse_cli(_EnvArgs, env_args).env
 
 
 def load_policy_config(variant: Variant) -> PreTrainedConfig:
