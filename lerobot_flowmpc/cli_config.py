@@ -4,6 +4,9 @@ Every option is `--<field>=<value>`, nested configs are `--<field>.<subfield>=<v
 (JSON or YAML with the same keys, nested as objects) gives the values flags beside it override, and `--help`
 prints every option with its one-line comment and its default (LeRobot's `parser.print_scoped_help`). What
 goes wrong while parsing ends the program with one line naming the bad value and a non-zero exit status.
+A field that holds one of several registered configs (a `draccus.ChoiceRegistry`, e.g. `env: EnvConfig`) is
+chosen with `--<field>.type=<name>`; without it, `--<field>.<subfield>` flags (and `--help`) apply to the
+field's default (`default_choices`).
 """
 
 from __future__ import annotations
@@ -13,6 +16,38 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from lerobot_flowmpc import compat
+
+
+def default_choices(config_class: type) -> dict[str, str]:
+    """``{field: registered name of its default}`` for the fields of a config dataclass declared as a
+    `ChoiceRegistry` base (``env: EnvConfig``), not for those declared as one concrete config."""
+    import dataclasses
+    import typing
+
+    import draccus
+
+    hints = typing.get_type_hints(config_class)
+    choices = {}
+    for f in dataclasses.fields(config_class):
+        if f.default_factory is dataclasses.MISSING:
+            continue
+        declared, default = hints[f.name], type(f.default_factory())
+        registry = isinstance(declared, type) and issubclass(declared, draccus.ChoiceRegistry)
+        if registry and declared is not default:
+            choices[f.name] = declared.get_choice_name(default)
+    return choices
+
+
+def with_default_choices(config_class: type, args: list[str]) -> list[str]:
+    """``args`` plus ``--<field>.type=<default>`` for each choice field that flags (or ``--help``) reach but
+    no ``--<field>.type`` names; with ``--config_path`` the file says the type."""
+    if any(a == "--config_path" or a.startswith("--config_path=") for a in args):
+        return args
+    helping = "--help" in args or "-h" in args
+    added = [f"--{name}.type={choice}" for name, choice in default_choices(config_class).items()
+             if not any(a.startswith(f"--{name}.type") for a in args)
+             and (helping or any(a.startswith(f"--{name}.") for a in args))]
+    return [*added, *args]
 
 
 def parse_cli[T](config_class: type[T], argv: Sequence[str] | None = None) -> T:
@@ -26,7 +61,7 @@ def parse_cli[T](config_class: type[T], argv: Sequence[str] | None = None) -> T:
 
     from lerobot.configs import parser
 
-    args = list(sys.argv[1:] if argv is None else argv)
+    args = with_default_choices(config_class, list(sys.argv[1:] if argv is None else argv))
     if "--help" in args or "-h" in args:
         parser.print_scoped_help(config_class, args)
         raise SystemExit(0)
@@ -42,4 +77,4 @@ def parse_cli[T](config_class: type[T], argv: Sequence[str] | None = None) -> T:
         raise compat.parse_failure(err) from None  # one line (none more if __post_init__ printed it)
 
 
-__all__ = ["parse_cli"]
+__all__ = ["default_choices", "parse_cli", "with_default_choices"]

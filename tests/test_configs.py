@@ -186,7 +186,7 @@ def test_eval_list_flags_repeated_comma_or_bracketed():
     argv = ["--policy.path=a", "--label=A", "--policy.path=b", "--label=B", "--modes=flowmpc,mppi",
             "--train_dir=[t1,t2]", "--policy.mode=rerank", "--env.task=PickCube-v1", "--n_episodes=3"]
     assert normalize_argv(argv) == (
-        ["--env.type=maniskill", "--env.task=PickCube-v1", "--n_episodes=3", "--policy.path=[a,b]",
+        ["--env.task=PickCube-v1", "--n_episodes=3", "--policy.path=[a,b]",
          "--label=[A,B]", "--modes=[flowmpc,mppi]", "--train_dir=[t1,t2]"],
         ["--mode=rerank"],
     )

@@ -95,10 +95,6 @@ def normalize_argv(argv: Sequence[str]) -> tuple[list[str], list[str]]:
         else:
             rest.append(arg)
     rest += [f"{name}={_as_list(','.join(v for v in values if v))}" for name, values in lists.items()]
-    if not any(a.startswith(("--env.type=", "--config_path")) for a in rest) and any(
-        a.startswith("--env.") or a in ("--help", "-h") for a in rest
-    ):
-        rest.insert(0, "--env.type=maniskill")  # the default type: an --env.<field> (or --help) needs one
     return rest, overrides
 
 
