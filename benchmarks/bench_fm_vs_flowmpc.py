@@ -12,44 +12,42 @@ off). ``results.md`` has the paired sign tests against FM; ``curve.png`` the onl
 (``--expert_path``, or trained first with the demo's ``SAC_RECIPE``, 80k env steps) instead of the scripted
 expert, then the same FM, world model, online phase and evaluation.
 
-    python benchmarks/bench_fm_vs_flowmpc.py --output_dir outputs/bench_fm_vs_flowmpc
-    python benchmarks/bench_fm_vs_flowmpc.py --output_dir outputs/bench_rerank --flowmpc_mode=rerank
-    python benchmarks/bench_fm_vs_flowmpc.py --output_dir outputs/bench_sac --expert=sac --no_ablations
+    python benchmarks/bench_fm_vs_flowmpc.py --output_dir=outputs/bench_fm_vs_flowmpc
+    python benchmarks/bench_fm_vs_flowmpc.py --output_dir=outputs/bench_rerank --flowmpc_mode=rerank
+    python benchmarks/bench_fm_vs_flowmpc.py --output_dir=outputs/bench_sac --expert=sac --ablations=false
+
+Options as the demo's (``DemoConfig``), with this benchmark's defaults: ``--size.type=bench``,
+``--ablations=true``, ``--quiet=true``.
 """
 
-import argparse
-from dataclasses import replace
-from pathlib import Path
+from dataclasses import dataclass, field
 
-from lerobot_flowmpc.demo import FULL, apply_overrides, run_demo
-
-BENCH = replace(FULL, online_steps=8000, online_eval_freq=1000, online_eval_episodes=20, eval_episodes=400,
-                ablation_episodes=50)
+from lerobot_flowmpc.cli_config import parse_cli
+from lerobot_flowmpc.compat import reports_errors
+from lerobot_flowmpc.demo.cli import run_config
+from lerobot_flowmpc.demo.config import BenchSize, DemoConfig, DemoSize
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--output_dir", type=Path, required=True, help="new folder for all outputs")
-    p.add_argument("--obs_mode", choices=("state", "rgb"), default="state")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a size field (see lerobot_flowmpc.demo.DemoSize)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--flowmpc_mode", choices=("flowmpc", "rerank"), default="flowmpc",
-                   help="FlowMPC planner for collection and evaluation (see lerobot_flowmpc.demo)")
-    p.add_argument("--no_ablations", action="store_true", help="evaluate FM and FlowMPC only")
-    p.add_argument("--expert", choices=("scripted", "sac"), default="scripted", help="demonstrator")
-    p.add_argument("--expert_path", type=Path, default=None,
-                   help="trained SAC run folder for --expert=sac (default: train one first)")
-    args = p.parse_args()
-    size = apply_overrides(BENCH, args.overrides)
-    if args.expert_path is not None and args.expert != "sac":
-        raise SystemExit("--expert_path is only used with --expert=sac: add --expert=sac or drop it")
-    if size.eval_episodes < 200:
-        raise SystemExit(f"the benchmark needs >= 200 eval episodes per policy, got {size.eval_episodes}")
-    run_demo(args.output_dir, size, obs_mode=args.obs_mode, seed=args.seed, quiet=True,
-             flowmpc_mode=args.flowmpc_mode, ablations=not args.no_ablations, expert=args.expert,
-             expert_path=args.expert_path)
+@dataclass
+class BenchConfig(DemoConfig):
+    """The demo's options with the benchmark's defaults (``--help`` lists them)."""
+
+    # Stage sizes: the bench preset (8000 online env steps, 400 episodes each); --size.<field> changes one.
+    size: DemoSize = field(default_factory=BenchSize)
+    # Also evaluate the ablations (mppi, no online data, no constraint) on the first ablation_episodes seeds.
+    ablations: bool = True
+    # Do not echo the training commands' output (logs/ keeps it).
+    quiet: bool = True
+
+    @reports_errors
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.output_dir is None:
+            raise ValueError("the benchmark needs a new folder for its outputs: pass --output_dir=<folder>")
+        if self.size.eval_episodes < 200:
+            raise ValueError(f"size.eval_episodes={self.size.eval_episodes}: the benchmark needs >= 200 "
+                             "episodes per policy; fix --size.eval_episodes")
 
 
 if __name__ == "__main__":
-    main()
+    run_config(parse_cli(BenchConfig))

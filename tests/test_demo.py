@@ -4,8 +4,30 @@ import json
 
 import pytest
 
-from lerobot_flowmpc.demo import TOY, run_demo
+from lerobot_flowmpc.cli_config import parse_cli
+from lerobot_flowmpc.demo import BENCH, FULL, TOY, DemoConfig, run_demo
+from lerobot_flowmpc.demo.config import ToySize
 from lerobot_flowmpc.eval.metrics import wilson_interval
+
+
+def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
+    assert parse_cli(DemoConfig, []).size == FULL and FULL.online_steps == 1500 and BENCH.online_steps == 8000
+    cfg = parse_cli(DemoConfig, ["--size.type=toy", "--size.fm_steps=5", "--size.fm_down_dims=[8,16]",
+                                 "--expert=sac", f"--expert_path={tmp_path}"])
+    assert cfg.size == ToySize(fm_steps=5, fm_down_dims=(8, 16)) and cfg.size.episodes == TOY.episodes
+    assert (cfg.expert, cfg.expert_path) == ("sac", tmp_path)
+    assert parse_cli(DemoConfig, ["--size.episodes=7"]).size.fm_steps == FULL.fm_steps  # full is the default
+    for argv, message in [
+        (["--size.fm_steps=-1"], "error: FullSize: size.fm_steps=-1: sizes must be >= 0; fix "
+         "--size.fm_steps"),
+        (["--obs_mode=depth"], "error: DemoConfig: obs_mode='depth': choose one of ('state', 'rgb'); fix "
+         "--obs_mode"),
+        ([f"--expert_path={tmp_path}"], "error: DemoConfig: --expert_path is only used with --expert=sac: "
+         "add --expert=sac or drop it"),
+    ]:
+        with pytest.raises(SystemExit) as err:
+            parse_cli(DemoConfig, argv)
+        assert err.value.code == 1 and capsys.readouterr().err.splitlines() == [message]
 
 
 @pytest.mark.slow

@@ -1,4 +1,4 @@
-"""The whole FlowMPC pipeline in one command (``python -m lerobot_flowmpc.demo``, ``make demo``).
+"""``run_demo``: every stage of the FlowMPC pipeline into one new folder.
 
 Stages (each prints its progress; heavy ones run LeRobot's own CLIs as subprocesses):
 
@@ -14,8 +14,8 @@ Stages (each prints its progress; heavy ones run LeRobot's own CLIs as subproces
 
 The default size targets about 20 minutes on a 2-core CPU with ``obs_mode=state`` (observation.state is
 ManiSkill's flat state, which includes the cube pose; ``--obs_mode=rgb`` uses the camera and proprioception
-as in the paper, at several times the cost). ``--toy`` runs every stage at a tiny size (pipeline check; its
-numbers mean nothing).
+as in the paper, at several times the cost). ``--size.type=toy`` runs every stage at a tiny size (pipeline
+check; its numbers mean nothing).
 
 The FlowMPC planner is the paper's (``flowmpc``: MPPI over the FM proposals plus Gaussian samples, first
 action executed, replanned every step) with the constraint measured to keep it near the FM's support
@@ -24,7 +24,6 @@ action executed, replanned every step) with the constraint measured to keep it n
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import resource
@@ -32,63 +31,14 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict
 from pathlib import Path
+
+from lerobot_flowmpc.demo.config import DemoSize
 
 CKPT = Path("checkpoints") / "last" / "pretrained_model"
 
 
-@dataclass(frozen=True)
-class DemoSize:
-    """Sizes of every stage."""
-
-    episodes: int  # expert demonstrations (every episode kept, failed ones too, as in the paper)
-    sac_steps: int  # SAC expert env steps when --expert=sac trains one (SAC_RECIPE)
-    episode_length: int  # env steps per episode (PickCube: 50)
-    fm_steps: int  # FM gradient steps
-    fm_batch: int  # FM batch size
-    fm_down_dims: tuple[int, ...]  # FM U-Net widths
-    fm_horizon: int  # FM action chunk length
-    fm_n_action_steps: int  # executed actions per chunk
-    fm_inference_steps: int  # Euler steps per chunk
-    fm_lr: float  # FM learning rate
-    wm_steps: int  # offline world-model steps
-    wm_batch: int  # world-model batch size
-    wm_hidden: int  # world-model MLP width
-    num_q: int  # Q ensemble size
-    num_samples: int  # K, MPPI samples
-    num_fm_samples: int  # K_pi, FM proposals
-    iterations: int  # MPPI iterations
-    num_elites: int  # MPPI elites
-    num_workers: int  # lerobot-train dataloader workers (dataset decoding dominates on CPU)
-    online_warmup: int  # world-model updates on the preloaded replay before collecting
-    online_steps: int  # online env transitions
-    online_batch: int  # online batch size
-    online_envs: int  # parallel envs while collecting online
-    online_eval_freq: int  # evaluate the planner every this many online env steps (-1: never)
-    online_eval_episodes: int  # episodes per online evaluation (seeds 300000+)
-    eval_episodes: int  # episodes per evaluated policy
-    ablation_episodes: int  # episodes per ablation variant (first seeds of the same range)
-    eval_batch: int  # parallel eval envs
-
-
-FULL = DemoSize(
-    episodes=60, sac_steps=80_000, episode_length=50, fm_steps=2000, fm_batch=32, fm_down_dims=(32, 64, 128),
-    fm_horizon=16,
-    fm_n_action_steps=4, fm_inference_steps=10, fm_lr=1e-3, wm_steps=600, wm_batch=64, wm_hidden=256,
-    num_q=5, num_samples=128, num_fm_samples=24, iterations=3, num_elites=16, num_workers=1,
-    online_warmup=0, online_steps=1500,
-    online_batch=256, online_envs=10, online_eval_freq=-1, online_eval_episodes=20, eval_episodes=100,
-    ablation_episodes=50, eval_batch=10,
-)
-TOY = DemoSize(
-    episodes=2, sac_steps=40, episode_length=6, fm_steps=2, fm_batch=4, fm_down_dims=(16, 32), fm_horizon=4,
-    fm_n_action_steps=2, fm_inference_steps=2, fm_lr=1e-3, wm_steps=2, wm_batch=4, wm_hidden=32,
-    num_q=2, num_samples=16, num_fm_samples=4, iterations=1, num_elites=4, num_workers=0,
-    online_warmup=2, online_steps=6,
-    online_batch=4, online_envs=2, online_eval_freq=6, online_eval_episodes=2, eval_episodes=2,
-    ablation_episodes=2, eval_batch=2,
-)
 # The planner settings the demo trains its world model with (stored in the checkpoint's config): the paper's
 # MPPI with residual samples around the FM chunks, a trust region around the FM's own chunk whose radius is
 # the FM proposals' spread (at most 0.2), and a margin gate. Chosen on validation seeds (200000+, 300000+),
@@ -320,70 +270,3 @@ def run_demo(
           "plot comparison.png:\n")
     print((output_dir / "results.md").read_text())
     return out
-
-
-def apply_overrides(size: DemoSize, overrides: list[str]) -> DemoSize:
-    """``["fm_steps=300", "fm_down_dims=32,64"]`` -> a DemoSize with those fields replaced."""
-    types = {f.name: f.type for f in fields(DemoSize)}
-    changes = {}
-    for item in overrides:
-        name, sep, value = item.partition("=")
-        if not sep or name not in types:
-            raise SystemExit(f"bad --set {item!r}: use FIELD=VALUE with FIELD one of {sorted(types)}")
-        try:
-            if "tuple" in str(types[name]):
-                changes[name] = tuple(int(v) for v in value.strip("()[]").split(","))
-            else:
-                changes[name] = (float if types[name] in (float, "float") else int)(value)
-        except ValueError:
-            raise SystemExit(f"bad --set {item!r}: {value!r} is not a valid {types[name]}") from None
-        if not isinstance(changes[name], tuple) and changes[name] < 0:
-            raise SystemExit(f"bad --set {item!r}: sizes must be >= 0")
-    return replace(size, **changes)
-
-
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m lerobot_flowmpc.demo", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--output_dir", type=Path, default=None,
-                   help="new folder for everything (default outputs/demo/<time>)")
-    p.add_argument("--toy", action="store_true", help="tiny sizes: checks the pipeline in a few minutes")
-    p.add_argument("--obs_mode", choices=("state", "rgb"), default="state", help="env/dataset observations")
-    p.add_argument("--episodes", type=int, default=None, help="override the number of demonstrations")
-    p.add_argument("--eval_episodes", type=int, default=None, help="override the episodes per policy")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override any size field, e.g. --set fm_steps=300 --set fm_batch=32 (see DemoSize)")
-    p.add_argument("--seed", type=int, default=0, help="seed of demonstrations and training")
-    p.add_argument("--expert", choices=("scripted", "sac"), default="scripted",
-                   help="demonstrator: the scripted privileged expert, or SAC on the privileged state (the "
-                   "paper's; trained first with SAC_RECIPE unless --expert_path is given)")
-    p.add_argument("--expert_path", type=Path, default=None,
-                   help="trained SAC run folder (flowmpc-train-sac --output_dir) for --expert=sac")
-    p.add_argument("--flowmpc_mode", choices=("flowmpc", "rerank"), default="flowmpc",
-                   help="FlowMPC planner for collection and evaluation: flowmpc (the paper's MPPI over FM + "
-                   "Gaussian samples, with PLANNER_FLAGS) or rerank (the world model picks the best FM "
-                   "chunk)")
-    p.add_argument("--ablations", action="store_true",
-                   help="also evaluate mppi (no FM proposals), the offline world model and the planner "
-                   "without its constraint, on the first ablation_episodes seeds")
-    p.add_argument("--quiet", action="store_true",
-                   help="do not echo the training CLIs' output (logs/ keeps it)")
-    args = p.parse_args(argv)
-    size = TOY if args.toy else FULL
-    for name in ("episodes", "eval_episodes"):
-        value = getattr(args, name)
-        if value is not None:
-            if value < 1:
-                raise SystemExit(f"--{name} must be >= 1, got {value}")
-            size = replace(size, **{name: value})
-    size = apply_overrides(size, args.overrides)
-    if args.expert_path is not None and args.expert != "sac":
-        raise SystemExit("--expert_path is only used with --expert=sac: add --expert=sac or drop it")
-    output_dir = args.output_dir or Path("outputs/demo") / time.strftime("%Y-%m-%d_%H-%M-%S")
-    run_demo(output_dir, size, obs_mode=args.obs_mode, seed=args.seed, quiet=args.quiet,
-             flowmpc_mode=args.flowmpc_mode, ablations=args.ablations, expert=args.expert,
-             expert_path=args.expert_path)
-
-
-if __name__ == "__main__":
-    main()

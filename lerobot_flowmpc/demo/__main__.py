@@ -1,0 +1,3 @@
+from lerobot_flowmpc.demo.cli import main
+
+main()

@@ -1,0 +1,211 @@
+"""The demo's options (``DemoConfig``) and its stage sizes, one registered preset each (``--size.type``).
+
+A preset repeats the comment of each size it changes: ``--help`` reads a field's comment where it is defined.
+
+``--size.type=full`` (the default, about 20 minutes on a 2-core CPU), ``toy`` (every stage at a tiny size: a
+pipeline check whose numbers mean nothing) or ``bench`` (``benchmarks/bench_fm_vs_flowmpc.py``); any
+``--size.<field>=<value>`` then changes one size of that preset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import draccus
+
+from lerobot_flowmpc.compat import reports_errors
+from lerobot_flowmpc.datasets.collect import EXPERTS
+
+OBS_MODES = ("state", "rgb")
+FLOWMPC_MODES = ("flowmpc", "rerank")
+
+
+@dataclass(frozen=True)
+class DemoSize(draccus.ChoiceRegistry):
+    """Sizes of every stage."""
+
+    # Expert demonstrations (every episode kept, failed ones too, as in the paper).
+    episodes: int = 60
+    # SAC expert env steps when --expert=sac trains one (SAC_RECIPE).
+    sac_steps: int = 80_000
+    # Env steps per episode (PickCube: 50).
+    episode_length: int = 50
+    # FM gradient steps.
+    fm_steps: int = 2000
+    # FM batch size.
+    fm_batch: int = 32
+    # FM U-Net widths.
+    fm_down_dims: tuple[int, ...] = (32, 64, 128)
+    # FM action chunk length.
+    fm_horizon: int = 16
+    # Executed actions per FM chunk.
+    fm_n_action_steps: int = 4
+    # Euler steps per FM chunk.
+    fm_inference_steps: int = 10
+    # FM learning rate.
+    fm_lr: float = 1e-3
+    # Offline world-model steps.
+    wm_steps: int = 600
+    # World-model batch size.
+    wm_batch: int = 64
+    # World-model MLP width.
+    wm_hidden: int = 256
+    # Q ensemble size.
+    num_q: int = 5
+    # K, MPPI samples.
+    num_samples: int = 128
+    # K_pi, FM proposals.
+    num_fm_samples: int = 24
+    # MPPI iterations.
+    iterations: int = 3
+    # MPPI elites.
+    num_elites: int = 16
+    # lerobot-train dataloader workers (dataset decoding dominates on CPU).
+    num_workers: int = 1
+    # World-model updates on the preloaded replay before collecting.
+    online_warmup: int = 0
+    # Online env transitions.
+    online_steps: int = 1500
+    # Online batch size.
+    online_batch: int = 256
+    # Parallel envs while collecting online.
+    online_envs: int = 10
+    # Evaluate the planner every this many online env steps (-1: never).
+    online_eval_freq: int = -1
+    # Episodes per online evaluation (seeds 300000+).
+    online_eval_episodes: int = 20
+    # Episodes per evaluated policy.
+    eval_episodes: int = 100
+    # Episodes per ablation variant (the first seeds of the same range).
+    ablation_episodes: int = 50
+    # Parallel evaluation envs.
+    eval_batch: int = 10
+
+    @reports_errors
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "fm_down_dims", tuple(int(d) for d in self.fm_down_dims))
+        for f in fields(self):
+            value = getattr(self, f.name)
+            low = -1 if f.name == "online_eval_freq" else 0
+            if any(v < low for v in (value if isinstance(value, tuple) else (value,))):
+                raise ValueError(f"size.{f.name}={value}: sizes must be >= {low}; fix --size.{f.name}")
+
+
+@DemoSize.register_subclass("full")
+@dataclass(frozen=True)
+class FullSize(DemoSize):
+    """The default: about 20 minutes on a 2-core CPU (``make demo``)."""
+
+
+@DemoSize.register_subclass("toy")
+@dataclass(frozen=True)
+class ToySize(DemoSize):
+    """Every stage at a tiny size: checks the pipeline in a few minutes; its numbers mean nothing."""
+
+    # Expert demonstrations (every episode kept, failed ones too, as in the paper).
+    episodes: int = 2
+    # SAC expert env steps when --expert=sac trains one (SAC_RECIPE).
+    sac_steps: int = 40
+    # Env steps per episode (PickCube: 50).
+    episode_length: int = 6
+    # FM gradient steps.
+    fm_steps: int = 2
+    # FM batch size.
+    fm_batch: int = 4
+    # FM U-Net widths.
+    fm_down_dims: tuple[int, ...] = (16, 32)
+    # FM action chunk length.
+    fm_horizon: int = 4
+    # Executed actions per FM chunk.
+    fm_n_action_steps: int = 2
+    # Euler steps per FM chunk.
+    fm_inference_steps: int = 2
+    # Offline world-model steps.
+    wm_steps: int = 2
+    # World-model batch size.
+    wm_batch: int = 4
+    # World-model MLP width.
+    wm_hidden: int = 32
+    # Q ensemble size.
+    num_q: int = 2
+    # K, MPPI samples.
+    num_samples: int = 16
+    # K_pi, FM proposals.
+    num_fm_samples: int = 4
+    # MPPI iterations.
+    iterations: int = 1
+    # MPPI elites.
+    num_elites: int = 4
+    # lerobot-train dataloader workers (dataset decoding dominates on CPU).
+    num_workers: int = 0
+    # World-model updates on the preloaded replay before collecting.
+    online_warmup: int = 2
+    # Online env transitions.
+    online_steps: int = 6
+    # Online batch size.
+    online_batch: int = 4
+    # Parallel envs while collecting online.
+    online_envs: int = 2
+    # Evaluate the planner every this many online env steps (-1: never).
+    online_eval_freq: int = 6
+    # Episodes per online evaluation (seeds 300000+).
+    online_eval_episodes: int = 2
+    # Episodes per evaluated policy.
+    eval_episodes: int = 2
+    # Episodes per ablation variant (the first seeds of the same range).
+    ablation_episodes: int = 2
+    # Parallel evaluation envs.
+    eval_batch: int = 2
+
+
+@DemoSize.register_subclass("bench")
+@dataclass(frozen=True)
+class BenchSize(DemoSize):
+    """``benchmarks/bench_fm_vs_flowmpc.py``: 8000 online env steps with a success curve every 1000 (20
+    episodes), 400 evaluation episodes per policy, 50 per ablation."""
+
+    # Online env transitions.
+    online_steps: int = 8000
+    # Evaluate the planner every this many online env steps (-1: never).
+    online_eval_freq: int = 1000
+    # Episodes per evaluated policy.
+    eval_episodes: int = 400
+
+
+FULL, TOY, BENCH = FullSize(), ToySize(), BenchSize()
+
+
+@dataclass
+class DemoConfig:
+    """``python -m lerobot_flowmpc.demo``: every stage of the pipeline into one new folder."""
+
+    # New folder for everything; None: outputs/demo/<time>.
+    output_dir: Path | None = None
+    # Stage sizes: --size.type=full|toy|bench, then --size.<field>=<value> (e.g. --size.fm_steps=300).
+    size: DemoSize = field(default_factory=FullSize)
+    # Env and dataset observations: state (ManiSkill's flat state) or rgb (camera + proprioception).
+    obs_mode: str = "state"
+    # Seed of demonstrations and training.
+    seed: int = 0
+    # Demonstrator: scripted (privileged) or sac (the paper's; trained first unless --expert_path is given).
+    expert: str = "scripted"
+    # Trained SAC run folder (flowmpc-train-sac --output_dir) for --expert=sac.
+    expert_path: Path | None = None
+    # FlowMPC planner: flowmpc (the paper's MPPI, with PLANNER_FLAGS) or rerank (best of the FM chunks).
+    flowmpc_mode: str = "flowmpc"
+    # Also evaluate mppi (no FM proposals), the offline world model and the planner without its constraint.
+    ablations: bool = False
+    # Do not echo the training commands' output (logs/ keeps it).
+    quiet: bool = False
+
+    @reports_errors
+    def __post_init__(self) -> None:
+        for name, allowed in (("obs_mode", OBS_MODES), ("expert", EXPERTS), ("flowmpc_mode", FLOWMPC_MODES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {allowed}; fix --{name}")
+        if self.expert_path is not None and self.expert != "sac":
+            raise ValueError("--expert_path is only used with --expert=sac: add --expert=sac or drop it")
+
+
+__all__ = ["BENCH", "FULL", "TOY", "BenchSize", "DemoConfig", "DemoSize", "FullSize", "ToySize"]
