@@ -24,8 +24,8 @@ def run_config(cfg: DemoConfig) -> dict:
     """Every stage with `cfg`'s settings (a new ``outputs/demo/<time>`` folder when none is given)."""
     output_dir = cfg.output_dir or Path("outputs/demo") / time.strftime("%Y-%m-%d_%H-%M-%S")
     return run_demo(output_dir, cfg.size, obs_mode=cfg.obs_mode, seed=cfg.seed, quiet=cfg.quiet,
-                    flowmpc_mode=cfg.flowmpc_mode, ablations=cfg.ablations, expert=cfg.expert,
-                    expert_path=cfg.expert_path)
+                    flowmpc_mode=cfg.flowmpc_mode, ablations=cfg.ablations, rerank=cfg.rerank,
+                    expert=cfg.expert, expert_path=cfg.expert_path)
 
 
 def main(argv: Sequence[str] | None = None) -> dict:

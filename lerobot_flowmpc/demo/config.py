@@ -196,6 +196,8 @@ class DemoConfig:
     flowmpc_mode: str = "flowmpc"
     # Also evaluate mppi (no FM proposals), the offline world model and the planner without its constraint.
     ablations: bool = False
+    # With --flowmpc_mode=flowmpc, also evaluate the online checkpoint in rerank mode.
+    rerank: bool = True
     # Do not echo the training commands' output (logs/ keeps it).
     quiet: bool = False
 

@@ -119,15 +119,16 @@ def run_demo(
     quiet: bool = False,
     flowmpc_mode: str = "flowmpc",
     ablations: bool = False,
+    rerank: bool = True,
     expert: str = "scripted",
     expert_path: Path | None = None,
 ) -> dict:
     """Run all stages into ``output_dir`` (must be new); returns the evaluation results.
 
-    With ``flowmpc_mode="flowmpc"`` the online checkpoint is also evaluated in ``rerank`` mode. ``ablations``
-    adds, on the first ``size.ablation_episodes`` of the same seeds: ``mppi`` (no FM proposals, no
-    constraint), the offline checkpoint (no online data) and the online one without the trust region and
-    gate (no constraint). ``expert="sac"`` collects the demonstrations with the SAC checkpoint at
+    With ``flowmpc_mode="flowmpc"`` and ``rerank`` the online checkpoint is also evaluated in ``rerank`` mode.
+    ``ablations`` adds, on the first ``size.ablation_episodes`` of the same seeds: ``mppi`` (no FM proposals,
+    no constraint), the offline checkpoint (no online data) and the online one without the trust region
+    and gate (no constraint). ``expert="sac"`` collects the demonstrations with the SAC checkpoint at
     ``expert_path``, or trains one first (``SAC_RECIPE``, ``size.sac_steps`` env steps) into ``sac/``."""
     import lerobot_flowmpc  # noqa: F401
     from lerobot_flowmpc.datasets.collect import collect_demos
@@ -228,7 +229,7 @@ def run_demo(
     eval_dir = output_dir / "eval"
     variants = [evaluate.Variant("FM", str(fm_dir / CKPT)),
                 evaluate.Variant("FlowMPC", str(online_dir / CKPT))]
-    if flowmpc_mode == "flowmpc":  # the paper's planner and the chunk reranker from the same checkpoint
+    if flowmpc_mode == "flowmpc" and rerank:  # the paper's planner and the chunk reranker, one checkpoint
         variants.append(evaluate.Variant("FlowMPC rerank", str(online_dir / CKPT), ["--mode=rerank"]))
     ablation_variants = []
     if ablations:
