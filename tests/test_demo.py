@@ -69,9 +69,9 @@ def test_demo_toy_pipeline(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_demo_toy_pipeline_with_a_sac_expert(tmp_path, capsys):
+def test_demo_toy_pipeline_with_a_sac_expert_and_the_latent_world_model(tmp_path, capsys):
     out = tmp_path / "demo"
-    result = run_demo(out, TOY, quiet=True, expert="sac")
+    result = run_demo(out, TOY, quiet=True, expert="sac", world_model="latent", horizon=2)
     printed = capsys.readouterr().out
     for stage in range(1, 7):
         assert f"=== [{stage}/6]" in printed  # the SAC expert is trained first
@@ -82,6 +82,9 @@ def test_demo_toy_pipeline_with_a_sac_expert(tmp_path, capsys):
     assert info["total_episodes"] == TOY.episodes
     summary = json.loads((out / "summary.json").read_text())
     assert (summary["expert"], summary["expert_path"]) == ("sac", str(out / "sac"))
+    online_cfg = json.loads((out / "flowmpc_online" / "checkpoints" / "last" / "pretrained_model" /
+                             "config.json").read_text())
+    assert (online_cfg["world_model"], online_cfg["horizon"]) == ("latent", 2)  # the paper's YCB variant
     assert set(summary["stage_seconds"]) == {"sac_train", "collect", "fm_train", "flowmpc_offline_train",
                                              "flowmpc_online", "eval"}
     assert list(result["results"]) == ["FM", "FlowMPC", "FlowMPC rerank"]

@@ -16,6 +16,7 @@ import draccus
 
 from lerobot_flowmpc.compat import reports_errors
 from lerobot_flowmpc.datasets.collect import EXPERTS
+from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import WORLD_MODELS
 
 OBS_MODES = ("state", "rgb")
 FLOWMPC_MODES = ("flowmpc", "rerank")
@@ -192,6 +193,10 @@ class DemoConfig:
     expert: str = "scripted"
     # Trained SAC run folder (flowmpc-train-sac --output_dir) for --expert=sac.
     expert_path: Path | None = None
+    # FlowMPC world model: state (x = [s, z_viz] predicted directly) or latent (TD-MPC2-style encoder).
+    world_model: str = "state"
+    # Planning horizon H (the paper: 1 with the state model on PickCube, 3 with the latent one on YCB).
+    horizon: int = 1
     # FlowMPC planner: flowmpc (the paper's MPPI, with PLANNER_FLAGS) or rerank (best of the FM chunks).
     flowmpc_mode: str = "flowmpc"
     # Also evaluate mppi (no FM proposals), the offline world model and the planner without its constraint.
@@ -203,11 +208,15 @@ class DemoConfig:
 
     @reports_errors
     def __post_init__(self) -> None:
-        for name, allowed in (("obs_mode", OBS_MODES), ("expert", EXPERTS), ("flowmpc_mode", FLOWMPC_MODES)):
+        choices = (("obs_mode", OBS_MODES), ("expert", EXPERTS), ("flowmpc_mode", FLOWMPC_MODES),
+                   ("world_model", WORLD_MODELS))
+        for name, allowed in choices:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {allowed}; fix --{name}")
         if self.expert_path is not None and self.expert != "sac":
             raise ValueError("--expert_path is only used with --expert=sac: add --expert=sac or drop it")
+        if self.horizon < 1:
+            raise ValueError(f"horizon={self.horizon}: must be >= 1; fix --horizon")
 
 
 __all__ = ["BENCH", "FULL", "TOY", "BenchSize", "DemoConfig", "DemoSize", "FullSize", "ToySize"]

@@ -122,10 +122,14 @@ def run_demo(
     rerank: bool = True,
     expert: str = "scripted",
     expert_path: Path | None = None,
+    world_model: str = "state",
+    horizon: int = 1,
 ) -> dict:
     """Run all stages into ``output_dir`` (must be new); returns the evaluation results.
 
     With ``flowmpc_mode="flowmpc"`` and ``rerank`` the online checkpoint is also evaluated in ``rerank`` mode.
+    ``world_model`` / ``horizon``: the FlowMPC world model (``state`` with H = 1, the paper's PickCube choice,
+    or ``latent``, TD-MPC2-style, with H = 3 for PickSingleYCB).
     ``ablations`` adds, on the first ``size.ablation_episodes`` of the same seeds: ``mppi`` (no FM proposals,
     no constraint), the offline checkpoint (no online data) and the online one without the trust region
     and gate (no constraint). ``expert="sac"`` collects the demonstrations with the SAC checkpoint at
@@ -203,8 +207,9 @@ def run_demo(
     ]
     wm_policy = [
         "--policy.type=flowmpc", f"--policy.fm_policy_path={fm_dir / CKPT}",
-        "--policy.world_model=state", "--policy.horizon=1", f"--policy.hidden_dim={size.wm_hidden}",
-        f"--policy.num_q={size.num_q}", *planner, "--policy.device=cpu", "--policy.push_to_hub=false",
+        f"--policy.world_model={world_model}", f"--policy.horizon={horizon}",
+        f"--policy.hidden_dim={size.wm_hidden}", f"--policy.num_q={size.num_q}", *planner,
+        "--policy.device=cpu", "--policy.push_to_hub=false",
         f"--policy.scheduler_decay_steps={size.wm_steps}",
     ]
     _run(_train_cmd(wm_policy + data_args, size.wm_steps, size.wm_batch, size.num_workers, seed, wm_dir),
@@ -258,6 +263,7 @@ def run_demo(
         shutil.copy2(online_dir / "curve.png", output_dir / "curve.png")
     total = time.perf_counter() - t0
     summary = {"size": asdict(size), "obs_mode": obs_mode, "seed": seed, "flowmpc_mode": flowmpc_mode,
+               "world_model": world_model, "horizon": horizon,
                "expert": expert, "expert_path": None if expert_path is None else str(expert_path),
                "stage_seconds": stage_s,
                "stage_cpu_seconds": stage_cpu,
