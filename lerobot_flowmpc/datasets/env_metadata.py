@@ -33,6 +33,10 @@ def env_metadata(env_cfg: Any, source: str, **extra: Any) -> dict[str, Any]:
         "episode_length": int(env_cfg.episode_length),
         "source": source,
     }
+    if env_cfg.task == "PickSingleYCB-v1":  # which objects: ManiSkill's YCB set or the generated stand-ins
+        from lerobot_flowmpc.envs.ycb_standin import object_set
+
+        meta["object_set"] = object_set(env_cfg.task)
     meta.update(extra)
     return meta
 
@@ -77,6 +81,9 @@ def check_env_matches(dataset_meta: Any, env_cfg: Any) -> None:
             problems.append(
                 f"{key}: dataset {recorded.get(key)!r} vs env {wanted[key]!r} (--env.{flag.get(key, key)})"
             )
+    if "object_set" in recorded and recorded["object_set"] != wanted.get("object_set"):
+        problems.append(f"object_set: dataset {recorded['object_set']!r} vs env {wanted.get('object_set')!r} "
+                        "(MS_ASSET_DIR: the folder holding the stand-in objects or ManiSkill's YCB assets)")
     if wanted["privileged_state"] and not recorded.get("privileged_state", False):
         problems.append("privileged_state: env wants observation.environment_state, the dataset has none")
     if problems:

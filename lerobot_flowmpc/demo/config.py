@@ -185,6 +185,8 @@ class DemoConfig:
     output_dir: Path | None = None
     # Stage sizes: --size.type=full|toy|bench, then --size.<field>=<value> (e.g. --size.fm_steps=300).
     size: DemoSize = field(default_factory=FullSize)
+    # ManiSkill task (PickSingleYCB-v1 needs ManiSkill's YCB assets or the stand-in set: envs/ycb_standin.py).
+    task: str = "PickCube-v1"
     # Env and dataset observations: state (ManiSkill's flat state) or rgb (camera + proprioception).
     obs_mode: str = "state"
     # Seed of demonstrations and training.

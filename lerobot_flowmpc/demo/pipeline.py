@@ -50,7 +50,7 @@ PLANNER_FLAGS = (
 # The SAC expert's CPU recipe (2 envs, 256x256 MLPs, one update per env step; 80k env steps take about 20 min
 # on one core); its size-dependent flags come from _sac_cmd.
 SAC_RECIPE = (
-    "--env.task=PickCube-v1", "--env.control_mode=pd_ee_delta_pos", "--num_envs=2", "--hidden_dims=[256,256]",
+    "--env.control_mode=pd_ee_delta_pos", "--num_envs=2", "--hidden_dims=[256,256]",
     "--batch_size=128", "--utd=1.0", "--buffer_size=500000", "--eval_episodes=10",
 )
 # Seeds: demonstrations seed .. seed + episodes - 1, online collection 10000+, online evaluation 300000+,
@@ -96,18 +96,18 @@ def _train_cmd(args: list[str], steps: int, batch: int, workers: int, seed: int,
             f"--output_dir={out}"]
 
 
-def _sac_cmd(size: DemoSize, seed: int, out: Path) -> list[str]:
+def _sac_cmd(task: str, size: DemoSize, seed: int, out: Path) -> list[str]:
     """``flowmpc-train-sac`` with ``SAC_RECIPE``: random actions for the first 2000 steps (fewer at toy size),
     a 10-episode evaluation and a checkpoint every 5000."""
     every = min(5000, size.sac_steps)
-    return [sys.executable, "-m", "lerobot_flowmpc.experts.sac.cli", *SAC_RECIPE,
+    return [sys.executable, "-m", "lerobot_flowmpc.experts.sac.cli", f"--env.task={task}", *SAC_RECIPE,
             f"--total_steps={size.sac_steps}", f"--learning_starts={min(2000, size.sac_steps // 2)}",
             f"--eval_every={every}", f"--checkpoint_every={every}", "--progress=false", f"--seed={seed}",
             f"--output_dir={out}"]
 
 
-def _env_args(obs_mode: str, size: DemoSize) -> list[str]:
-    return ["--env.type=maniskill", f"--env.obs_mode={obs_mode}",
+def _env_args(task: str, obs_mode: str, size: DemoSize) -> list[str]:
+    return ["--env.type=maniskill", f"--env.task={task}", f"--env.obs_mode={obs_mode}",
             f"--env.episode_length={size.episode_length}", "--env.sim_backend=cpu", "--env.render=false"]
 
 
@@ -124,6 +124,7 @@ def run_demo(
     expert_path: Path | None = None,
     world_model: str = "state",
     horizon: int = 1,
+    task: str = "PickCube-v1",
 ) -> dict:
     """Run all stages into ``output_dir`` (must be new); returns the evaluation results.
 
@@ -160,17 +161,18 @@ def run_demo(
     train_sac = expert == "sac" and expert_path is None
     n, i = 5 + train_sac, 1 + train_sac
     py = sys.executable
-    data_root, repo_id = output_dir / "data", "local/flowmpc_demo_pickcube"
+    data_root, repo_id = output_dir / "data", f"local/flowmpc_demo_{task.split('-')[0].lower()}"
 
     if train_sac:
         _banner(1, n, f"SAC expert: flowmpc-train-sac ({size.sac_steps} env steps)", t0)
         t = time.perf_counter()
         expert_path = output_dir / "sac"
-        _run(_sac_cmd(size, seed, expert_path), logs / "sac_train.log", quiet)
+        _run(_sac_cmd(task, size, seed, expert_path), logs / "sac_train.log", quiet)
         stage_done("sac_train", t)
     _banner(i, n, f"{expert} expert -> LeRobotDataset ({size.episodes} episodes, obs_mode={obs_mode})", t0)
     t = time.perf_counter()
-    env_cfg = ManiSkillEnvConfig(obs_mode=obs_mode, episode_length=size.episode_length, sim_backend="cpu",
+    env_cfg = ManiSkillEnvConfig(task=task, obs_mode=obs_mode, episode_length=size.episode_length,
+                                 sim_backend="cpu",
                                  camera_width=64, camera_height=64)
     res = collect_demos(env_cfg, data_root, size.episodes, repo_id=repo_id, expert=expert,
                         expert_path=expert_path, seed=seed, use_videos=True)
@@ -220,7 +222,7 @@ def run_demo(
     t = time.perf_counter()
     online_dir = output_dir / "flowmpc_online"
     _run([py, "-m", "lerobot_flowmpc.online.train_online", f"--policy.path={wm_dir / CKPT}", *data_args,
-          *_env_args(obs_mode, size), *cam, f"--online_steps={size.online_steps}",
+          *_env_args(task, obs_mode, size), *cam, f"--online_steps={size.online_steps}",
           f"--warmup_updates={size.online_warmup}", f"--batch_size={size.online_batch}",
           f"--n_envs={size.online_envs}",
           f"--save_freq={size.online_steps}", f"--eval_freq={size.online_eval_freq}",
@@ -245,7 +247,7 @@ def run_demo(
             evaluate.Variant("no online data", offline),
             evaluate.Variant("no constraint", online, unconstrained),
         ]
-    env_cfg = evaluate.parse_env_config([*_env_args(obs_mode, size), *cam])
+    env_cfg = evaluate.parse_env_config([*_env_args(task, obs_mode, size), *cam])
     results = evaluate.evaluate_variants(variants, env_cfg, size.eval_episodes, size.eval_batch, EVAL_SEED)
     if ablation_variants:
         n_abl = min(size.ablation_episodes, size.eval_episodes)
@@ -262,7 +264,8 @@ def run_demo(
     if (online_dir / "curve.png").is_file():
         shutil.copy2(online_dir / "curve.png", output_dir / "curve.png")
     total = time.perf_counter() - t0
-    summary = {"size": asdict(size), "obs_mode": obs_mode, "seed": seed, "flowmpc_mode": flowmpc_mode,
+    summary = {"size": asdict(size), "task": task, "obs_mode": obs_mode, "seed": seed,
+               "flowmpc_mode": flowmpc_mode,
                "world_model": world_model, "horizon": horizon,
                "expert": expert, "expert_path": None if expert_path is None else str(expert_path),
                "stage_seconds": stage_s,

@@ -16,11 +16,17 @@ from lerobot_flowmpc.paths import check_new_output_dir
 
 
 def config_metadata(cfg) -> dict | str:
-    """A config as JSON-ready metadata with its ``type`` (its repr when draccus cannot encode it)."""
+    """A config as JSON-ready metadata with its ``type`` (its repr when draccus cannot encode it); for
+    PickSingleYCB-v1 also the ``object_set`` it runs on (``ycb``, or ``standin``: not YCB)."""
     try:
-        return {"type": cfg.type, **draccus.encode(cfg)}
+        meta = {"type": cfg.type, **draccus.encode(cfg)}
     except Exception:  # noqa: BLE001 - metadata only
         return repr(cfg)
+    if meta.get("task") == "PickSingleYCB-v1":
+        from lerobot_flowmpc.envs.ycb_standin import object_set
+
+        meta["object_set"] = object_set(meta["task"])
+    return meta
 
 
 def _strip(result: dict) -> dict:
@@ -36,6 +42,8 @@ def write_outputs(
         seeds = meta.get("seeds")
         md = [f"Env seeds {seeds[0]}-{seeds[1]} (up to {meta.get('n_episodes')} episodes per policy: see "
               "the episodes column).\n"] if seeds else []
+        if isinstance(meta.get("env"), dict) and meta["env"].get("object_set") == "standin":
+            md.append("Objects: the generated stand-in set (lerobot_flowmpc.envs.ycb_standin), not YCB.\n")
         if results:
             md.append(markdown_table(results))
             if len(results) > 1:
