@@ -1,23 +1,54 @@
 """Evaluate a trained SAC expert: success_once / success_at_end over N seeds with 95% Wilson intervals.
 
-    python benchmarks/bench_sac_expert.py --checkpoint outputs/sac_pickcube --episodes 100
+    python benchmarks/bench_sac_expert.py --checkpoint=outputs/sac_pickcube --episodes=100
 
 Episodes ignore terminations (ManiSkill's evaluation convention) and run the full time limit with the
-expert's deterministic mean action. Seeds are seed_start .. seed_start + episodes - 1. With --curve, also
-prints the training curve recorded in the run folder's metrics.jsonl.
+expert's deterministic mean action. Seeds are seed_start .. seed_start + episodes - 1. With --curve=true,
+also prints the training curve recorded in the run folder's metrics.jsonl. ``--help`` lists the options
+(``SACExpertBenchConfig``).
 """
 
-from __future__ import annotations
-
-import argparse
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
+from lerobot_flowmpc.cli_config import parse_cli
+from lerobot_flowmpc.compat import reports_errors
 from lerobot_flowmpc.eval.metrics import wilson_interval
 from lerobot_flowmpc.experts.sac import SACExpert, evaluate
+
+SIM_BACKENDS = ("cpu", "gpu")
+
+
+@dataclass
+class SACExpertBenchConfig:
+    """Evaluate a trained SAC expert on consecutive seeds."""
+
+    # Run folder or checkpoint folder of flowmpc-train-sac; required.
+    checkpoint: str | None = None
+    # Episodes to evaluate (seeds seed_start .. seed_start + episodes - 1).
+    episodes: int = 100
+    # First env seed.
+    seed_start: int = 0
+    # Parallel envs (CPU: separate instances).
+    num_envs: int = 1
+    # Simulation backend: cpu or gpu.
+    sim_backend: str = "cpu"
+    # Also print the run's training curve (its metrics.jsonl).
+    curve: bool = False
+
+    @reports_errors
+    def __post_init__(self) -> None:
+        if self.checkpoint is None:
+            raise ValueError("no checkpoint: pass --checkpoint=<run or checkpoint folder>")
+        if self.episodes < 1:
+            raise ValueError(f"episodes={self.episodes}: must be >= 1; fix --episodes")
+        if self.sim_backend not in SIM_BACKENDS:
+            raise ValueError(f"sim_backend={self.sim_backend!r}: choose one of {SIM_BACKENDS}; "
+                             "fix --sim_backend")
 
 
 def print_curve(run_dir: Path) -> None:
@@ -35,18 +66,8 @@ def print_curve(run_dir: Path) -> None:
               f"{r['success_at_end']:>15.2f} {r['return']:>8.2f}")
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", required=True, help="run folder or checkpoint folder")
-    parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--seed_start", type=int, default=0)
-    parser.add_argument("--num_envs", type=int, default=1, help="parallel envs (CPU: separate instances)")
-    parser.add_argument("--sim_backend", default="cpu", choices=["cpu", "gpu"])
-    parser.add_argument("--curve", action="store_true", help="also print the run's training curve")
-    args = parser.parse_args()
-    if args.episodes < 1:
-        raise SystemExit(f"--episodes must be >= 1, got {args.episodes}")
+def main(argv: list[str] | None = None) -> None:
+    args = parse_cli(SACExpertBenchConfig, argv)
     torch.set_num_threads(1)
     try:
         expert = SACExpert.load(args.checkpoint)
