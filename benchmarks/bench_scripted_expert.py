@@ -1,22 +1,45 @@
 """Anytime / end success of the scripted privileged expert over N seeds, with 95% Wilson intervals.
 
-    python benchmarks/bench_scripted_expert.py --task PickCube-v1 --episodes 100 \
-        --control-mode pd_ee_delta_pos pd_ee_delta_pose
+    python benchmarks/bench_scripted_expert.py --task=PickCube-v1 --episodes=100 \\
+        --control_mode=[pd_ee_delta_pos,pd_ee_delta_pose]
+
+``--help`` lists the options (``ScriptedExpertBenchConfig``).
 """
 
-from __future__ import annotations
-
-import argparse
 import math
 import time
+from dataclasses import dataclass, field
 
 import numpy as np
 from tqdm import trange
 
+from lerobot_flowmpc.cli_config import parse_cli
+from lerobot_flowmpc.compat import reports_errors
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.envs.maniskill import make_vector_env
 from lerobot_flowmpc.eval.metrics import wilson_interval as wilson
 from lerobot_flowmpc.experts.scripted import ScriptedPickExpert
+
+
+@dataclass
+class ScriptedExpertBenchConfig:
+    """Anytime / end success of the scripted privileged expert, one row per control mode."""
+
+    # ManiSkill task.
+    task: str = "PickCube-v1"
+    # Control modes to evaluate, one table row each (e.g. --control_mode=[pd_ee_delta_pos]).
+    control_mode: list[str] = field(default_factory=lambda: ["pd_ee_delta_pos", "pd_ee_delta_pose"])
+    # Episodes per control mode (seeds start_seed .. start_seed + episodes - 1).
+    episodes: int = 100
+    # Parallel envs.
+    n_envs: int = 10
+    # First env seed.
+    start_seed: int = 0
+
+    @reports_errors
+    def __post_init__(self) -> None:
+        if not self.control_mode:
+            raise ValueError("control_mode=[]: name at least one control mode; fix --control_mode")
 
 
 def run(task: str, control_mode: str, episodes: int, n_envs: int, start_seed: int) -> dict:
@@ -49,14 +72,8 @@ def run(task: str, control_mode: str, episodes: int, n_envs: int, start_seed: in
                 first=np.array(first_success[:episodes]), wall=wall)
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--task", default="PickCube-v1")
-    p.add_argument("--control-mode", nargs="+", default=["pd_ee_delta_pos", "pd_ee_delta_pose"])
-    p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--n-envs", type=int, default=10)
-    p.add_argument("--start-seed", type=int, default=0)
-    args = p.parse_args()
+def main(argv: list[str] | None = None) -> None:
+    args = parse_cli(ScriptedExpertBenchConfig, argv)
     rows = []
     for mode in args.control_mode:
         r = run(args.task, mode, args.episodes, args.n_envs, args.start_seed)
