@@ -3,15 +3,14 @@ FM latent (``python -m lerobot_flowmpc.datasets.latents``), on a toy RGB dataset
 
 Each update is what ``lerobot-train`` does per step: a DataLoader batch of the dataset (video decoded when
 it has images), the FlowMPC preprocessor, ``policy.forward``, backward and an Adam step; the same seed,
-batch size and world model for both. Run: ``python benchmarks/bench_latent_cache.py [--updates=40]``.
+batch size and world model for both. Run: ``python benchmarks/bench_latent_cache.py [--updates=40]``
+(``--help`` lists the options, ``LatentCacheBenchConfig``).
 """
 
-from __future__ import annotations
-
-import argparse
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -22,12 +21,39 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the toy dataset / FM builders
 from conftest import IMG, save_fm_checkpoint, write_dataset  # noqa: E402
 
+from lerobot_flowmpc.cli_config import parse_cli  # noqa: E402
 from lerobot_flowmpc.datasets.latents import cache_fm_latents  # noqa: E402
 from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig  # noqa: E402
 from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy  # noqa: E402
 from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors  # noqa: E402
 
 STATE_DIM = 7
+
+
+@dataclass
+class LatentCacheBenchConfig:
+    """World-model updates/s with images vs with the cached FM latent, on a toy RGB dataset."""
+
+    # Episodes of the toy dataset.
+    episodes: int = 6
+    # Frames per episode of the toy dataset.
+    episode_len: int = 50
+    # World-model batch size.
+    batch_size: int = 64
+    # Timed updates per training data.
+    updates: int = 40
+    # Untimed updates first.
+    warmup: int = 3
+    # DataLoader workers.
+    num_workers: int = 0
+    # FlowMPC world model (FlowMPCConfig.world_model).
+    world_model: str = "latent"
+    # World-model horizon H.
+    horizon: int = 3
+    # Torch device.
+    device: str = "cpu"
+    # FM encoder: small_conv or resnet18 (the paper's).
+    vision_backbone: str = "small_conv"
 
 
 def updates_per_s(dataset, fm_dir: Path, args) -> tuple[float, float, float]:
@@ -66,19 +92,8 @@ def updates_per_s(dataset, fm_dir: Path, args) -> tuple[float, float, float]:
     return args.updates / (time.perf_counter() - t0), 1e3 * load_s / args.updates, 1e3 * step_s / args.updates
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--episodes", type=int, default=6)
-    p.add_argument("--episode_len", type=int, default=50)
-    p.add_argument("--batch_size", type=int, default=64)
-    p.add_argument("--updates", type=int, default=40)
-    p.add_argument("--warmup", type=int, default=3)
-    p.add_argument("--num_workers", type=int, default=0)
-    p.add_argument("--world_model", default="latent")
-    p.add_argument("--horizon", type=int, default=3)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--vision_backbone", default="small_conv", help="small_conv or resnet18 (the paper's)")
-    args = p.parse_args()
+def main(argv: list[str] | None = None) -> None:
+    args = parse_cli(LatentCacheBenchConfig, argv)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         src = write_dataset(tmp / "rgb", STATE_DIM, with_camera=True, n_episodes=args.episodes,
