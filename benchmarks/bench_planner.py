@@ -5,15 +5,16 @@ the layer sizes, achieved GFLOP/s and its fraction of the measured fp32 matmul p
 (K_pi chunks), the full FlowMPC step, and the FM-only acting latency with the ratio FlowMPC / FM-only.
 
     python benchmarks/bench_planner.py                    # paper sizes (hidden 512 state / 384 latent)
-    python benchmarks/bench_planner.py --preset cpu       # sizes of configs/flowmpc_pickcube_cpu.json
-    python benchmarks/bench_planner.py --device cuda      # same table on a GPU
+    python benchmarks/bench_planner.py --preset=cpu       # sizes of configs/flowmpc_pickcube_cpu.json
+    python benchmarks/bench_planner.py --device=cuda      # same table on a GPU
+    python benchmarks/bench_planner.py --batches=[1,8] --horizons=[3]
+
+``--help`` lists the options (``PlannerBenchConfig``).
 """
 
-from __future__ import annotations
-
-import argparse
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -21,12 +22,44 @@ from torch import nn
 
 from lerobot.configs import FeatureType, PolicyFeature
 
+from lerobot_flowmpc.cli_config import parse_cli
+from lerobot_flowmpc.compat import reports_errors
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
 from lerobot_flowmpc.policies.flowmpc.planner import PlannerConfig, plan
 from lerobot_flowmpc.policies.flowmpc.world_model import LatentWorldModel, QEnsemble, StateWorldModel
 
 ROOT = Path(__file__).resolve().parents[1]
+PRESETS = ("paper", "cpu")
+
+
+@dataclass
+class PlannerBenchConfig:
+    """Planning cost of FlowMPC per env step, one table row per world model, H and env batch."""
+
+    # Sizes: paper (hidden 512 state / 384 latent) or cpu (those of configs/flowmpc_pickcube_cpu.json).
+    preset: str = "paper"
+    # Torch device.
+    device: str = "cpu"
+    # Env batch sizes (e.g. --batches=[1,8,64]).
+    batches: list[int] = field(default_factory=lambda: [1, 8, 64])
+    # World-model horizons H (e.g. --horizons=[1,3]).
+    horizons: list[int] = field(default_factory=lambda: [1, 3])
+    # PickCube rgb-mode observation.state.
+    state_dim: int = 29
+    # Square camera size in pixels.
+    image_size: int = 64
+    # Timed repetitions per measurement (median).
+    reps: int = 5
+    # Torch threads (0: leave torch's default).
+    threads: int = 0
+    # Also write the rows here (a JSON file).
+    json: Path | None = None
+
+    @reports_errors
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset={self.preset!r}: choose one of {PRESETS}; fix --preset")
 
 
 def linear_macs(module: nn.Module) -> int:
@@ -81,18 +114,8 @@ def timeit(fn, device, reps: int, warmup: int = 2) -> float:
     return sorted(times)[len(times) // 2]
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=["paper", "cpu"], default="paper")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--batches", default="1,8,64")
-    p.add_argument("--horizons", default="1,3")
-    p.add_argument("--state-dim", type=int, default=29, help="PickCube rgb-mode observation.state")
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--reps", type=int, default=5)
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
-    p.add_argument("--json", type=Path, default=None, help="also write the rows here")
-    args = p.parse_args()
+def main(argv: list[str] | None = None) -> None:
+    args = parse_cli(PlannerBenchConfig, argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -145,7 +168,7 @@ def main() -> None:
     rows = []
     gen = torch.Generator(device=device).manual_seed(0)
     with torch.no_grad():
-        for b in [int(v) for v in args.batches.split(",")]:
+        for b in args.batches:
             obs = {
                 "observation.state": torch.rand(b, fm_cfg.n_obs_steps, args.state_dim, device=device),
                 "observation.images.base_camera": torch.randn(
@@ -169,7 +192,7 @@ def main() -> None:
             )
             t_fm_only = t_enc + t_chunk / fm_cfg.n_action_steps
             for variant in ("state", "latent"):
-                for h in [int(v) for v in args.horizons.split(",")]:
+                for h in args.horizons:
                     kw = dict(gamma=0.95, tau=0.01, rho=0.5, **sizes[variant])
                     cls = StateWorldModel if variant == "state" else LatentWorldModel
                     wm = cls(x_dim, a_dim, num_layers=2, **kw).to(device).eval()
