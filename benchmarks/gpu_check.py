@@ -5,15 +5,13 @@ Needs only torch, LeRobot and this package (no simulator, no network: random wei
 paper's shapes). Sizes: the FM at its defaults (ResNet-18 encoder, 128x128 camera, U-Net 256/512/1024,
 horizon 16, 10 Euler steps), the paper's planner (K=512 samples, 24 FM proposals, 6 iterations, 64 elites),
 state world model H=1 hidden 512 and latent world model H=3 hidden 384, env batches 1/8/64. Sized for about
-8 minutes on one recent CUDA GPU; `--tiny` shrinks everything so the test suite runs it on a CPU in seconds.
+8 minutes on one recent CUDA GPU; `--tiny=true` shrinks everything so the test suite runs it on a CPU in
+seconds. ``--help`` lists the options (``GpuCheckConfig``).
 
-    python benchmarks/gpu_check.py --output_dir outputs/gpu_check             # cuda if available
-    python benchmarks/gpu_check.py --output_dir outputs/gpu_check --tiny --device cpu --threads 1
+    python benchmarks/gpu_check.py --output_dir=outputs/gpu_check             # cuda if available
+    python benchmarks/gpu_check.py --output_dir=outputs/gpu_check --tiny=true --device=cpu --threads=1
 """
 
-from __future__ import annotations
-
-import argparse
 import json
 import platform
 import sys
@@ -29,6 +27,8 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_planner import plan_flops, timeit  # noqa: E402  (the planner benchmark's timing helpers)
 
+from lerobot_flowmpc.cli_config import parse_cli  # noqa: E402
+from lerobot_flowmpc.compat import reports_errors  # noqa: E402
 from lerobot_flowmpc.paths import check_new_output_dir  # noqa: E402
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import (  # noqa: E402
     FlowMatchingConfig,
@@ -68,6 +68,29 @@ TINY = CheckSize(
     train_batch=4, num_samples=16, num_fm_samples=4, iterations=2, num_elites=4, state_hidden=16,
     latent_hidden=16, latent_dim=8, batches=(1, 2), reps=2,
 )
+
+
+@dataclass
+class GpuCheckConfig:
+    """One device check: FM training, FM proposals and the planner, written as gpu_check.json / .md."""
+
+    # New folder for gpu_check.json / .md; required.
+    output_dir: Path | None = None
+    # Torch device; None: cuda if available, else cpu.
+    device: str | None = None
+    # Tiny sizes (the test suite's CPU run).
+    tiny: bool = False
+    # Timed repetitions per measurement (median); None: the size's own (10 paper, 2 tiny).
+    reps: int | None = None
+    # Torch CPU threads (0: torch's default).
+    threads: int = 0
+
+    @reports_errors
+    def __post_init__(self) -> None:
+        if self.output_dir is None:
+            raise ValueError("no output folder: pass --output_dir=<new folder>")
+        if self.reps is not None and self.reps < 1:
+            raise ValueError(f"reps={self.reps}: must be >= 1; fix --reps")
 
 
 def make_fm(size: CheckSize, device: torch.device) -> FlowMatchingPolicy:
@@ -186,21 +209,13 @@ def run_check(size: CheckSize, device: torch.device, size_name: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--output_dir", type=Path, required=True, help="new folder for gpu_check.json / .md")
-    p.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
-    p.add_argument("--tiny", action="store_true", help="tiny sizes (the test suite's CPU run)")
-    p.add_argument("--reps", type=int, default=None, help="timed repetitions per measurement (median)")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    args = p.parse_args(argv)
+    args = parse_cli(GpuCheckConfig, argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     out = check_new_output_dir(args.output_dir)
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     size = TINY if args.tiny else PAPER
     if args.reps is not None:
-        if args.reps < 1:
-            raise SystemExit(f"--reps must be >= 1, got {args.reps}")
         size = replace(size, reps=args.reps)
     result = run_check(size, device, "tiny" if args.tiny else "paper")
     out.mkdir(parents=True, exist_ok=True)

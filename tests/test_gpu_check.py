@@ -1,4 +1,5 @@
-"""benchmarks/gpu_check.py in its --tiny CPU form: the JSON and markdown it writes, and their arithmetic."""
+"""benchmarks/gpu_check.py in its --tiny=true CPU form: the JSON and markdown it writes, their arithmetic,
+and its options."""
 
 import importlib.util
 import json
@@ -23,7 +24,7 @@ def gpu_check():
 
 def test_tiny_check_writes_json_and_table(gpu_check, tmp_path):
     out = tmp_path / "check"
-    result = gpu_check.main(["--output_dir", str(out), "--tiny", "--device", "cpu", "--threads", "1"])
+    result = gpu_check.main([f"--output_dir={out}", "--tiny=true", "--device=cpu", "--threads=1"])
     assert json.loads((out / "gpu_check.json").read_text()) == json.loads(json.dumps(result))
     rows = result["planning"]
     assert [(r["envs"], r["world_model"], r["H"]) for r in rows] == [
@@ -40,7 +41,23 @@ def test_tiny_check_writes_json_and_table(gpu_check, tmp_path):
         f"{r['plan_ms']:.2f} | {r['step_ms']:.2f} | {r['env_steps_per_s']:.1f} |" for r in rows
     ]
     with pytest.raises(SystemExit, match="exists and is not empty"):  # results already written stay
-        gpu_check.main(["--output_dir", str(out), "--tiny", "--device", "cpu"])
+        gpu_check.main([f"--output_dir={out}", "--tiny=true", "--device=cpu"])
+
+
+def test_options_parse_and_bad_values_are_refused_in_one_line(gpu_check, tmp_path, capsys):
+    from lerobot_flowmpc.cli_config import parse_cli
+
+    cfg = parse_cli(gpu_check.GpuCheckConfig, [f"--output_dir={tmp_path / 'o'}", "--tiny=true", "--reps=3"])
+    assert (cfg.output_dir, cfg.tiny, cfg.reps, cfg.device, cfg.threads) == (tmp_path / "o", True, 3, None, 0)
+    for argv, message in [
+        ([f"--output_dir={tmp_path / 'o'}", "--reps=0"],
+         "error: GpuCheckConfig: reps=0: must be >= 1; fix --reps"),
+        (["--tiny=true"], "error: GpuCheckConfig: no output folder: pass --output_dir=<new folder>"),
+    ]:
+        with pytest.raises(SystemExit) as err:
+            gpu_check.main(argv)
+        assert err.value.code == 1 and capsys.readouterr().err.splitlines() == [message]
+    assert not (tmp_path / "o").exists()  # refused before anything is made
 
 
 def test_the_check_needs_no_simulator():
