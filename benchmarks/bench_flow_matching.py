@@ -2,7 +2,7 @@
 """Speed of the flow_matching policy vs LeRobot's `diffusion` policy with the same U-Net and encoder.
 
 Both policies get the same synthetic batch (state + one camera), the same U-Net widths and the same visual
-encoder (ResNet via LeRobot's DiffusionRgbEncoder, or the small CNN; with ``--vision_backbone small_conv``
+encoder (ResNet via LeRobot's DiffusionRgbEncoder, or the small CNN; with ``--vision_backbone=small_conv``
 the diffusion policy's encoder modules are replaced by the same SmallConvRgbEncoder class, which has the
 same feature width). Measured:
 
@@ -16,19 +16,22 @@ Diffusion is measured with its default 100 DDPM steps and with DDIM at FM's step
 Needs `diffusers` for the diffusion rows (``pip install "lerobot[diffusion]"``); without it only FM is shown.
 
     python benchmarks/bench_flow_matching.py                       # small CPU sizes, about 1-2 min
-    python benchmarks/bench_flow_matching.py --down_dims 256 512 1024 --vision_backbone resnet18 --device cuda
+    python benchmarks/bench_flow_matching.py --down_dims=[256,512,1024] --vision_backbone=resnet18 \\
+        --device=cuda
+
+``--help`` lists the options (``FlowMatchingBenchConfig``).
 """
 
-from __future__ import annotations
-
-import argparse
 import statistics
 import time
+from dataclasses import dataclass, field
 
 import torch
 
 from lerobot.configs import FeatureType, PolicyFeature
 
+from lerobot_flowmpc.cli_config import parse_cli
+from lerobot_flowmpc.compat import reports_errors
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import (
     FlowMatchingPolicy,
@@ -38,24 +41,49 @@ from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import (
 STATE, ACT, CAM = "observation.state", "action", "observation.images.base_camera"
 
 
-def parse_args() -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    p.add_argument("--state_dim", type=int, default=29, help="PickCube rgb-mode proprioceptive state")
-    p.add_argument("--action_dim", type=int, default=4)
-    p.add_argument("--image_size", type=int, default=64)
-    p.add_argument("--vision_backbone", default="small_conv", help="small_conv or a torchvision resnet name")
-    p.add_argument("--down_dims", type=int, nargs="+", default=[64, 128, 256])
-    p.add_argument("--horizon", type=int, default=16)
-    p.add_argument("--n_obs_steps", type=int, default=2)
-    p.add_argument("--batch_size", type=int, default=64)
-    p.add_argument("--fm_steps", type=int, default=10, help="FM Euler steps (and DDIM steps for diffusion)")
-    p.add_argument("--num_samples", type=int, default=24, help="proposals per observation")
-    p.add_argument("--train_iters", type=int, default=8)
-    p.add_argument("--infer_iters", type=int, default=5)
-    p.add_argument("--ddpm_iters", type=int, default=2, help="repeats of the slow 100-step DDPM sampling")
-    return p.parse_args()
+@dataclass
+class FlowMatchingBenchConfig:
+    """Speed of flow_matching vs LeRobot's diffusion with the same U-Net and encoder, on a synthetic batch."""
+
+    # Torch device.
+    device: str = "cpu"
+    # Torch CPU threads.
+    threads: int = 1
+    # PickCube rgb-mode proprioceptive state.
+    state_dim: int = 29
+    # Action size.
+    action_dim: int = 4
+    # Square camera size in pixels.
+    image_size: int = 64
+    # Visual encoder: small_conv or a torchvision resnet name.
+    vision_backbone: str = "small_conv"
+    # U-Net widths (e.g. --down_dims=[64,128,256]).
+    down_dims: list[int] = field(default_factory=lambda: [64, 128, 256])
+    # Action chunk length.
+    horizon: int = 16
+    # Observation frames per sample.
+    n_obs_steps: int = 2
+    # Training batch size.
+    batch_size: int = 64
+    # FM Euler steps (and DDIM steps for diffusion).
+    fm_steps: int = 10
+    # Proposals per observation.
+    num_samples: int = 24
+    # Timed training steps (median).
+    train_iters: int = 8
+    # Timed sampling calls (median).
+    infer_iters: int = 5
+    # Repeats of the slow 100-step DDPM sampling.
+    ddpm_iters: int = 2
+
+    @reports_errors
+    def __post_init__(self) -> None:
+        if not self.down_dims:
+            raise ValueError("down_dims=[]: name at least one U-Net width; fix --down_dims")
+
+
+def parse_args(argv: list[str] | None = None) -> FlowMatchingBenchConfig:
+    return parse_cli(FlowMatchingBenchConfig, argv)
 
 
 def features(args):
@@ -166,8 +194,8 @@ def diffusion_latencies(policy, obs, args, iters: int) -> tuple[float, float]:
     return timed(chunk, iters, args.device), timed(proposals, iters, args.device)
 
 
-def main() -> None:
-    args = parse_args()
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     torch.set_num_threads(args.threads)
     g = torch.Generator().manual_seed(0)
     batch = make_batch(args, g)
