@@ -2,10 +2,10 @@
 
 Records a PickCube-v1 trajectory file once with ManiSkill's `RecordEpisode` (obs_mode "rgb", the layout
 ManiSkill's converter reads; random actions, reward_mode "sparse") and cuts copies with the first k episodes
-(`--recorded N` records only N; copies with more episodes repeat them cyclically under new ids, which costs
+(`--recorded=N` records only N; copies with more episodes repeat them cyclically under new ids, which costs
 every converter the same work as new episodes, so large counts need no long recording).
 Each converter then runs as its own `nice`d subprocess on each copy, all converters back to back and the
-whole round repeated (`--repeats`), so they see the same machine load; the table shows each converter's
+whole round repeated (`--repeats=N`), so they see the same machine load; the table shows each converter's
 fastest round (the least disturbed by other load) and lists the wall time of every round.
 Wall time (process start to exit, imports included) gives frames/s; `os.wait4` gives the child's CPU time
 and peak RSS.
@@ -17,30 +17,75 @@ What each writes (compare like with like):
   ManiSkill's mp4v among those LeRobot accepts (mp4v / MPEG-4 part 2 is not one of them).
 - ours av1: the same with `--dataset.writer.vcodec=libsvtav1` (LeRobot's default codec, preset 12, CRF 30).
 - ours image: the same with `--dataset.video=false` (PNG frames embedded in the parquet files, lossless).
-- before (with `--before DIR`): the converter of another checkout with its own defaults.
+- before (with `--before=DIR`): the converter of another checkout with its own defaults.
 - maniskill: `python -m mani_skill.trajectory.convert_to_lerobot --fps 20 --image-size WxH` (camera size, so
   it does not upscale to its 640x480 default): qpos as state and actions only, OpenCV mp4v video, one video
   file per episode, stats without quantiles; it loads every episode into memory first.
 
-Usage: python benchmarks/bench_convert.py [--episodes 5,20] [--repeats 2] [--camera 128]
-       [--converters "ours h264"] [--recorded 20]
-       [--workdir outputs/bench_convert]
+Usage: python benchmarks/bench_convert.py [--episodes=[5,20]] [--repeats=2] [--camera=128]
+       [--converters="[ours h264]"] [--recorded=20]
+       [--workdir=outputs/bench_convert]
+
+``--help`` lists the options (``ConvertBenchConfig``).
 """
 
-from __future__ import annotations
-
-import argparse
 import json
 import os
 import shutil
 import subprocess
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from lerobot_flowmpc.cli_config import parse_cli
+from lerobot_flowmpc.compat import reports_errors
+
 REPO = Path(__file__).resolve().parents[1]
+# The converters timed ("before" too with --before); maniskill, the reference, is always timed.
+CONVERTERS = ("ours h264", "ours av1", "ours image", "maniskill")
+
+
+@dataclass
+class ConvertBenchConfig:
+    """Conversion throughput and peak memory of each converter on copies of one recorded file."""
+
+    # Episode counts to convert (e.g. --episodes=[5,20]).
+    episodes: list[int] = field(default_factory=lambda: [5, 20])
+    # Rounds of all converters back to back.
+    repeats: int = 2
+    # Episodes to record; None: the largest count.
+    recorded: int | None = None
+    # Steps per episode.
+    steps: int = 50
+    # Square camera size in pixels.
+    camera: int = 128
+    # Scratch folder (kept: the recording).
+    workdir: str = "outputs/bench_convert"
+    # Another checkout of this repo (e.g. an older commit checked out elsewhere): its converter, with its
+    # defaults, is timed too as 'before'.
+    before: str | None = None
+    # Subset of converters to time (e.g. --converters="[ours h264]"); None: all; 'maniskill' is always timed.
+    converters: list[str] | None = None
+    # Internal: record the trajectory file to this path (.h5) and exit (the benchmark's own child process).
+    record_to: str | None = None
+
+    @reports_errors
+    def __post_init__(self) -> None:
+        if not self.episodes:
+            raise ValueError("episodes=[]: name at least one episode count; fix --episodes")
+        if self.repeats < 1:
+            raise ValueError(f"repeats={self.repeats}: must be >= 1; fix --repeats")
+        recorded = self.recorded or max(self.episodes)
+        if recorded < 1:
+            raise ValueError(f"recorded={recorded}: must be >= 1; fix --recorded")
+        known = CONVERTERS + (("before",) if self.before else ())
+        unknown = {c.strip() for c in self.converters or ()} - set(known)
+        if unknown:
+            raise ValueError(f"converters={self.converters}: unknown {sorted(unknown)}, pick from "
+                             f"{sorted(known)}; fix --converters")
 
 
 def record(path: Path, episodes: int, camera: int, steps: int) -> Path:
@@ -143,51 +188,26 @@ def converters(
     return cmds
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--episodes", default="5,20", help="comma-separated episode counts to convert")
-    p.add_argument("--repeats", type=int, default=2, help="rounds of all converters back to back")
-    p.add_argument(
-        "--recorded", type=int, default=None, help="episodes to record (default: the largest count)"
-    )
-    p.add_argument("--steps", type=int, default=50, help="steps per episode")
-    p.add_argument("--camera", type=int, default=128, help="square camera size in pixels")
-    p.add_argument("--workdir", default="outputs/bench_convert", help="scratch folder (kept: the recording)")
-    p.add_argument(
-        "--before",
-        default=None,
-        help="another checkout of this repo (e.g. an older commit checked out elsewhere): its converter, "
-        "with its defaults, is timed too as 'before'",
-    )
-    p.add_argument(
-        "--converters",
-        default=None,
-        help="comma-separated subset of converters to time (default: all; 'maniskill' is always timed)",
-    )
-    p.add_argument("--record_to", default=None, help=argparse.SUPPRESS)
-    args = p.parse_args()
+def main(argv: list[str] | None = None) -> int:
+    args = parse_cli(ConvertBenchConfig, argv)
+    recorded = args.recorded or max(args.episodes)
     if args.record_to:
-        record(Path(args.record_to), int(args.episodes), args.camera, args.steps)
+        record(Path(args.record_to), recorded, args.camera, args.steps)
         return 0
-    if args.repeats < 1:
-        raise SystemExit(f"error: --repeats={args.repeats} must be >= 1")
-    counts = sorted({int(c) for c in args.episodes.split(",")})
+    counts = sorted(set(args.episodes))
     work = (REPO / args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
-    recorded = args.recorded or max(counts)
-    if recorded < 1:
-        raise SystemExit(f"error: --recorded={recorded} must be >= 1")
     src = work / f"pickcube_rgb_{args.camera}_{recorded}x{args.steps}.h5"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     env.setdefault("OMP_NUM_THREADS", "1")
     before = Path(args.before).resolve() if args.before else None
-    only = None if args.converters is None else {c.strip() for c in args.converters.split(",")}
+    only = None if args.converters is None else {c.strip() for c in args.converters}
     envs = {"before": {**env, "PYTHONPATH": os.pathsep.join([str(before), os.environ.get("PYTHONPATH", "")])}}
     # Recording runs in a child, so this process stays small (a child's peak RSS starts at its parent's).
     if not src.exists():
         subprocess.run(
-            [sys.executable, __file__, "--record_to", str(src), "--episodes", str(recorded)]
-            + ["--steps", str(args.steps), "--camera", str(args.camera)],
+            [sys.executable, __file__, f"--record_to={src}", f"--recorded={recorded}"]
+            + [f"--steps={args.steps}", f"--camera={args.camera}"],
             env=env,
             check=True,
             cwd=REPO,
