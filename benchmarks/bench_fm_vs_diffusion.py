@@ -9,8 +9,9 @@ LeRobot's ``diffusion`` refuses a dataset whose only input is ``observation.stat
 least one image or the environment state among the inputs"). With ``obs_mode=state`` the supported way is
 ``privileged_state=True``: the dataset (and the eval env) then also carry ``observation.environment_state``,
 which is the same flat ManiSkill state vector. ``diffusion`` is conditioned on both (the same information
-twice); FM uses ``observation.state`` only (``use_env_state`` is off). Collecting with ``--collect_episodes``
-records such a dataset; its states and actions are those of the plain dataset with the same seed.
+twice); FM uses ``observation.state`` only (``use_env_state`` is off). Collecting with
+``--collect_episodes=N`` records such a dataset; its states and actions are those of the plain dataset with
+the same seed.
 
 Settings aligned on diffusion (everything else is LeRobot's default: DDPM, 100 train timesteps,
 ``num_inference_steps`` = 100, epsilon prediction): ``diffusion_step_embed_dim`` = FM ``time_embed_dim``,
@@ -24,25 +25,129 @@ Settings aligned on diffusion (everything else is LeRobot's default: DDPM, 100 t
         --fm_checkpoint=outputs/fm/checkpoints/last/pretrained_model \\
         --output_dir=outputs/bench_fm_vs_diffusion
 
-About 15-25 min of training per policy and a few minutes of evaluation per policy on a 2-core CPU.
+``--help`` lists the options (``FmVsDiffusionConfig``); ``--skip=[diffusion]`` (or ``[fm]``) leaves a policy
+out. About 15-25 min of training per policy and a few minutes of evaluation per policy on a 2-core CPU.
 """
 
-from __future__ import annotations
-
-import argparse
 import json
 import os
 import resource
 import subprocess
 import sys
 import time
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+
+from lerobot_flowmpc.cli_config import parse_cli
+from lerobot_flowmpc.compat import reports_errors
 
 CKPT = Path("checkpoints") / "last" / "pretrained_model"
 ENV_STATE = "observation.environment_state"
 # Fields of a reused FM checkpoint's config.json that must equal this run's settings.
 FM_CHECKED = ("horizon", "n_obs_steps", "n_action_steps", "down_dims", "time_embed_dim",
               "num_inference_steps", "optimizer_lr", "scheduler_warmup_steps")
+SKIPPABLE = ("fm", "diffusion")
+
+
+@dataclass
+class DatasetOptions:
+    """The dataset both policies train on (lerobot-train's --dataset.repo_id / --dataset.root)."""
+
+    # Repo id of the dataset.
+    repo_id: str = "local/pickcube_state_priv"
+    # Dataset with observation.state + observation.environment_state (see --collect_episodes).
+    root: Path | None = None
+
+
+@dataclass
+class FmVsDiffusionConfig:
+    """Train FM and LeRobot's diffusion the same way, evaluate both on the same seeds."""
+
+    # New (or empty) folder for all outputs; required.
+    output_dir: Path | None = None
+    # The training dataset: --dataset.root=<existing dataset> (or --collect_episodes=N), --dataset.repo_id.
+    dataset: DatasetOptions = field(default_factory=DatasetOptions)
+    # Record this many scripted-expert episodes into <output_dir>/data first.
+    collect_episodes: int = 0
+    # First env seed of the recorded episodes.
+    collect_seed: int = 0
+    # Reuse this trained FM pretrained_model folder instead of training FM.
+    fm_checkpoint: Path | None = None
+    # Policies to leave out: fm and/or diffusion (e.g. --skip=[diffusion]).
+    skip: list[str] = field(default_factory=list)
+    # Training steps of each policy.
+    steps: int = 2000
+    # Training batch size.
+    batch_size: int = 32
+    # Learning rate.
+    lr: float = 1e-3
+    # Scheduler warmup steps.
+    warmup: int = 100
+    # Training seed.
+    seed: int = 0
+    # lerobot-train dataloader workers.
+    num_workers: int = 1
+    # Action chunk length.
+    horizon: int = 16
+    # Observation frames per sample.
+    n_obs_steps: int = 2
+    # Executed actions per chunk.
+    n_action_steps: int = 4
+    # U-Net widths (e.g. --down_dims=[32,64,128]).
+    down_dims: tuple[int, ...] = (32, 64, 128)
+    # FM time / diffusion step embedding width.
+    time_embed_dim: int = 64
+    # FM Euler steps.
+    fm_inference_steps: int = 10
+    # Env steps per eval episode.
+    episode_length: int = 50
+    # Eval episodes per policy (>= 100).
+    n_episodes: int = 100
+    # Parallel eval envs.
+    eval_batch: int = 10
+    # First eval env seed.
+    eval_seed: int = 100_000
+
+    @reports_errors
+    def __post_init__(self) -> None:
+        """One-line errors for bad options, before anything runs."""
+        self.down_dims = tuple(int(d) for d in self.down_dims)
+        out, root, ckpt = self.output_dir, self.dataset.root, self.fm_checkpoint
+        if out is None:
+            raise ValueError("no output folder: pass --output_dir=<new or empty folder>")
+        for name in self.skip:
+            if name not in SKIPPABLE:
+                raise ValueError(f"skip={self.skip}: {name!r} is not one of {SKIPPABLE}; fix --skip")
+        if self.n_episodes < 100:
+            raise ValueError(f"n_episodes={self.n_episodes}: the benchmark needs >= 100 episodes per policy; "
+                             "fix --n_episodes")
+        for name in ("steps", "batch_size", "horizon", "n_obs_steps", "n_action_steps", "eval_batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)}: must be >= 1; fix --{name}")
+        if self.n_action_steps > self.horizon:
+            raise ValueError(f"n_action_steps={self.n_action_steps}: exceeds horizon={self.horizon}; "
+                             "fix --n_action_steps or --horizon")
+        if self.horizon % 2 ** len(self.down_dims):
+            raise ValueError(f"horizon={self.horizon}: must be a multiple of "
+                             f"2**len(down_dims)={2 ** len(self.down_dims)}; fix --horizon or --down_dims")
+        if self.collect_episodes < 0:
+            raise ValueError(f"collect_episodes={self.collect_episodes}: must be >= 0; "
+                             "fix --collect_episodes")
+        if self.collect_episodes and root is not None:
+            raise ValueError(f"dataset.root={root} and collect_episodes={self.collect_episodes}: pass either "
+                             "--dataset.root (existing dataset) or --collect_episodes (record one), not both")
+        if not self.collect_episodes and root is None:
+            raise ValueError("no dataset: pass --dataset.root=<dataset> or --collect_episodes=N")
+        if set(self.skip) == set(SKIPPABLE):
+            raise ValueError(f"skip={self.skip}: leaves nothing to run; fix --skip")
+        if ckpt is not None and "fm" in self.skip:
+            raise ValueError(f"fm_checkpoint={ckpt} with skip={self.skip}: they contradict each other; "
+                             "drop --fm_checkpoint or fm from --skip")
+        if ckpt is not None and not (ckpt / "config.json").is_file():
+            raise ValueError(f"fm_checkpoint={ckpt}: has no config.json; pass a pretrained_model folder to "
+                             "--fm_checkpoint")
+        if out.exists() and any(out.iterdir()):
+            raise ValueError(f"output_dir={out}: exists and is not empty; pass a new --output_dir")
 
 
 def _cpu_seconds() -> float:
@@ -68,7 +173,7 @@ def _run(cmd: list[str], log_path: Path) -> tuple[float, float]:
     return wall, cpu
 
 
-def policy_args(kind: str, a: argparse.Namespace) -> list[str]:
+def policy_args(kind: str, a: FmVsDiffusionConfig) -> list[str]:
     """``--policy.*`` arguments of ``lerobot-train`` for ``kind`` in {"flow_matching", "diffusion"}."""
     dims = ",".join(map(str, a.down_dims))
     shared = [f"--policy.type={kind}", "--policy.device=cpu", "--policy.push_to_hub=false",
@@ -85,16 +190,16 @@ def policy_args(kind: str, a: argparse.Namespace) -> list[str]:
     raise ValueError(f"unknown policy kind {kind!r}: use flow_matching or diffusion")
 
 
-def train_cmd(kind: str, a: argparse.Namespace, out: Path) -> list[str]:
+def train_cmd(kind: str, a: FmVsDiffusionConfig, out: Path) -> list[str]:
     """The full ``lerobot-train`` command for ``kind``; both policies share everything but the policy part."""
     return [sys.executable, "-m", "lerobot.scripts.lerobot_train", *policy_args(kind, a),
-            f"--dataset.repo_id={a.repo_id}", f"--dataset.root={a.root}", f"--steps={a.steps}",
-            f"--batch_size={a.batch_size}", f"--num_workers={a.num_workers}", f"--save_freq={a.steps}",
-            f"--log_freq={max(1, a.steps // 20)}", "--wandb.enable=false", f"--seed={a.seed}",
-            f"--output_dir={out}"]
+            f"--dataset.repo_id={a.dataset.repo_id}", f"--dataset.root={a.dataset.root}",
+            f"--steps={a.steps}", f"--batch_size={a.batch_size}", f"--num_workers={a.num_workers}",
+            f"--save_freq={a.steps}", f"--log_freq={max(1, a.steps // 20)}", "--wandb.enable=false",
+            f"--seed={a.seed}", f"--output_dir={out}"]
 
 
-def eval_cmd(ckpt: Path, label: str, a: argparse.Namespace, out: Path) -> list[str]:
+def eval_cmd(ckpt: Path, label: str, a: FmVsDiffusionConfig, out: Path) -> list[str]:
     """``flowmpc-eval`` of one checkpoint; the env carries environment_state (diffusion needs it, FM
     ignores it)."""
     return [sys.executable, "-m", "lerobot_flowmpc.eval.cli", "--env.type=maniskill", "--env.obs_mode=state",
@@ -104,13 +209,14 @@ def eval_cmd(ckpt: Path, label: str, a: argparse.Namespace, out: Path) -> list[s
             f"--output_dir={out}"]
 
 
-def collect_cmd(a: argparse.Namespace) -> list[str]:
+def collect_cmd(a: FmVsDiffusionConfig) -> list[str]:
     """Scripted-expert episodes with ``observation.state`` + ``observation.environment_state`` into
-    ``a.root``."""
+    ``a.dataset.root``."""
     script = Path(__file__).resolve().parents[1] / "datasets_scripts" / "collect_demos.py"
     return [sys.executable, str(script), f"--n_episodes={a.collect_episodes}", "--env.obs_mode=state",
             "--env.privileged_state=true", f"--env.episode_length={a.episode_length}",
-            f"--seed={a.collect_seed}", f"--dataset.root={a.root}", f"--dataset.repo_id={a.repo_id}"]
+            f"--seed={a.collect_seed}", f"--dataset.root={a.dataset.root}",
+            f"--dataset.repo_id={a.dataset.repo_id}"]
 
 
 def dataset_features(root: Path) -> dict:
@@ -131,7 +237,7 @@ def check_dataset(features: dict) -> None:
                          "record it with privileged_state=True, e.g. --collect_episodes=60")
 
 
-def fm_mismatches(config: dict, a: argparse.Namespace) -> list[str]:
+def fm_mismatches(config: dict, a: FmVsDiffusionConfig) -> list[str]:
     """Settings of a reused FM checkpoint's ``config.json`` that differ from this run's (empty: all agree)."""
     want = {"horizon": a.horizon, "n_obs_steps": a.n_obs_steps, "n_action_steps": a.n_action_steps,
             "down_dims": list(a.down_dims), "time_embed_dim": a.time_embed_dim,
@@ -144,7 +250,7 @@ def fm_mismatches(config: dict, a: argparse.Namespace) -> list[str]:
     return bad
 
 
-def fm_train_mismatches(train_config: dict, a: argparse.Namespace) -> list[str]:
+def fm_train_mismatches(train_config: dict, a: FmVsDiffusionConfig) -> list[str]:
     """Training settings (steps, batch, seed) of a reused FM checkpoint's ``train_config.json`` that
     differ."""
     want = {"steps": a.steps, "batch_size": a.batch_size, "seed": a.seed}
@@ -169,73 +275,19 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--output_dir", type=Path, required=True, help="new (or empty) folder for all outputs")
-    p.add_argument("--dataset.repo_id", dest="repo_id", default="local/pickcube_state_priv")
-    p.add_argument("--dataset.root", dest="root", type=Path, default=None,
-                   help="dataset with observation.state + observation.environment_state "
-                        "(see --collect_episodes)")
-    p.add_argument("--collect_episodes", type=int, default=0,
-                   help="record this many scripted-expert episodes into <output_dir>/data first")
-    p.add_argument("--collect_seed", type=int, default=0, help="first env seed of the recorded episodes")
-    p.add_argument("--fm_checkpoint", type=Path, default=None,
-                   help="reuse this trained FM pretrained_model folder instead of training FM")
-    p.add_argument("--skip", choices=("fm", "diffusion"), action="append", default=[],
-                   help="leave a policy out")
-    p.add_argument("--steps", type=int, default=2000)
-    p.add_argument("--batch_size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--warmup", type=int, default=100, help="scheduler warmup steps")
-    p.add_argument("--seed", type=int, default=0, help="training seed")
-    p.add_argument("--num_workers", type=int, default=1)
-    p.add_argument("--horizon", type=int, default=16)
-    p.add_argument("--n_obs_steps", type=int, default=2)
-    p.add_argument("--n_action_steps", type=int, default=4)
-    p.add_argument("--down_dims", type=lambda s: tuple(int(v) for v in s.strip("[]()").split(",")),
-                   default=(32, 64, 128), help="U-Net widths, e.g. 32,64,128")
-    p.add_argument("--time_embed_dim", type=int, default=64, help="FM time / diffusion step embedding width")
-    p.add_argument("--fm_inference_steps", type=int, default=10, help="FM Euler steps")
-    p.add_argument("--episode_length", type=int, default=50)
-    p.add_argument("--n_episodes", type=int, default=100, help="eval episodes per policy (>= 100)")
-    p.add_argument("--eval_batch", type=int, default=10, help="parallel eval envs")
-    p.add_argument("--eval_seed", type=int, default=100_000, help="first eval env seed")
-    return p
-
-
-def validate(a: argparse.Namespace) -> None:
-    """One-line errors for bad arguments, before anything runs."""
-    if a.n_episodes < 100:
-        raise SystemExit(f"--n_episodes must be >= 100 for this benchmark, got {a.n_episodes}")
-    for name in ("steps", "batch_size", "horizon", "n_obs_steps", "n_action_steps", "eval_batch"):
-        if getattr(a, name) < 1:
-            raise SystemExit(f"--{name} must be >= 1, got {getattr(a, name)}")
-    if a.n_action_steps > a.horizon:
-        raise SystemExit(f"--n_action_steps={a.n_action_steps} exceeds --horizon={a.horizon}")
-    if a.horizon % 2 ** len(a.down_dims):
-        raise SystemExit(f"--horizon={a.horizon} must be a multiple of "
-                         f"2**len(down_dims)={2 ** len(a.down_dims)}")
-    if a.collect_episodes < 0:
-        raise SystemExit(f"--collect_episodes must be >= 0, got {a.collect_episodes}")
-    if a.collect_episodes and a.root is not None:
-        raise SystemExit("pass either --dataset.root (existing dataset) or --collect_episodes (record one), "
-                         "not both")
-    if not a.collect_episodes and a.root is None:
-        raise SystemExit("no dataset: pass --dataset.root=<dataset> or --collect_episodes=N")
-    if set(a.skip) == {"fm", "diffusion"}:
-        raise SystemExit("--skip leaves nothing to run")
-    if a.fm_checkpoint is not None and "fm" in a.skip:
-        raise SystemExit("--fm_checkpoint and --skip=fm contradict each other")
-    if a.fm_checkpoint is not None and not (a.fm_checkpoint / "config.json").is_file():
-        raise SystemExit(f"--fm_checkpoint {a.fm_checkpoint} has no config.json: "
-                         "pass a pretrained_model folder")
-    if a.output_dir.exists() and any(a.output_dir.iterdir()):
-        raise SystemExit(f"output folder {a.output_dir} exists and is not empty: pass a new --output_dir")
+def summary_args(a: FmVsDiffusionConfig) -> dict[str, str]:
+    """The options as ``summary.json`` records them, the dataset's as ``repo_id`` and ``root``."""
+    out = {}
+    for f in fields(a):
+        if f.name == "dataset":
+            out.update(repo_id=str(a.dataset.repo_id), root=str(a.dataset.root))
+        else:
+            out[f.name] = str(getattr(a, f.name))
+    return out
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    a = build_parser().parse_args(argv)
-    validate(a)
+    a = parse_cli(FmVsDiffusionConfig, argv)
     if a.fm_checkpoint is not None:
         bad = fm_mismatches(json.loads((a.fm_checkpoint / "config.json").read_text()), a)
         train_cfg = a.fm_checkpoint / "train_config.json"
@@ -247,9 +299,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     logs = a.output_dir / "logs"
     logs.mkdir()
     if a.collect_episodes:
-        a.root = a.output_dir / "data"
+        a.dataset.root = a.output_dir / "data"
         _run(collect_cmd(a), logs / "collect.log")
-    check_dataset(dataset_features(a.root))
+    check_dataset(dataset_features(a.dataset.root))
 
     rows: list[dict] = []
     for label, kind in (("FM", "flow_matching"), ("diffusion", "diffusion")):
@@ -271,7 +323,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                      "train_cpu_s": train_cpu, "eval_s": eval_s, "eval_cpu_s": eval_cpu})
     md = table(rows)
     (a.output_dir / "results.md").write_text(md + "\n")
-    (a.output_dir / "summary.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(a).items()},
+    (a.output_dir / "summary.json").write_text(json.dumps({"args": summary_args(a),
                                                            "cpu_count": os.cpu_count(), "rows": rows},
                                                           indent=2))
     print("\n" + md)

@@ -1,11 +1,13 @@
-"""Argument checks and command building of benchmarks/bench_fm_vs_diffusion.py (nothing is trained here)."""
+"""Option checks and command building of benchmarks/bench_fm_vs_diffusion.py (nothing is trained here)."""
 
 import importlib.util
-import re
+import json
 import sys
 from pathlib import Path
 
 import pytest
+
+from lerobot_flowmpc.cli_config import parse_cli
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_fm_vs_diffusion.py"
 _spec = importlib.util.spec_from_file_location("bench_fm_vs_diffusion", _PATH)
@@ -14,8 +16,18 @@ _spec.loader.exec_module(bench)
 
 
 def _args(tmp_path, *extra):
-    return bench.build_parser().parse_args(["--output_dir", str(tmp_path / "out"), "--dataset.root",
-                                            str(tmp_path / "data"), *extra])
+    return parse_cli(bench.FmVsDiffusionConfig, [f"--output_dir={tmp_path / 'out'}",
+                                                 f"--dataset.root={tmp_path / 'data'}", *extra])
+
+
+def _refused(argv, capsys) -> str:
+    """The one stderr line with which `main` refuses `argv` (exit status 1)."""
+    with pytest.raises(SystemExit) as err:
+        bench.main(argv)
+    assert err.value.code == 1
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1
+    return lines[0]
 
 
 def _flags(cmd):
@@ -51,29 +63,58 @@ def test_eval_command_is_the_same_for_both_but_the_checkpoint(tmp_path):
     assert fm["--env.privileged_state"] == "true" and fm["--seed"] == "100000" and fm["--n_episodes"] == "100"
 
 
+def test_options_parse_with_their_defaults(tmp_path):
+    a = _args(tmp_path, "--skip=[diffusion]", "--down_dims=[16,32]", "--horizon=8", "--lr=3e-4")
+    assert (a.output_dir, a.dataset.root, a.dataset.repo_id) == (tmp_path / "out", tmp_path / "data",
+                                                                 "local/pickcube_state_priv")
+    assert (a.skip, a.down_dims, a.horizon, a.lr) == (["diffusion"], (16, 32), 8, 3e-4)
+    d = _args(tmp_path)
+    assert (d.skip, d.down_dims, d.steps, d.batch_size, d.n_episodes, d.eval_seed, d.fm_checkpoint) == (
+        [], (32, 64, 128), 2000, 32, 100, 100_000, None)
+    assert list(bench.summary_args(d)) == [
+        "output_dir", "repo_id", "root", "collect_episodes", "collect_seed", "fm_checkpoint", "skip", "steps",
+        "batch_size", "lr", "warmup", "seed", "num_workers", "horizon", "n_obs_steps", "n_action_steps",
+        "down_dims", "time_embed_dim", "fm_inference_steps", "episode_length", "n_episodes", "eval_batch",
+        "eval_seed"]
+    assert bench.summary_args(d)["root"] == str(tmp_path / "data")
+    assert bench.summary_args(d)["down_dims"] == "(32, 64, 128)"
+
+
 @pytest.mark.parametrize("extra, message", [
-    (["--n_episodes", "99"], "--n_episodes must be >= 100"),
-    (["--n_action_steps", "17"], "exceeds --horizon"),
-    (["--horizon", "12"], "multiple of 2**len(down_dims)=8"),
-    (["--collect_episodes", "5"], "not both"),
-    (["--skip", "fm", "--skip", "diffusion"], "nothing to run"),
+    (["--n_episodes=99"], "n_episodes=99: the benchmark needs >= 100 episodes per policy; fix --n_episodes"),
+    (["--steps=0"], "steps=0: must be >= 1; fix --steps"),
+    (["--n_action_steps=17"], "n_action_steps=17: exceeds horizon=16; fix --n_action_steps or --horizon"),
+    (["--horizon=12"], "horizon=12: must be a multiple of 2**len(down_dims)=8; fix --horizon or --down_dims"),
+    (["--collect_episodes=-1"], "collect_episodes=-1: must be >= 0; fix --collect_episodes"),
+    (["--collect_episodes=5"], "dataset.root={data} and collect_episodes=5: pass either --dataset.root "
+     "(existing dataset) or --collect_episodes (record one), not both"),
+    (["--skip=[fm,diffusion]"], "skip=['fm', 'diffusion']: leaves nothing to run; fix --skip"),
+    (["--skip=[dp]"], "skip=['dp']: 'dp' is not one of ('fm', 'diffusion'); fix --skip"),
+    (["--skip=[fm]", "--fm_checkpoint={data}"], "fm_checkpoint={data} with skip=['fm']: they contradict each "
+     "other; drop --fm_checkpoint or fm from --skip"),
+    (["--fm_checkpoint={data}"], "fm_checkpoint={data}: has no config.json; pass a pretrained_model folder "
+     "to --fm_checkpoint"),
 ])
-def test_bad_arguments_are_refused_before_anything_runs(tmp_path, extra, message):
-    a = _args(tmp_path, *extra)
-    with pytest.raises(SystemExit, match=re.escape(message)):
-        bench.validate(a)
+def test_bad_arguments_are_refused_before_anything_runs(tmp_path, capsys, extra, message):
+    data = tmp_path / "data"
+    argv = [f"--output_dir={tmp_path / 'out'}", f"--dataset.root={data}",
+            *(e.format(data=data) for e in extra)]
+    assert _refused(argv, capsys) == f"error: FmVsDiffusionConfig: {message.format(data=data)}"
     assert not (tmp_path / "out").exists()
 
 
-def test_non_empty_output_dir_and_missing_dataset_are_refused(tmp_path):
+def test_non_empty_output_dir_and_missing_dataset_are_refused(tmp_path, capsys):
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "keep.txt").write_text("x")
-    with pytest.raises(SystemExit, match="not empty"):
-        bench.validate(_args(tmp_path))
+    out = tmp_path / "out"
+    assert _refused([f"--output_dir={out}", f"--dataset.root={tmp_path / 'data'}"], capsys) == (
+        f"error: FmVsDiffusionConfig: output_dir={out}: exists and is not empty; pass a new --output_dir")
     assert (tmp_path / "out" / "keep.txt").read_text() == "x"
-    no_data = bench.build_parser().parse_args(["--output_dir", str(tmp_path / "o2")])
-    with pytest.raises(SystemExit, match="no dataset"):
-        bench.validate(no_data)
+    assert _refused([f"--output_dir={tmp_path / 'o2'}"], capsys) == (
+        "error: FmVsDiffusionConfig: no dataset: pass --dataset.root=<dataset> or --collect_episodes=N")
+    assert _refused([f"--dataset.root={tmp_path / 'data'}"], capsys) == (
+        "error: FmVsDiffusionConfig: no output folder: pass --output_dir=<new or empty folder>")
+    assert not (tmp_path / "o2").exists()
     with pytest.raises(SystemExit, match="missing meta/info.json"):
         bench.dataset_features(tmp_path / "nowhere")
 
@@ -87,6 +128,10 @@ def test_state_only_dataset_is_refused_with_the_fix():
 
 
 def test_reused_fm_checkpoint_must_match_the_run(tmp_path):
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    (ckpt / "config.json").write_text(json.dumps({"type": "flow_matching"}))
+    assert _args(tmp_path, f"--fm_checkpoint={ckpt}").fm_checkpoint == ckpt  # a folder with a config.json
     a = _args(tmp_path)
     cfg = {"type": "flow_matching", "horizon": 16, "n_obs_steps": 2, "n_action_steps": 4,
            "down_dims": [32, 64, 128], "time_embed_dim": 64, "num_inference_steps": 10, "optimizer_lr": 0.001,
@@ -101,19 +146,18 @@ def test_reused_fm_checkpoint_must_match_the_run(tmp_path):
 
 
 def test_collect_command_records_privileged_state(tmp_path):
-    a = bench.build_parser().parse_args(["--output_dir", str(tmp_path / "o"), "--collect_episodes", "3"])
-    bench.validate(a)
-    a.root = tmp_path / "o" / "data"
+    a = parse_cli(bench.FmVsDiffusionConfig, [f"--output_dir={tmp_path / 'o'}", "--collect_episodes=3"])
+    assert (a.collect_episodes, a.dataset.root) == (3, None)
+    a.dataset.root = tmp_path / "o" / "data"
     cmd = bench.collect_cmd(a)
     assert cmd[0] == sys.executable and Path(cmd[1]).is_file()
     assert "--env.privileged_state=true" in cmd and "--env.obs_mode=state" in cmd and "--n_episodes=3" in cmd
     # the flags are the collection CLI's
-    from lerobot_flowmpc.cli_config import parse_cli
     from lerobot_flowmpc.datasets.cli import CollectConfig
 
     cfg = parse_cli(CollectConfig, cmd[2:])
     assert (cfg.n_episodes, cfg.env.obs_mode, cfg.env.privileged_state) == (3, "state", True)
-    assert cfg.dataset.root == str(a.root)
+    assert cfg.dataset.root == str(a.dataset.root)
 
 
 def test_table_rows():
