@@ -80,7 +80,8 @@ class ConvertBenchConfig:
             raise ValueError(f"repeats={self.repeats}: must be >= 1; fix --repeats")
         recorded = self.recorded or max(self.episodes)
         if recorded < 1:
-            raise ValueError(f"recorded={recorded}: must be >= 1; fix --recorded")
+            source = "" if self.recorded else f" (the largest of episodes={self.episodes})"
+            raise ValueError(f"recorded={recorded}{source}: must be >= 1; fix --recorded or --episodes")
         known = CONVERTERS + (("before",) if self.before else ())
         unknown = {c.strip() for c in self.converters or ()} - set(known)
         if unknown:
