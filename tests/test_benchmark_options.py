@@ -1,0 +1,110 @@
+"""The options of the scripts in benchmarks/ (draccus configs read with `parse_cli`): a short command line
+parses into the config, a bad value is refused with one line on stderr and exit status 1, by `parse_cli` and
+by the script's `main` before it runs anything. Nothing is benchmarked here."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+from lerobot_flowmpc.cli_config import parse_cli
+
+_BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+# (script, config class, argv, expected field values, [(bad argv, its one stderr line)])
+CASES = [
+    ("bench_convert.py", "ConvertBenchConfig",
+     ["--episodes=[20,100,300]", "--recorded=20", "--converters=[ours h264,ours av1]"],
+     {"episodes": [20, 100, 300], "recorded": 20, "converters": ["ours h264", "ours av1"], "repeats": 2,
+      "steps": 50, "camera": 128, "workdir": "outputs/bench_convert", "before": None, "record_to": None},
+     [(["--repeats=0"], "error: ConvertBenchConfig: repeats=0: must be >= 1; fix --repeats"),
+      (["--converters=[ours h265]"], "error: ConvertBenchConfig: converters=['ours h265']: unknown "
+       "['ours h265'], pick from ['maniskill', 'ours av1', 'ours h264', 'ours image']; fix --converters"),
+      (["--converters=[before]"], "error: ConvertBenchConfig: converters=['before']: unknown ['before'], "
+       "pick from ['maniskill', 'ours av1', 'ours h264', 'ours image']; fix --converters"),
+      (["--episodes=[0]"], "error: ConvertBenchConfig: recorded=0 (the largest of episodes=[0]): must be "
+       ">= 1; fix --recorded or --episodes"),
+      (["--recorded=-1"], "error: ConvertBenchConfig: recorded=-1: must be >= 1; fix --recorded or "
+       "--episodes")]),
+    ("bench_flow_matching.py", "FlowMatchingBenchConfig",
+     ["--down_dims=[256,512,1024]", "--vision_backbone=resnet18", "--device=cuda"],
+     {"down_dims": [256, 512, 1024], "vision_backbone": "resnet18", "device": "cuda", "threads": 1,
+      "fm_steps": 10, "num_samples": 24, "ddpm_iters": 2},
+     [(["--down_dims=[]"], "error: FlowMatchingBenchConfig: down_dims=[]: name at least one U-Net width; "
+       "fix --down_dims")]),
+    ("bench_latent_cache.py", "LatentCacheBenchConfig", ["--updates=5", "--vision_backbone=resnet18"],
+     {"updates": 5, "vision_backbone": "resnet18", "episodes": 6, "episode_len": 50, "batch_size": 64,
+      "warmup": 3, "num_workers": 0, "world_model": "latent", "horizon": 3, "device": "cpu"},
+     [(["--updates=x"], "error: `updates`: Couldn't parse 'x' into an int (invalid literal for int() with "
+       "base 10: 'x')")]),
+    ("bench_planner.py", "PlannerBenchConfig",
+     ["--preset=cpu", "--batches=[1,8]", "--horizons=[3]", "--state_dim=42", "--json=rows.json"],
+     {"preset": "cpu", "batches": [1, 8], "horizons": [3], "state_dim": 42, "image_size": 64, "reps": 5,
+      "threads": 0, "json": Path("rows.json")},
+     [(["--preset=gpu"], "error: PlannerBenchConfig: preset='gpu': choose one of ('paper', 'cpu'); fix "
+       "--preset"),
+      (["--state-dim=42"], "error: unrecognized arguments: --state-dim=42")]),
+    ("bench_sac_expert.py", "SACExpertBenchConfig",
+     ["--checkpoint=outputs/sac_pickcube", "--episodes=5", "--curve=true"],
+     {"checkpoint": "outputs/sac_pickcube", "episodes": 5, "curve": True, "seed_start": 0, "num_envs": 1,
+      "sim_backend": "cpu"},
+     [(["--checkpoint=x", "--episodes=0"], "error: SACExpertBenchConfig: episodes=0: must be >= 1; fix "
+       "--episodes"),
+      (["--checkpoint=x", "--sim_backend=tpu"], "error: SACExpertBenchConfig: sim_backend='tpu': choose one "
+       "of ('cpu', 'gpu'); fix --sim_backend"),
+      (["--episodes=5"], "error: SACExpertBenchConfig: no checkpoint: pass --checkpoint=<run or checkpoint "
+       "folder>")]),
+    ("bench_scripted_expert.py", "ScriptedExpertBenchConfig",
+     ["--control_mode=[pd_ee_delta_pos]", "--n_envs=2", "--start_seed=7"],
+     {"control_mode": ["pd_ee_delta_pos"], "n_envs": 2, "start_seed": 7, "task": "PickCube-v1",
+      "episodes": 100},
+     [(["--control_mode=[]"], "error: ScriptedExpertBenchConfig: control_mode=[]: name at least one control "
+       "mode; fix --control_mode"),
+      (["--n-envs=2"], "error: unrecognized arguments: --n-envs=2")]),
+]
+
+
+def _load(script: str):
+    """The benchmark script as a module named after it (sys.path as it was before)."""
+    path = _BENCHMARKS / script
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    before = list(sys.path)
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path[:] = before  # some scripts add tests/ or benchmarks/ to import their helpers
+    return module
+
+
+def _exit_line(call, argv, capsys) -> str:
+    """The one line `call(argv)` ends the program with (exit status 1), read from stderr or the exit."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as err:
+        call(argv)
+    printed = capsys.readouterr().err.splitlines()
+    if err.value.code == 1:  # the config's __post_init__ printed it
+        assert len(printed) == 1
+        return printed[0]
+    assert printed == []  # a value that could not be decoded: the message is the exit's
+    return err.value.code
+
+
+@pytest.mark.parametrize("script, config, argv, expected, refused", CASES, ids=[c[0] for c in CASES])
+def test_benchmark_options(script, config, argv, expected, refused, capsys):
+    module = _load(script)
+    config_class = getattr(module, config)
+    assert not hasattr(module, "argparse")
+    cfg = parse_cli(config_class, argv)
+    assert {name: getattr(cfg, name) for name in expected} == expected
+    for bad, message in refused:
+        assert _exit_line(lambda a: parse_cli(config_class, a), bad, capsys) == message
+        assert _exit_line(module.main, bad, capsys) == message  # main refuses it before running anything
+
+
+def test_every_benchmark_reads_its_options_with_parse_cli():
+    """No script in benchmarks/ still imports argparse."""
+    imports = {p.name: [line for line in p.read_text().splitlines() if line.startswith(("import ", "from "))]
+               for p in sorted(_BENCHMARKS.glob("*.py"))}
+    assert [name for name, lines in imports.items() if any("argparse" in line for line in lines)] == []
