@@ -9,7 +9,7 @@ no FM proposals (``mppi``), no online data (the offline checkpoint), no constrai
 off). ``results.md`` has the paired sign tests against FM; ``curve.png`` the online curve.
 
 ``--expert=sac`` is the paper's data path: demonstrations from a SAC agent on the privileged state
-(``--expert_path``, or trained first with the demo's ``SAC_RECIPE``, 80k env steps) instead of the scripted
+(``--expert_path``, or trained first with the demo's ``SAC_RECIPE``, 150k env steps) instead of the scripted
 expert, then the same FM, world model, online phase and evaluation.
 
     python benchmarks/bench_fm_vs_flowmpc.py --output_dir=outputs/bench_fm_vs_flowmpc

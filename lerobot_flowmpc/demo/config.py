@@ -29,7 +29,7 @@ class DemoSize(draccus.ChoiceRegistry):
     # Expert demonstrations (every episode kept, failed ones too, as in the paper).
     episodes: int = 60
     # SAC expert env steps when --expert=sac trains one (SAC_RECIPE).
-    sac_steps: int = 80_000
+    sac_steps: int = 150_000
     # Env steps per episode (PickCube: 50).
     episode_length: int = 50
     # FM gradient steps.

@@ -47,8 +47,9 @@ PLANNER_FLAGS = (
     "--policy.sampling_init=residual", "--policy.residual_std=0.05", "--policy.trust_radius=0.2",
     "--policy.trust_scale=1.0", "--policy.anchor_margin=0.5", "--policy.action_selection=best",
 )
-# The SAC expert's CPU recipe (2 envs, 256x256 MLPs, one update per env step; 80k env steps take about 20 min
-# on one core); its size-dependent flags come from _sac_cmd.
+# The SAC expert's CPU recipe (2 envs, 256x256 MLPs, one update per env step, about 60 env steps/s on one
+# core); its size-dependent flags come from _sac_cmd. CPU SAC runs are not reproducible here (the same command
+# gave other losses after 5k steps) and learn PickCube after 55k-130k env steps, hence sac_steps = 150k.
 SAC_RECIPE = (
     "--env.control_mode=pd_ee_delta_pos", "--num_envs=2", "--hidden_dims=[256,256]",
     "--batch_size=128", "--utd=1.0", "--buffer_size=500000", "--eval_episodes=10",
