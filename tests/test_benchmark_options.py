@@ -62,6 +62,15 @@ CASES = [
      [(["--control_mode=[]"], "error: ScriptedExpertBenchConfig: control_mode=[]: name at least one control "
        "mode; fix --control_mode"),
       (["--n-envs=2"], "error: unrecognized arguments: --n-envs=2")]),
+    ("bench_train_throughput.py", "ThroughputConfig",
+     ["--output_dir=out", "--workers=[0,2]", "--policies=[flow_matching]", "--steps=60"],
+     {"output_dir": Path("out"), "workers": [0, 2], "policies": ["flow_matching"], "steps": 60, "warmup": 20,
+      "obs_modes": ["state", "rgb"], "batch_size": 32},
+     [(["--output_dir=o", "--policies=[act]"], "error: ThroughputConfig: policies=['act']: choose from "
+       "('flow_matching', 'diffusion'); fix --policies"),
+      (["--output_dir=o", "--steps=25"], "error: ThroughputConfig: warmup=20: must leave at least one log "
+       "interval of the 25 steps; fix --warmup or --steps"),
+      (["--steps=60"], "error: ThroughputConfig: no output folder: pass --output_dir=<new folder>")]),
 ]
 
 
@@ -108,3 +117,13 @@ def test_every_benchmark_reads_its_options_with_parse_cli():
     imports = {p.name: [line for line in p.read_text().splitlines() if line.startswith(("import ", "from "))]
                for p in sorted(_BENCHMARKS.glob("*.py"))}
     assert [name for name, lines in imports.items() if any("argparse" in line for line in lines)] == []
+
+
+def test_throughput_reads_lerobots_own_step_timings_after_the_warmup():
+    module = _load("bench_train_throughput.py")
+    log = "\n".join(f"INFO ... step:{s} smpl:{s * 32} ep:1 epch:0.1 loss:0.5 grdn:1.0 lr:1e-3 updt_s:{u} "
+                    f"data_s:{d} smp/s:100" for s, u, d in [(10, 0.9, 0.9), (20, 0.1, 0.05), (30, 0.3, 0.15)])
+    assert module.timings(log, warmup=10) == (0.2, pytest.approx(0.1))  # steps 20 and 30 only
+    assert module.timings(log.replace("step:30 ", "step:1K "), warmup=10) == (0.1, 0.05)  # K-suffixed skipped
+    with pytest.raises(SystemExit, match="no timing line after the warm-up"):
+        module.timings(log, warmup=30)
