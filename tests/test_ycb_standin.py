@@ -54,3 +54,23 @@ def test_picksingleycb_pipeline_runs_on_the_standin_objects(tmp_path):
     assert results["meta"]["env"]["object_set"] == "standin"
     assert "Objects: the generated stand-in set" in (out / "results.md").read_text()
     assert Path(out / "summary.json").is_file()
+
+
+def test_datasets_on_the_standin_set_are_refused_on_the_real_one(monkeypatch):
+    from lerobot_flowmpc.datasets.env_metadata import check_env_matches, env_metadata
+    from lerobot_flowmpc.envs import ycb_standin
+    from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
+
+    cfg = ManiSkillEnvConfig(task="PickSingleYCB-v1", obs_mode="state")
+    monkeypatch.setattr(ycb_standin, "object_set", lambda task: "standin")
+    recorded = env_metadata(cfg, source="collect")
+    assert recorded["object_set"] == "standin"
+    check_env_matches(recorded, cfg)  # the same set: fine
+    monkeypatch.setattr(ycb_standin, "object_set", lambda task: "ycb")
+    with pytest.raises(ValueError) as err:
+        check_env_matches(recorded, cfg)
+    assert str(err.value) == (
+        "Env does not match the dataset it is used with: object_set: dataset 'standin' vs env 'ycb' "
+        "(MS_ASSET_DIR: the folder holding the stand-in objects or ManiSkill's YCB assets). Fix: set the env "
+        "options to the dataset's values or use a dataset recorded in this env.")
+    assert "object_set" not in env_metadata(ManiSkillEnvConfig(obs_mode="state"), source="collect")  # cube
