@@ -71,6 +71,10 @@ CASES = [
       (["--output_dir=o", "--steps=25"], "error: ThroughputConfig: warmup=20: must leave at least one log "
        "interval of the 25 steps; fix --warmup or --steps"),
       (["--steps=60"], "error: ThroughputConfig: no output folder: pass --output_dir=<new folder>")]),
+    ("paired_runs.py", "PairedRunsConfig", ["--runs=[a,b]", "--names=[x,y]", "--baseline=x/FM"],
+     {"runs": [Path("a"), Path("b")], "names": ["x", "y"], "baseline": "x/FM"},
+     [(["--runs=[a,b]", "--names=[x]"], "error: PairedRunsConfig: got 2 --runs and 1 --names: give one name "
+       "per run")]),
 ]
 
 
@@ -127,3 +131,25 @@ def test_throughput_reads_lerobots_own_step_timings_after_the_warmup():
     assert module.timings(log.replace("step:30 ", "step:1K "), warmup=10) == (0.1, 0.05)  # K-suffixed skipped
     with pytest.raises(SystemExit, match="no timing line after the warm-up"):
         module.timings(log, warmup=30)
+
+
+def test_paired_runs_pairs_policies_of_two_runs_on_their_common_seeds(tmp_path, capsys):
+    import json
+
+    module = _load("paired_runs.py")
+
+    def run(name, label, ends):
+        from lerobot_flowmpc.eval.metrics import EpisodeResult, aggregate, episodes_to_json
+
+        (tmp_path / name).mkdir()
+        episodes = [EpisodeResult(seed=100 + i, anytime=e, end=e, sum_reward=0.0, length=50)
+                    for i, e in enumerate(ends)]
+        result = {**aggregate(episodes), "episodes": episodes_to_json(episodes)}
+        (tmp_path / name / "results.json").write_text(json.dumps({"results": {label: result}}))
+
+    run("a", "FM", [True, False, False, True])
+    run("b", "FlowMPC", [True, True, True])  # seeds 100-102: the common ones
+    text = module.main([f"--runs=[{tmp_path / 'a'},{tmp_path / 'b'}]", "--names=[s,l]", "--baseline=s/FM"])
+    assert "| l/FlowMPC | 3 | end | 1 | 3 | 0 | 2 | 0.5 |" in text
+    with pytest.raises(SystemExit, match="is none of"):
+        module.main([f"--runs=[{tmp_path / 'a'}]", "--names=[s]", "--baseline=s/ACT"])
