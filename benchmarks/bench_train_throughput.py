@@ -8,7 +8,7 @@ U-Net 32/64/128, horizon 16, batch 32), and each dataloader worker count, it run
 steps: ``updt_s`` (forward, backward, optimizer step) and ``data_s`` (the training loop waiting for its next
 batch), averaged after the first ``--warmup`` steps. The table gives updates/s (1 / updt_s), steps/s
 (1 / (updt_s + data_s)), samples/s and the step/update ratio (the target: at most 1.5), plus the wall time
-of each run.
+of each run, with and without this package's column cache (``FLOWMPC_COLUMN_CACHE=1``).
 
     python benchmarks/bench_train_throughput.py --output_dir=outputs/bench_throughput
     python benchmarks/bench_train_throughput.py --output_dir=outputs/bench_throughput --workers=[1] \\
@@ -60,6 +60,8 @@ class ThroughputConfig:
     policies: list[str] = field(default_factory=lambda: list(POLICIES))
     # Datasets: state (ManiSkill's flat state) and rgb (camera + proprioception).
     obs_modes: list[str] = field(default_factory=lambda: list(OBS_MODES))
+    # With and without this package's column cache (FLOWMPC_COLUMN_CACHE=1, compat.column_cache).
+    column_cache: list[bool] = field(default_factory=lambda: [False, True])
 
     @reports_errors
     def __post_init__(self) -> None:
@@ -110,14 +112,15 @@ def timings(log: str, warmup: int) -> tuple[float, float]:
     return sum(r[1] for r in rows) / len(rows), sum(r[2] for r in rows) / len(rows)
 
 
-def run(cfg: ThroughputConfig, kind: str, obs_mode: str, root: Path, workers: int) -> dict:
-    out = cfg.output_dir / "runs" / f"{kind}_{obs_mode}_w{workers}"
+def run(cfg: ThroughputConfig, kind: str, obs_mode: str, root: Path, workers: int, cache: bool) -> dict:
+    out = cfg.output_dir / "runs" / f"{kind}_{obs_mode}_w{workers}{'_cache' if cache else ''}"
     cmd = [sys.executable, "-m", "lerobot.scripts.lerobot_train", *policy_args(kind, obs_mode),
            f"--dataset.repo_id=local/throughput_{obs_mode}", f"--dataset.root={root}", f"--steps={cfg.steps}",
            f"--batch_size={cfg.batch_size}", f"--num_workers={workers}", f"--log_freq={cfg.log_freq}",
            f"--save_freq={cfg.steps}", "--save_checkpoint=false", "--wandb.enable=false", "--seed=0",
            f"--output_dir={out}"]
-    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
+           "FLOWMPC_COLUMN_CACHE": "1" if cache else "0"}
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t0
@@ -128,15 +131,18 @@ def run(cfg: ThroughputConfig, kind: str, obs_mode: str, root: Path, workers: in
                          f"{cfg.output_dir / 'logs' / (out.name + '.log')}")
     update, data = timings(proc.stdout + proc.stderr, cfg.warmup)
     step = update + data
-    return {"policy": kind, "obs": obs_mode, "workers": workers, "updt_s": update, "data_s": data,
+    return {"policy": kind, "obs": obs_mode, "workers": workers, "column_cache": cache, "updt_s": update,
+            "data_s": data,
             "updates_per_s": 1 / update, "steps_per_s": 1 / step, "samples_per_s": cfg.batch_size / step,
             "step_over_update": step / update, "wall_s": wall}
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| policy | obs | workers | updt_s | data_s | updates/s | steps/s | samples/s | step / update "
-             "| run wall s |", "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
-    lines += [f"| {r['policy']} | {r['obs']} | {r['workers']} | {r['updt_s']:.3f} | {r['data_s']:.3f} | "
+    lines = ["| policy | obs | workers | column cache | updt_s | data_s | updates/s | steps/s | samples/s "
+             "| step / update | run wall s |",
+             "| --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    lines += [f"| {r['policy']} | {r['obs']} | {r['workers']} | {'on' if r['column_cache'] else 'off'} | "
+              f"{r['updt_s']:.3f} | {r['data_s']:.3f} | "
               f"{r['updates_per_s']:.1f} | {r['steps_per_s']:.1f} | {r['samples_per_s']:.0f} | "
               f"{r['step_over_update']:.2f} | {r['wall_s']:.0f} |" for r in rows]
     return "\n".join(lines)
@@ -156,8 +162,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for obs_mode in cfg.obs_modes:
         for kind in cfg.policies:
             for workers in cfg.workers:
-                print(f"lerobot-train {kind} on {obs_mode}, {workers} workers, {cfg.steps} steps", flush=True)
-                rows.append(run(cfg, kind, obs_mode, roots[obs_mode], workers))
+                for cache in cfg.column_cache:
+                    print(f"lerobot-train {kind} on {obs_mode}, {workers} workers, column cache {cache}, "
+                          f"{cfg.steps} steps", flush=True)
+                    rows.append(run(cfg, kind, obs_mode, roots[obs_mode], workers, cache))
     md = (f"lerobot-train, batch {cfg.batch_size}, {os.cpu_count()} CPUs, timings averaged over steps "
           f"{cfg.warmup + 1}-{cfg.steps} (LeRobot's own updt_s / data_s):\n\n" + table(rows) + "\n")
     (cfg.output_dir / "results.md").write_text(md)

@@ -22,6 +22,10 @@ here, behind named functions, so that an upgrade that moves one of them fails he
 - `config_errors`: `reports_errors`, a `__post_init__` decorator that writes the config's ValueError /
   TypeError to stderr as one line while draccus parses a CLI (draccus replaces it with "Couldn't instantiate
   class ...") and `parse_failure(error)`, the one-line exit of a failed parse in this package's CLIs.
+- `column_cache`: `ColumnCachedReader`, a `DatasetReader` subclass answering delta-timestamp queries of
+  numeric keys from cached column tensors (LeRobot's `DatasetReader._query_hf_dataset`), and
+  `enable_column_cache()`, which swaps the `DatasetReader` global of `lerobot.datasets.lerobot_dataset`
+  (opt-in: `FLOWMPC_COLUMN_CACHE=1`).
 - `shims`: `shim_problems()` lists every internal the installed libraries no longer have where a shim
   expects it (the tests require it to be empty).
 
@@ -29,6 +33,7 @@ The libraries themselves are imported only inside the functions that need them, 
 before any of them is loaded (`lerobot_flowmpc` imports this package first).
 """
 
+from lerobot_flowmpc.compat import column_cache
 from lerobot_flowmpc.compat.config_errors import already_reported, parse_failure, reports_errors
 from lerobot_flowmpc.compat.envs import (
     ROLLOUT_EPISODE_LENGTH_ATTR,
@@ -67,6 +72,7 @@ from lerobot_flowmpc.compat.writer import (
 
 __all__ = [
     "already_reported",
+    "column_cache",
     "POLICY_CONFIG_ERRORS",
     "ROLLOUT_EPISODE_LENGTH_ATTR",
     "SHIM_CHECKS",

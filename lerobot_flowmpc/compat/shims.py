@@ -118,6 +118,8 @@ SHIM_CHECKS: tuple[tuple[str, str, Callable[[], str | None]], ...] = (
     ("policy_config_from_cli", "lerobot", _check_parser),
     ("rollout", "lerobot", _check_rollout),
     ("maniskill_state_dict", "mani-skill", _check_maniskill),
+    ("column_cache", "lerobot", lambda: __import__("lerobot_flowmpc.compat.column_cache",
+                                                   fromlist=["problem"]).problem()),
 )
 
 

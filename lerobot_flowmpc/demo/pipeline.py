@@ -72,7 +72,9 @@ def _banner(i: int, n: int, title: str, t_start: float) -> None:
 
 def _run(cmd: list[str], log_path: Path, quiet: bool) -> None:
     """Run a CLI stage, echoing its output (or only its tail when quiet) and keeping a log file."""
-    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    # One thread per stage; LeRobotDataset windows from cached columns (the same items, compat.column_cache).
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
+           "FLOWMPC_COLUMN_CACHE": os.environ.get("FLOWMPC_COLUMN_CACHE", "1")}
     print("$ " + " ".join(cmd[1:] if cmd[0] == sys.executable else cmd), flush=True)
     tail: list[str] = []
     with open(log_path, "w") as log, subprocess.Popen(
