@@ -24,10 +24,11 @@ from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.compat import reports_errors
+from lerobot_flowmpc.layers import EnsembleLinear
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
 from lerobot_flowmpc.policies.flowmpc.planner import PlannerConfig, plan
-from lerobot_flowmpc.policies.flowmpc.world_model import LatentWorldModel, QEnsemble, StateWorldModel
+from lerobot_flowmpc.policies.flowmpc.world_model import LatentWorldModel, StateWorldModel
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESETS = ("paper", "cpu")
@@ -68,8 +69,8 @@ def linear_macs(module: nn.Module) -> int:
     for m in module.modules():
         if isinstance(m, nn.Linear):
             total += m.in_features * m.out_features
-        elif isinstance(m, QEnsemble):
-            total += sum(w.numel() for w in m.weights)  # num_q * d_in * d_out per layer
+        elif isinstance(m, EnsembleLinear):
+            total += m.weight.numel()  # num * d_in * d_out
     return total
 
 

@@ -1,4 +1,5 @@
-"""The shared MLP builder keeps both models' layer order, initialisation and state_dict keys exactly."""
+"""The shared MLP builder and its batched ensemble keep both models' layer order, initialisation and
+state_dict keys exactly."""
 
 import numpy as np
 import pytest
@@ -6,7 +7,7 @@ import torch
 from torch import nn
 
 from lerobot_flowmpc.experts.sac import SACAgent, SACConfig
-from lerobot_flowmpc.layers import mlp
+from lerobot_flowmpc.layers import MLPEnsemble, mlp
 from lerobot_flowmpc.policies.flowmpc.world_model import LatentWorldModel, SimNorm, StateWorldModel
 
 KW = dict(num_q=2, gamma=0.9, tau=0.1, rho=0.5)
@@ -56,11 +57,25 @@ def _linear_ln(prefix: str, indices: list[int]) -> list[str]:
     return [f"{prefix}.{i}.{p}" for i in indices for p in ("weight", "bias")]
 
 
-Q_KEYS = ["weights.0", "weights.1", "biases.0", "biases.1", "ln_weights.0", "ln_biases.0"]
+def test_mlp_ensemble_of_relu_mlps_equals_each_member():
+    torch.manual_seed(0)
+    nets = [mlp(6, (16, 8), 3) for _ in range(3)]
+    ens = MLPEnsemble.from_mlps(nets)
+    assert [type(m) for m in ens][1::2] == [nn.ReLU, nn.ReLU]
+    x = torch.randn(2, 5, 6)
+    out = ens(x)  # (3, 2, 5, 3)
+    assert out.shape == (3, 2, 5, 3)
+    for i, net in enumerate(nets):
+        torch.testing.assert_close(out[i], net(x), atol=1e-6, rtol=1e-6)
+    no_hidden = r"MLPEnsemble needs at least one hidden layer, got hidden_dims=\[\]"
+    with pytest.raises(ValueError, match=no_hidden):
+        MLPEnsemble(2, 3, [], 1)
 
 
 def test_checkpoint_keys_of_both_models_are_unchanged():
-    """Checkpoints written before the shared builder existed load into these models (same key names)."""
+    """The SAC checkpoints written before the shared builders existed load into these models (same key names);
+    the world model's Q heads use the MLPEnsemble layout (earlier checkpoints are upgraded on load:
+    tests/test_world_model.py)."""
     agent = SACAgent(SACConfig(hidden_dims=(8,), num_q=2), 3, 2, -np.ones(2), np.ones(2))
     assert list(agent.state_dict()) == [
         "log_alpha", "obs_rms.mean", "obs_rms.var", "obs_rms.count",
@@ -69,7 +84,7 @@ def test_checkpoint_keys_of_both_models_are_unchanged():
         *_linear_ln("critic_target.net", [0, 1, 3]),
     ]
     heads = [*_linear_ln("_reward", [0, 1, 3]), *_linear_ln("_pi", [0, 1, 3]),
-             *(f"_q.{k}" for k in Q_KEYS), *(f"_q_target.{k}" for k in Q_KEYS)]
+             *_linear_ln("_q", [0, 1, 3]), *_linear_ln("_q_target", [0, 1, 3])]
     state = StateWorldModel(4, 2, hidden_dim=8, num_layers=1, **KW)
     assert list(state.state_dict()) == [*heads, *_linear_ln("_dynamics", [0, 1, 3])]
     latent = LatentWorldModel(4, 2, hidden_dim=8, num_layers=1, latent_dim=8, simnorm_dim=4, **KW)

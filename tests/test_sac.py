@@ -15,7 +15,6 @@ from safetensors.torch import load_file
 from lerobot_flowmpc.experts import sac
 from lerobot_flowmpc.experts.sac import (
     CriticEnsemble,
-    EnsembleLinear,
     RunningMeanStd,
     SACAgent,
     SACConfig,
@@ -25,6 +24,7 @@ from lerobot_flowmpc.experts.sac import (
     TransitionBuffer,
     train,
 )
+from lerobot_flowmpc.layers import EnsembleLayerNorm, EnsembleLinear
 
 OBS_DIM, ACT_DIM = 42, 4  # PickCube-v1 obs_mode="state", pd_ee_delta_pos
 
@@ -93,7 +93,7 @@ def test_ensemble_linear_and_critic_equal_per_member_loop():
         for mod in critic.net:
             if isinstance(mod, EnsembleLinear):
                 h = h @ mod.weight[i] + mod.bias[i]
-            elif isinstance(mod, sac.EnsembleLayerNorm):
+            elif isinstance(mod, EnsembleLayerNorm):
                 h = torch.nn.functional.layer_norm(h, (mod.dim,), mod.weight[i, 0], mod.bias[i, 0])
             else:
                 h = mod(h)

@@ -3,10 +3,9 @@
 import pytest
 import torch
 
-from lerobot_flowmpc.layers import mlp
+from lerobot_flowmpc.layers import MLPEnsemble, mlp
 from lerobot_flowmpc.policies.flowmpc.world_model import (
     LatentWorldModel,
-    QEnsemble,
     StateWorldModel,
 )
 
@@ -21,12 +20,34 @@ def test_q_ensemble_vectorised_equals_loop():
             if isinstance(m, torch.nn.LayerNorm):
                 torch.nn.init.normal_(m.weight)
                 torch.nn.init.normal_(m.bias)
-    ens = QEnsemble.from_mlps(nets)
+    ens = MLPEnsemble.from_mlps(nets)
     x = torch.randn(5, 6, 7)
     loop = torch.stack([net(x).squeeze(-1) for net in nets])  # (Q, 5, 6)
-    vec = ens(x)
-    assert vec.shape == (4, 5, 6)
+    vec = ens(x).squeeze(-1)
+    assert ens(x).shape == (4, 5, 6, 1)
     torch.testing.assert_close(vec, loop, atol=1e-6, rtol=1e-5)
+
+
+def test_checkpoints_with_the_earlier_q_ensemble_layout_load_to_the_same_numbers():
+    """A state dict saved before the Q heads were an MLPEnsemble (weights.<i> (Q, in, out), biases.<i>
+    (Q, out), ln_weights.<i> / ln_biases.<i> (Q, H)) loads strictly, with the same Q values."""
+    torch.manual_seed(0)
+    wm = StateWorldModel(x_dim=5, action_dim=2, hidden_dim=8, num_layers=2, **KW)
+    new = wm.state_dict()
+    old = {k: v for k, v in new.items() if not k.startswith(("_q.", "_q_target."))}
+    for net in ("_q", "_q_target"):
+        for i in range(3):  # Linear i of 3 sits at module 3 i (Linear, LayerNorm, Mish per hidden layer)
+            old[f"{net}.weights.{i}"] = new[f"{net}.{3 * i}.weight"]
+            old[f"{net}.biases.{i}"] = new[f"{net}.{3 * i}.bias"].squeeze(1)
+        for i in range(2):
+            old[f"{net}.ln_weights.{i}"] = new[f"{net}.{3 * i + 1}.weight"].squeeze(1)
+            old[f"{net}.ln_biases.{i}"] = new[f"{net}.{3 * i + 1}.bias"].squeeze(1)
+    torch.manual_seed(1)
+    loaded = StateWorldModel(x_dim=5, action_dim=2, hidden_dim=8, num_layers=2, **KW)
+    loaded.load_state_dict(old, strict=True)
+    z, a = torch.randn(4, 5), torch.rand(4, 2) * 2 - 1
+    assert torch.equal(loaded.q(z, a), wm.q(z, a))
+    assert torch.equal(loaded.q(z, a, target=True), wm.q(z, a, target=True))
 
 
 def _hand_batch(x_dim=4, a_dim=2, b=3, t=1):

@@ -27,7 +27,7 @@ from .config import IDENTITY_FIELDS, SACConfig, SACEnvConfig
 from .env import StateVecEnv, make_sac_state_env
 from .evaluation import evaluate
 from .expert import SACExpert
-from .networks import CriticEnsemble, EnsembleLayerNorm, EnsembleLinear, RunningMeanStd, TanhGaussianActor
+from .networks import CriticEnsemble, RunningMeanStd, TanhGaussianActor
 from .training import train
 
 __all__ = [
@@ -37,8 +37,6 @@ __all__ = [
     "MODEL_FILE",
     "TRAIN_STATE_FILE",
     "CriticEnsemble",
-    "EnsembleLayerNorm",
-    "EnsembleLinear",
     "RunningMeanStd",
     "SACAgent",
     "SACConfig",

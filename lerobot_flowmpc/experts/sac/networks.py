@@ -1,4 +1,5 @@
-"""SAC's networks: tanh-squashed Gaussian actor, batched critic ensemble, running observation statistics."""
+"""SAC's networks: tanh-squashed Gaussian actor, critic ensemble (``layers.MLPEnsemble``), running observation
+statistics."""
 
 from __future__ import annotations
 
@@ -8,59 +9,21 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from lerobot_flowmpc.layers import mlp
-
-
-class EnsembleLinear(nn.Module):
-    """`num` independent linear layers applied in one batched matmul: (E, B, in) -> (E, B, out)."""
-
-    def __init__(self, num: int, in_dim: int, out_dim: int):
-        super().__init__()
-        self.weight = nn.Parameter(torch.empty(num, in_dim, out_dim))
-        self.bias = nn.Parameter(torch.zeros(num, 1, out_dim))
-        bound = 1.0 / math.sqrt(in_dim)  # same init range as nn.Linear
-        nn.init.uniform_(self.weight, -bound, bound)
-        nn.init.uniform_(self.bias, -bound, bound)
-
-    def forward(self, x: Tensor) -> Tensor:
-        return torch.baddbmm(self.bias, x, self.weight)  # (E, B, in) @ (E, in, out) -> (E, B, out)
-
-
-class EnsembleLayerNorm(nn.Module):
-    """LayerNorm over the last dim with a separate affine per ensemble member: (E, B, H) -> (E, B, H)."""
-
-    def __init__(self, num: int, dim: int):
-        super().__init__()
-        self.weight = nn.Parameter(torch.ones(num, 1, dim))
-        self.bias = nn.Parameter(torch.zeros(num, 1, dim))
-        self.dim = dim
-
-    def forward(self, x: Tensor) -> Tensor:
-        return nn.functional.layer_norm(x, (self.dim,)) * self.weight + self.bias
+from lerobot_flowmpc.layers import MLPEnsemble, mlp
 
 
 class CriticEnsemble(nn.Module):
-    """`num_q` Q networks Q_i(s, a), evaluated together."""
+    """``num_q`` Q networks Q_i(s, a) (Linear -> [LayerNorm] -> ReLU per width), evaluated together."""
 
     def __init__(self, obs_dim: int, action_dim: int, hidden_dims: tuple[int, ...], num_q: int,
                  layer_norm: bool):
         super().__init__()
         self.num_q = num_q
-        layers: list[nn.Module] = []
-        in_dim = obs_dim + action_dim
-        for h in hidden_dims:
-            layers.append(EnsembleLinear(num_q, in_dim, h))
-            if layer_norm:
-                layers.append(EnsembleLayerNorm(num_q, h))
-            layers.append(nn.ReLU())
-            in_dim = h
-        layers.append(EnsembleLinear(num_q, in_dim, 1))
-        self.net = nn.Sequential(*layers)
+        self.net = MLPEnsemble(num_q, obs_dim + action_dim, hidden_dims, 1, nn.ReLU, layer_norm)
 
     def forward(self, obs: Tensor, action: Tensor) -> Tensor:
         """obs (B, D), action (B, A) -> Q values (num_q, B)."""
         x = torch.cat([obs, action], dim=-1)  # (B, D + A)
-        x = x.unsqueeze(0).expand(self.num_q, -1, -1)  # (num_q, B, D + A)
         return self.net(x).squeeze(-1)  # (num_q, B, 1) -> (num_q, B)
 
 

@@ -15,14 +15,13 @@ Actions are normalized to [-1, 1]. Rewards are binary; the reward head outputs a
 from __future__ import annotations
 
 import copy
-import math
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
-from lerobot_flowmpc.layers import mlp
+from lerobot_flowmpc.layers import MLPEnsemble, mlp
 
 
 class SimNorm(nn.Module):
@@ -38,55 +37,27 @@ class SimNorm(nn.Module):
         return F.softmax(x, dim=-1).reshape(shape)  # (..., L)
 
 
-class QEnsemble(nn.Module):
-    """``num_q`` MLPs with the architecture of ``mlp(in_dim, [hidden_dim] * num_layers, 1, nn.Mish,
-    layer_norm=True)``, evaluated in one batched matmul per layer (weights stacked along a leading head
-    dimension)."""
+def q_ensemble(num_q: int, in_dim: int, hidden_dim: int, num_layers: int) -> MLPEnsemble:
+    """``num_q`` Q heads ``mlp(in_dim, [hidden_dim] * num_layers, 1, nn.Mish, layer_norm=True)`` batched:
+    (..., in_dim) -> (num_q, ..., 1). Loads checkpoints written before it was an ``MLPEnsemble`` too."""
+    ens = MLPEnsemble(num_q, in_dim, [hidden_dim] * num_layers, 1, nn.Mish, layer_norm=True)
+    ens.register_load_state_dict_pre_hook(_upgrade_stacked_q_keys)
+    return ens
 
-    def __init__(self, num_q: int, in_dim: int, hidden_dim: int, num_layers: int = 2):
-        super().__init__()
-        self.num_q = num_q
-        dims = [in_dim] + [hidden_dim] * num_layers + [1]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        self.ln_weights = nn.ParameterList()
-        self.ln_biases = nn.ParameterList()
-        for i, (d_in, d_out) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
-            bound = 1.0 / math.sqrt(d_in)  # nn.Linear's default init, per head
-            self.weights.append(nn.Parameter(torch.empty(num_q, d_in, d_out).uniform_(-bound, bound)))
-            self.biases.append(nn.Parameter(torch.empty(num_q, d_out).uniform_(-bound, bound)))
-            if i < num_layers:
-                self.ln_weights.append(nn.Parameter(torch.ones(num_q, d_out)))
-                self.ln_biases.append(nn.Parameter(torch.zeros(num_q, d_out)))
 
-    @classmethod
-    def from_mlps(cls, mlps: list[nn.Sequential]) -> QEnsemble:
-        """Stack the weights of independent ``mlp(in, [hidden] * L, 1, nn.Mish, layer_norm=True)`` modules
-        into one ensemble."""
-        linears = [[m for m in net if isinstance(m, nn.Linear)] for net in mlps]
-        norms = [[m for m in net if isinstance(m, nn.LayerNorm)] for net in mlps]
-        ens = cls(len(mlps), linears[0][0].in_features, linears[0][0].out_features, len(norms[0]))
-        with torch.no_grad():
-            for i in range(len(linears[0])):
-                ens.weights[i].copy_(torch.stack([lin[i].weight.T for lin in linears]))
-                ens.biases[i].copy_(torch.stack([lin[i].bias for lin in linears]))
-            for i in range(len(norms[0])):
-                ens.ln_weights[i].copy_(torch.stack([n[i].weight for n in norms]))
-                ens.ln_biases[i].copy_(torch.stack([n[i].bias for n in norms]))
-        return ens
-
-    def forward(self, x: Tensor) -> Tensor:
-        """(..., in_dim) -> (num_q, ...)."""
-        lead = x.shape[:-1]
-        h = x.reshape(1, -1, x.shape[-1])  # (1, N, in)
-        n_hidden = len(self.ln_weights)
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.baddbmm(b.unsqueeze(1), h.expand(self.num_q, -1, -1), w)  # (Q, N, d_out)
-            if i < n_hidden:
-                h = F.layer_norm(h, h.shape[-1:])
-                h = h * self.ln_weights[i].unsqueeze(1) + self.ln_biases[i].unsqueeze(1)  # (Q, N, d_out)
-                h = F.mish(h)
-        return h.reshape(self.num_q, *lead)  # (Q, ...)
+def _upgrade_stacked_q_keys(module: MLPEnsemble, state_dict: dict, prefix: str, *_) -> None:
+    """Rename the Q-ensemble tensors of checkpoints saved before 2026-12-16 (``weights.<i>`` (Q, in, out),
+    ``biases.<i>`` (Q, out), ``ln_weights.<i>``, ``ln_biases.<i>`` (Q, H)) to the ``MLPEnsemble`` layout
+    (``<3i>.weight`` / ``.bias``, LayerNorm ``<3i+1>``, each bias (Q, 1, out)), in place; the numbers are the
+    same."""
+    renames = {"weights": (0, "weight"), "biases": (0, "bias"), "ln_weights": (1, "weight"),
+               "ln_biases": (1, "bias")}
+    for old in [k for k in state_dict if k.startswith(prefix) and k[len(prefix):].split(".")[0] in renames]:
+        group, i = old[len(prefix):].split(".")
+        offset, name = renames[group]
+        value = state_dict.pop(old)
+        new = f"{prefix}{3 * int(i) + offset}.{name}"
+        state_dict[new] = value if group == "weights" else value.unsqueeze(1)  # (Q, out) -> (Q, 1, out)
 
 
 @dataclass
@@ -127,7 +98,7 @@ class _WorldModelBase(nn.Module):
         hidden = [hidden_dim] * num_layers
         self._reward = mlp(z_dim + action_dim, hidden, 1, nn.Mish, layer_norm=True)
         self._pi = mlp(z_dim, hidden, action_dim, nn.Mish, layer_norm=True)
-        self._q = QEnsemble(num_q, z_dim + action_dim, hidden_dim, num_layers)
+        self._q = q_ensemble(num_q, z_dim + action_dim, hidden_dim, num_layers)
         self._q_target = copy.deepcopy(self._q).requires_grad_(False)
         self.num_q = num_q
 
@@ -139,7 +110,7 @@ class _WorldModelBase(nn.Module):
     def q(self, z: Tensor, a: Tensor, target: bool = False) -> Tensor:
         """Q_i(z, a) for every head: (..., Z), (..., A) -> (num_q, ...)."""
         net = self._q_target if target else self._q
-        return net(torch.cat([z, a], -1))  # (Q, ...)
+        return net(torch.cat([z, a], -1)).squeeze(-1)  # (Q, ..., 1) -> (Q, ...)
 
     def pi(self, z: Tensor) -> Tensor:
         """Behaviour-cloning action a_hat = pi_BC(x_t), in [-1, 1]; (..., Z) -> (..., A)."""
