@@ -3,7 +3,8 @@
 A preset repeats the comment of each size it changes: ``--help`` reads a field's comment where it is defined.
 
 ``--size.type=full`` (the default, about 20 minutes on a 2-core CPU), ``toy`` (every stage at a tiny size: a
-pipeline check whose numbers mean nothing) or ``bench`` (``benchmarks/bench_fm_vs_flowmpc.py``); any
+pipeline check whose numbers mean nothing), ``bench`` (``benchmarks/bench_fm_vs_flowmpc.py``) or ``bench_rgb``
+(the same benchmark with ``--obs_mode=rgb``); any
 ``--size.<field>=<value>`` then changes one size of that preset.
 """
 
@@ -174,7 +175,28 @@ class BenchSize(DemoSize):
     eval_episodes: int = 400
 
 
-FULL, TOY, BENCH = FullSize(), ToySize(), BenchSize()
+@DemoSize.register_subclass("bench_rgb")
+@dataclass(frozen=True)
+class RgbBenchSize(DemoSize):
+    """``benchmarks/bench_fm_vs_flowmpc.py --obs_mode=rgb --size.type=bench_rgb``: the camera pipeline in
+    about 2 hours on a 2-core CPU (more demonstrations and FM updates than the state one, half its online
+    phase), 200 evaluation episodes per policy."""
+
+    # Expert demonstrations (every episode kept, failed ones too, as in the paper).
+    episodes: int = 100
+    # FM gradient steps.
+    fm_steps: int = 4000
+    # FM batch size.
+    fm_batch: int = 64
+    # Online env transitions.
+    online_steps: int = 4000
+    # Evaluate the planner every this many online env steps (-1: never).
+    online_eval_freq: int = 2000
+    # Episodes per evaluated policy.
+    eval_episodes: int = 200
+
+
+FULL, TOY, BENCH, BENCH_RGB = FullSize(), ToySize(), BenchSize(), RgbBenchSize()
 
 
 @dataclass
@@ -183,7 +205,7 @@ class DemoConfig:
 
     # New folder for everything; None: outputs/demo/<time>.
     output_dir: Path | None = None
-    # Stage sizes: --size.type=full|toy|bench, then --size.<field>=<value> (e.g. --size.fm_steps=300).
+    # Stage sizes: --size.type=full|toy|bench|bench_rgb, then --size.<field>=<value> (--size.fm_steps=300).
     size: DemoSize = field(default_factory=FullSize)
     # ManiSkill task (PickSingleYCB-v1 needs ManiSkill's YCB assets or the stand-in set: envs/ycb_standin.py).
     task: str = "PickCube-v1"
@@ -221,4 +243,5 @@ class DemoConfig:
             raise ValueError(f"horizon={self.horizon}: must be >= 1; fix --horizon")
 
 
-__all__ = ["BENCH", "FULL", "TOY", "BenchSize", "DemoConfig", "DemoSize", "FullSize", "ToySize"]
+__all__ = ["BENCH", "BENCH_RGB", "FULL", "TOY", "BenchSize", "DemoConfig", "DemoSize", "FullSize",
+           "RgbBenchSize", "ToySize"]
