@@ -13,9 +13,29 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from lerobot_flowmpc import compat
+
+
+@dataclass
+class EpisodeEvalConfig:
+    """The evaluation episodes of a training run, ``--eval.<field>`` (as ``lerobot-train``'s
+    ``--eval.n_episodes`` / ``--eval.batch_size``); how often is the run's own ``--eval_freq``."""
+
+    # Episodes per evaluation (seeds seed, seed + 1, ...).
+    n_episodes: int = 10
+    # Parallel envs for evaluation.
+    batch_size: int = 1
+    # First seed of the evaluation episodes (kept away from the training seeds).
+    seed: int = 100_000
+
+    @compat.reports_errors
+    def __post_init__(self) -> None:
+        for name in ("n_episodes", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"eval.{name}={getattr(self, name)}: must be >= 1; fix --eval.{name}")
 
 
 def default_choices(config_class: type) -> dict[str, str]:
@@ -77,4 +97,4 @@ def parse_cli[T](config_class: type[T], argv: Sequence[str] | None = None) -> T:
         raise compat.parse_failure(err) from None  # one line (none more if __post_init__ printed it)
 
 
-__all__ = ["default_choices", "parse_cli", "with_default_choices"]
+__all__ = ["EpisodeEvalConfig", "default_choices", "parse_cli", "with_default_choices"]

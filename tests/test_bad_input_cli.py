@@ -253,7 +253,7 @@ def test_online_evaluation_seeds_may_not_overlap_the_collection_seeds():
         cfg(seed=99_990)
     assert str(info.value) == (
         "evaluation seeds 100000-100009 overlap the collection seeds 99990-100149, so the run would be "
-        "evaluated on its own training episodes: pass --eval_seed=100150 or more (or a --seed above 100009)"
+        "evaluated on its own training episodes: pass --eval.seed=100150 or more (or a --seed above 100009)"
     )
     assert cfg(seed=99_990, eval_freq=-1).seed_overlap() is None  # no evaluation, nothing to leak into
 

@@ -164,7 +164,7 @@ def test_collect_errors_leave_nothing(tmp_path):
 def test_collect_with_sac_checkpoint_cli(tmp_path, capsys):
     """A short SAC run's checkpoint drives flowmpc-collect (--expert=sac), checked against the env."""
     from lerobot_flowmpc.datasets.cli import collect_main
-    from lerobot_flowmpc.experts.sac import SACConfig, SACEnvConfig, SACExpert, train
+    from lerobot_flowmpc.experts.sac import SACConfig, SACEnvConfig, SACEvalConfig, SACExpert, train
 
     run = tmp_path / "sac"
     train(
@@ -177,9 +177,9 @@ def test_collect_with_sac_checkpoint_cli(tmp_path, capsys):
             hidden_dims=(32, 32),
             utd=0.5,
             buffer_size=1000,
-            eval_every=0,
-            eval_episodes=1,
-            checkpoint_every=40,
+            eval_freq=0,
+            eval=SACEvalConfig(n_episodes=1),
+            save_freq=40,
             output_dir=str(run),
             progress=False,
             device="cpu",

@@ -119,8 +119,8 @@ def test_online_kill_resume_and_lerobot_eval(tiny, monkeypatch):
     # 2) Resume for one more episode: counters and replay continue from the checkpoint.
     target = state["env_steps"] + EPISODE_LENGTH
     cmd = _train_cmd(tiny, out, "--resume=true", f"--online_steps={target}", "--save_rollouts=true",
-                     f"--eval_freq={EPISODE_LENGTH}", "--eval_n_episodes=2", "--eval_batch_size=2",
-                     "--eval_seed=7")
+                     f"--eval_freq={EPISODE_LENGTH}", "--eval.n_episodes=2", "--eval.batch_size=2",
+                     "--eval.seed=7")
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=200, env=SUBPROCESS_ENV)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
     assert (f"Resumed from {killed_at}: {state['env_steps']} env steps" in res.stdout)

@@ -19,6 +19,7 @@ from lerobot_flowmpc.experts.sac import (
     SACAgent,
     SACConfig,
     SACEnvConfig,
+    SACEvalConfig,
     SACExpert,
     TanhGaussianActor,
     TransitionBuffer,
@@ -35,8 +36,8 @@ def tiny_config(out: Path, **overrides) -> SACConfig:
     env.update({k: overrides.pop(k) for k in ("task", "control_mode") if k in overrides})
     kw = dict(num_envs=2, total_steps=200,
               learning_starts=100, batch_size=32, hidden_dims=(32, 32), utd=0.5, buffer_size=10_000,
-              eval_every=0, eval_episodes=2, checkpoint_every=100, output_dir=str(out), progress=False,
-              device="cpu", seed=3)
+              eval_freq=0, eval=SACEvalConfig(n_episodes=2), save_freq=100, output_dir=str(out),
+              progress=False, device="cpu", seed=3)
     kw.update(overrides)
     return SACConfig(env=SACEnvConfig(**env), **kw)
 
@@ -347,7 +348,7 @@ def test_cli_help_lists_every_option_with_its_default(capsys):
             "(default: PickCube-v1)") in text
     assert "--env.reward_mode str" in text and "(default: normalized_dense)" in text
     assert "--gamma float Discount factor" in text and "(default: 0.8)" in text
-    for name in ("num_envs", "output_dir", "resume", "hidden_dims", "eval_episodes", "seed"):
+    for name in ("num_envs", "output_dir", "resume", "hidden_dims", "eval.n_episodes", "eval_freq", "seed"):
         assert f"--{name} " in text
 
 
@@ -377,6 +378,15 @@ def test_config_json_reads_checkpoints_with_flat_env_keys():
     assert (cfg.gamma, cfg.hidden_dims) == (0.5, (8,))
     assert config_from_json(config_to_json(cfg)) == cfg
     assert config_to_json(cfg)["env"]["task"] == "PushCube-v1"
+
+
+def test_config_json_reads_checkpoints_with_the_earlier_evaluation_and_checkpoint_names():
+    from lerobot_flowmpc.experts.sac.config import config_from_json, config_to_json
+
+    cfg = config_from_json({"eval_every": 700, "eval_episodes": 3, "eval_seed": 5, "checkpoint_every": 900})
+    assert (cfg.eval_freq, cfg.eval, cfg.save_freq) == (700, SACEvalConfig(n_episodes=3, seed=5), 900)
+    assert config_from_json(config_to_json(cfg)) == cfg
+    assert config_to_json(cfg)["eval"] == {"n_episodes": 3, "batch_size": 2, "seed": 5}
 
 
 def test_wilson_interval_known_values():

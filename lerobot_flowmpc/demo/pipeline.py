@@ -52,7 +52,7 @@ PLANNER_FLAGS = (
 # gave other losses after 5k steps) and learn PickCube after 55k-130k env steps, hence sac_steps = 150k.
 SAC_RECIPE = (
     "--env.control_mode=pd_ee_delta_pos", "--num_envs=2", "--hidden_dims=[256,256]",
-    "--batch_size=128", "--utd=1.0", "--buffer_size=500000", "--eval_episodes=10",
+    "--batch_size=128", "--utd=1.0", "--buffer_size=500000", "--eval.n_episodes=10", "--eval.batch_size=2",
 )
 # Seeds: demonstrations seed .. seed + episodes - 1, online collection 10000+, online evaluation 300000+,
 # the reported evaluation 100000+.
@@ -105,7 +105,7 @@ def _sac_cmd(task: str, size: DemoSize, seed: int, out: Path) -> list[str]:
     every = min(5000, size.sac_steps)
     return [sys.executable, "-m", "lerobot_flowmpc.experts.sac.cli", f"--env.task={task}", *SAC_RECIPE,
             f"--total_steps={size.sac_steps}", f"--learning_starts={min(2000, size.sac_steps // 2)}",
-            f"--eval_every={every}", f"--checkpoint_every={every}", "--progress=false", f"--seed={seed}",
+            f"--eval_freq={every}", f"--save_freq={every}", "--progress=false", f"--seed={seed}",
             f"--output_dir={out}"]
 
 
@@ -229,8 +229,8 @@ def run_demo(
           f"--warmup_updates={size.online_warmup}", f"--batch_size={size.online_batch}",
           f"--n_envs={size.online_envs}",
           f"--save_freq={size.online_steps}", f"--eval_freq={size.online_eval_freq}",
-          f"--eval_n_episodes={size.online_eval_episodes}", f"--eval_batch_size={size.eval_batch}",
-          f"--eval_seed={ONLINE_EVAL_SEED}", f"--seed={seed + ONLINE_SEED}", f"--output_dir={online_dir}"],
+          f"--eval.n_episodes={size.online_eval_episodes}", f"--eval.batch_size={size.eval_batch}",
+          f"--eval.seed={ONLINE_EVAL_SEED}", f"--seed={seed + ONLINE_SEED}", f"--output_dir={online_dir}"],
          logs / "flowmpc_online.log", quiet)
     stage_done("flowmpc_online", t)
 

@@ -15,8 +15,17 @@ from lerobot.envs.configs import EnvConfig
 
 import lerobot_flowmpc  # noqa: F401  (registers maniskill + policy types)
 from lerobot_flowmpc import compat
+from lerobot_flowmpc.cli_config import EpisodeEvalConfig
 from lerobot_flowmpc.compat import policy_config_from_cli
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
+
+
+@dataclass
+class OnlineEvalConfig(EpisodeEvalConfig):
+    """The planner's evaluation during online training (exploration off, fixed seeds)."""
+
+    # Also evaluate the FM policy alone (mode fm_only) once on the same seeds: the curve's reference line.
+    fm_baseline: bool = True
 
 
 @dataclass
@@ -60,14 +69,8 @@ class OnlineTrainConfig:
     action_noise_std: float = 0.0
     # Evaluate every this many collected env steps (0: only at the end, -1: never).
     eval_freq: int = 0
-    # Episodes per evaluation (seeds eval_seed, eval_seed + 1, ...).
-    eval_n_episodes: int = 10
-    # Parallel envs for evaluation.
-    eval_batch_size: int = 1
-    # First seed of evaluation episodes (disjoint from collection seeds by default).
-    eval_seed: int = 100_000
-    # Also evaluate the FM policy alone (mode fm_only) once on the same seeds: the curve's reference line.
-    eval_fm_baseline: bool = True
+    # Evaluation episodes: --eval.n_episodes, --eval.batch_size, --eval.seed, --eval.fm_baseline.
+    eval: OnlineEvalConfig = field(default_factory=OnlineEvalConfig)
     # Save a checkpoint every this many collected env steps (a final one is always saved).
     save_freq: int = 500
     # Also write the online episodes as a LeRobotDataset in output_dir/online_rollouts at the end.
@@ -81,7 +84,7 @@ class OnlineTrainConfig:
         from_cli = policy_config_from_cli("policy")
         if from_cli is not None:
             self.policy = from_cli
-        for name in ("online_steps", "n_envs", "batch_size", "eval_n_episodes", "eval_batch_size"):
+        for name in ("online_steps", "n_envs", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.utd_ratio < 0:
@@ -110,11 +113,11 @@ class OnlineTrainConfig:
         if self.eval_freq < 0:
             return None
         (c0, c1), (e0, e1) = (self.collection_seeds(),
-                              (self.eval_seed, self.eval_seed + self.eval_n_episodes - 1))
+                              (self.eval.seed, self.eval.seed + self.eval.n_episodes - 1))
         if c0 > e1 or e0 > c1:
             return None
         return (f"evaluation seeds {e0}-{e1} overlap the collection seeds {c0}-{c1}, so the run would be "
-                f"evaluated on its own training episodes: pass --eval_seed={c1 + 1} or more (or a --seed "
+                f"evaluated on its own training episodes: pass --eval.seed={c1 + 1} or more (or a --seed "
                 f"above {e1})")
 
     @classmethod

@@ -146,8 +146,8 @@ class OnlineTrainer:
         self.last_eval: dict | None = None
         config = self.policy.config
         meta = {"label": f"FlowMPC ({getattr(config, 'mode', config.type)})",
-                "n_episodes": cfg.eval_n_episodes,
-                "seeds": [cfg.eval_seed, cfg.eval_seed + cfg.eval_n_episodes - 1]}
+                "n_episodes": cfg.eval.n_episodes,
+                "seeds": [cfg.eval.seed, cfg.eval.seed + cfg.eval.n_episodes - 1]}
         self.curve = SuccessCurve(self.output_dir, meta, cfg.resume, self.counters["env_steps"])
 
     # ---- set-up ------------------------------------------------------------------------------------
@@ -247,15 +247,15 @@ class OnlineTrainer:
         """Evaluate on the fixed eval seeds (FlowMPC: in ``mode`` when given, e.g. fm_only)."""
         cfg = self.cfg
         if self.eval_envs is None:
-            self.eval_envs = make_env(cfg.env, n_envs=min(cfg.eval_batch_size, cfg.eval_n_episodes))
+            self.eval_envs = make_env(cfg.env, n_envs=min(cfg.eval.batch_size, cfg.eval.n_episodes))
         ev = next(iter(next(iter(self.eval_envs.values())).values()))
         return evaluate_planner(self.policy, self.preprocessor, self.postprocessor, self.env_pre,
-                                self.env_post, ev, cfg.eval_n_episodes, cfg.eval_seed, mode)
+                                self.env_post, ev, cfg.eval.n_episodes, cfg.eval.seed, mode)
 
     def evaluate_fm_baseline(self) -> None:
         """The FM alone on the eval seeds, once per run (a planner's curve's reference line)."""
         cfg = self.cfg
-        if (cfg.eval_freq >= 0 and cfg.eval_fm_baseline and self.curve.fm_level is None
+        if (cfg.eval_freq >= 0 and cfg.eval.fm_baseline and self.curve.fm_level is None
                 and getattr(self.policy.config, "mode", None) not in (None, "fm_only")):
             ev = self.evaluate(mode="fm_only")
             tqdm.write(_fmt_row({"FM alone on the eval seeds": "", "end": ev["eval_end_success"],

@@ -23,7 +23,7 @@ from .checkpoint import (
     read_checkpoint_meta,
     save_checkpoint,
 )
-from .config import IDENTITY_FIELDS, SACConfig, SACEnvConfig
+from .config import IDENTITY_FIELDS, SACConfig, SACEnvConfig, SACEvalConfig
 from .env import StateVecEnv, make_sac_state_env
 from .evaluation import evaluate
 from .expert import SACExpert
@@ -41,6 +41,7 @@ __all__ = [
     "SACAgent",
     "SACConfig",
     "SACEnvConfig",
+    "SACEvalConfig",
     "SACExpert",
     "StateVecEnv",
     "TanhGaussianActor",

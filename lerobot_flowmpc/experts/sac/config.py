@@ -9,6 +9,8 @@ from typing import Any
 
 import torch
 
+from lerobot_flowmpc.cli_config import EpisodeEvalConfig
+
 # Config fields (dotted: nested) that must agree between a checkpoint and a resumed run (they fix the env or
 # the network).
 IDENTITY_FIELDS = (
@@ -18,6 +20,21 @@ IDENTITY_FIELDS = (
 # Flat keys of checkpoints written before the env settings were nested -> their `SACEnvConfig` field.
 _FLAT_ENV_KEYS = {"env_id": "task", "control_mode": "control_mode", "reward_mode": "reward_mode",
                   "sim_backend": "sim_backend"}
+# Keys of checkpoints written before the options took the names of the other CLIs -> their field now.
+_RENAMED_KEYS = {"eval_every": "eval_freq", "checkpoint_every": "save_freq"}
+_FLAT_EVAL_KEYS = {"eval_episodes": "n_episodes", "eval_seed": "seed"}
+
+
+@dataclass
+class SACEvalConfig(EpisodeEvalConfig):
+    """SAC's evaluations: deterministic actions on fixed seeds."""
+
+    # Episodes per evaluation (seeds seed, seed + 1, ...).
+    n_episodes: int = 20
+    # Parallel envs for evaluation.
+    batch_size: int = 2
+    # First seed of the evaluation episodes (kept away from the training seeds).
+    seed: int = 1_000_000
 
 
 @dataclass
@@ -105,13 +122,11 @@ class SACConfig:
     # Normalize observations with running mean/std (stats saved in the checkpoint).
     obs_norm: bool = False
     # Evaluate every this many env steps (0: only at the end).
-    eval_every: int = 10_000
-    # Evaluation episodes per evaluation (deterministic actions, seeds eval_seed .. eval_seed + n - 1).
-    eval_episodes: int = 20
-    # First evaluation seed (kept away from training seeds).
-    eval_seed: int = 1_000_000
+    eval_freq: int = 10_000
+    # Evaluation episodes: --eval.n_episodes, --eval.batch_size, --eval.seed.
+    eval: SACEvalConfig = field(default_factory=SACEvalConfig)
     # Save a checkpoint every this many env steps (0: only at evaluations and the end).
-    checkpoint_every: int = 10_000
+    save_freq: int = 10_000
     # Store the replay buffer in the checkpoint so that --resume continues exactly.
     save_replay_buffer: bool = True
     # Show a tqdm progress bar.
@@ -123,12 +138,12 @@ class SACConfig:
             "num_envs": self.num_envs, "total_steps": self.total_steps, "buffer_size": self.buffer_size,
             "batch_size": self.batch_size, "target_update_every": self.target_update_every,
             "actor_update_every": self.actor_update_every, "num_q": self.num_q,
-            "torch_threads": self.torch_threads, "eval_episodes": self.eval_episodes,
+            "torch_threads": self.torch_threads,
         }
         for name, value in positive.items():
             if value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
-        for name in ("learning_starts", "eval_every", "checkpoint_every", "time_limit_s"):
+        for name in ("learning_starts", "eval_freq", "save_freq", "time_limit_s"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.gamma < 1.0:
@@ -166,16 +181,18 @@ def config_to_json(cfg: SACConfig) -> dict[str, Any]:
 
 
 def config_from_json(d: dict[str, Any]) -> SACConfig:
-    """Inverse of `config_to_json`, also for checkpoints with flat env keys (env_id, control_mode, ...);
-    keys that are not (or no longer) config fields are dropped."""
-    d = dict(d)
-    env = dict(d.pop("env", None) or {})
-    for flat, name in _FLAT_ENV_KEYS.items():
-        if flat in d:
-            env.setdefault(name, d.pop(flat))
-    env_known = {f.name for f in dataclasses.fields(SACEnvConfig)}
-    known = {f.name for f in dataclasses.fields(SACConfig)} - {"env"}
-    return SACConfig(
-        env=SACEnvConfig(**{k: v for k, v in env.items() if k in env_known}),
-        **{k: v for k, v in d.items() if k in known},
-    )
+    """Inverse of `config_to_json`, also for checkpoints with flat env or evaluation keys (env_id,
+    eval_episodes, ...) or earlier names (eval_every, checkpoint_every); keys that are not (or no longer)
+    config fields are dropped."""
+    d = {_RENAMED_KEYS.get(k, k): v for k, v in d.items()}
+    nested = {}
+    for name, flat_keys, cls in (("env", _FLAT_ENV_KEYS, SACEnvConfig),
+                                 ("eval", _FLAT_EVAL_KEYS, SACEvalConfig)):
+        values = dict(d.pop(name, None) or {})
+        for flat, field_name in flat_keys.items():
+            if flat in d:
+                values.setdefault(field_name, d.pop(flat))
+        known = {f.name for f in dataclasses.fields(cls)}
+        nested[name] = cls(**{k: v for k, v in values.items() if k in known})
+    known = {f.name for f in dataclasses.fields(SACConfig)} - set(nested)
+    return SACConfig(**nested, **{k: v for k, v in d.items() if k in known})

@@ -130,7 +130,7 @@ def _setup(cfg: SACConfig, resumed: tuple[Path, dict[str, Any]] | None) -> _Run:
     e = cfg.env
     envs = StateVecEnv(e.task, e.control_mode, e.reward_mode, e.sim_backend, cfg.num_envs, env_seed)
     eval_envs = StateVecEnv(e.task, e.control_mode, e.reward_mode, e.sim_backend,
-                            min(cfg.num_envs, cfg.eval_episodes), cfg.seed + 1)
+                            min(cfg.eval.batch_size, cfg.eval.n_episodes), cfg.seed + 1)
     env_info = {"env_id": e.task, "control_mode": e.control_mode, "obs_mode": "state",
                 "reward_mode": e.reward_mode, "obs_dim": envs.obs_dim, "action_dim": envs.action_dim,
                 "action_low": envs.action_low.tolist(), "action_high": envs.action_high.tolist(),
@@ -199,7 +199,7 @@ def _learn(run: _Run, credit: float, info: dict[str, float]) -> tuple[float, dic
 def _evaluate(run: _Run, step: int) -> dict[str, Any]:
     """Deterministic-policy episodes on the evaluation seeds; the record is also appended to metrics."""
     cfg, agent, device = run.cfg, run.agent, run.device
-    seeds = list(range(cfg.eval_seed, cfg.eval_seed + cfg.eval_episodes))
+    seeds = list(range(cfg.eval.seed, cfg.eval.seed + cfg.eval.n_episodes))
 
     def policy(o: np.ndarray) -> np.ndarray:
         return agent.act(torch.as_tensor(o, device=device), deterministic=True).cpu().numpy()
@@ -243,8 +243,8 @@ def train(cfg: SACConfig) -> dict[str, Any]:
     update_credit, info = 0.0, {}
     bar = tqdm(total=cfg.total_steps, initial=step, desc="sac", disable=not cfg.progress, mininterval=2.0)
     t_last = t_start = time.perf_counter()
-    next_eval = _next_multiple(step, cfg.eval_every)
-    next_ckpt = _next_multiple(step, cfg.checkpoint_every)
+    next_eval = _next_multiple(step, cfg.eval_freq)
+    next_ckpt = _next_multiple(step, cfg.save_freq)
     try:
         while step < cfg.total_steps:
             if cfg.time_limit_s and time.perf_counter() - t_start > cfg.time_limit_s:
@@ -268,14 +268,14 @@ def train(cfg: SACConfig) -> dict[str, Any]:
                 last_eval = _evaluate(run, step)
                 bar.write(f"[sac] step {step}: {_eval_line(last_eval)} return {last_eval['return']:.1f} "
                           f"(train {run.counters['train_seconds']:.0f}s)")
-                next_eval += cfg.eval_every
+                next_eval += cfg.eval_freq
             if is_eval or (next_ckpt is not None and step >= next_ckpt):
                 _log(run.out_dir / "metrics.jsonl", {
                     "type": "train", "env_steps": step, "episodes": run.counters["episodes"],
                     "train_success_once": stats.success_rate() if stats.recent else None, **info})
                 _save(run, step, keep_copy=is_eval)
                 while next_ckpt is not None and step >= next_ckpt:
-                    next_ckpt += cfg.checkpoint_every
+                    next_ckpt += cfg.save_freq
                 t_last = time.perf_counter()  # evaluation and saving are not training time
         if not last_eval or last_eval["env_steps"] != step:
             last_eval = _evaluate(run, step)
