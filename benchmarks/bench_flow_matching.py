@@ -22,14 +22,18 @@ Needs `diffusers` for the diffusion rows (``pip install "lerobot[diffusion]"``);
 ``--help`` lists the options (``FlowMatchingBenchConfig``).
 """
 
-import statistics
-import time
+import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 
 from lerobot.configs import FeatureType, PolicyFeature
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_planner import timeit  # noqa: E402  (the planner benchmark's timing helper)
+
+from lerobot_flowmpc import compat
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.compat import reports_errors
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
@@ -139,22 +143,9 @@ def make_batch(args, g: torch.Generator) -> dict[str, torch.Tensor]:
     return {k: v.to(args.device) for k, v in batch.items()}
 
 
-def sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
 def timed(fn, iters: int, device: str) -> float:
-    """Median seconds per call after one warm-up call."""
-    fn()
-    sync(device)
-    times = []
-    for _ in range(iters):
-        start = time.perf_counter()
-        fn()
-        sync(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    """Median seconds per call after one warm-up call (``bench_planner.timeit``)."""
+    return timeit(fn, torch.device(device), iters, warmup=1)
 
 
 def train_throughput(policy, batch, args) -> float:
@@ -188,7 +179,7 @@ def diffusion_latencies(policy, obs, args, iters: int) -> tuple[float, float]:
         model.generate_actions(stacked)
 
     def proposals():
-        cond = model._prepare_global_conditioning(stacked)  # (1, G): encode once
+        cond = compat.diffusion_global_conditioning(model, stacked)  # (1, G): encode once
         model.conditional_sample(args.num_samples, global_cond=cond.repeat_interleave(args.num_samples, 0))
 
     return timed(chunk, iters, args.device), timed(proposals, iters, args.device)

@@ -31,7 +31,6 @@ out. About 15-25 min of training per policy and a few minutes of evaluation per 
 
 import json
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -40,6 +39,7 @@ from pathlib import Path
 
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.compat import reports_errors
+from lerobot_flowmpc.demo.pipeline import cpu_seconds
 
 CKPT = Path("checkpoints") / "last" / "pretrained_model"
 ENV_STATE = "observation.environment_state"
@@ -150,21 +150,15 @@ class FmVsDiffusionConfig:
             raise ValueError(f"output_dir={out}: exists and is not empty; pass a new --output_dir")
 
 
-def _cpu_seconds() -> float:
-    """CPU time of this process plus its finished subprocesses."""
-    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
-
-
 def _run(cmd: list[str], log_path: Path) -> tuple[float, float]:
     """Run ``cmd`` with its output in ``log_path``; returns (wall s, CPU s). Exits on failure."""
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     shown = cmd[1:] if cmd[0] == sys.executable else cmd
     print("$ " + " ".join(shown), flush=True)
-    t, c = time.perf_counter(), _cpu_seconds()
+    t, c = time.perf_counter(), cpu_seconds()
     with open(log_path, "w") as log:
         rc = subprocess.run(cmd, check=False, stdout=log, stderr=subprocess.STDOUT, env=env).returncode
-    wall, cpu = time.perf_counter() - t, _cpu_seconds() - c
+    wall, cpu = time.perf_counter() - t, cpu_seconds() - c
     if rc != 0:
         tail = log_path.read_text().splitlines()[-30:]
         sys.stdout.write("\n".join(tail) + "\n")

@@ -28,9 +28,9 @@ from pathlib import Path
 
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.compat import reports_errors
+from lerobot_flowmpc.envs.configuration_maniskill import OBS_MODES
 
 POLICIES = ("flow_matching", "diffusion")
-OBS_MODES = ("state", "rgb")
 LOG_LINE = re.compile(r"step:(\d+)\S* .*updt_s:([\d.]+) data_s:([\d.]+)")
 
 
@@ -59,7 +59,7 @@ class ThroughputConfig:
     # Policies: flow_matching (this package) and diffusion (LeRobot's).
     policies: list[str] = field(default_factory=lambda: list(POLICIES))
     # Datasets: state (ManiSkill's flat state) and rgb (camera + proprioception).
-    obs_modes: list[str] = field(default_factory=lambda: list(OBS_MODES))
+    obs_modes: list[str] = field(default_factory=lambda: ["state", "rgb"])
     # With and without this package's column cache (FLOWMPC_COLUMN_CACHE=1, compat.column_cache).
     column_cache: list[bool] = field(default_factory=lambda: [False, True])
 

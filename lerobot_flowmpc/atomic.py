@@ -82,6 +82,15 @@ def remove_stale_temps(final: str | Path) -> list[Path]:
     return removed
 
 
+def remove_stale_temps_in(folder: str | Path) -> list[Path]:
+    """`remove_stale_temps` for every final path in `folder` that has temporary paths there."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    finals = {m.group(1) for p in folder.iterdir() if (m := re.match(r"\.(.+?)\.tmp-", p.name))}
+    return [path for name in sorted(finals) for path in remove_stale_temps(folder / name)]
+
+
 @contextlib.contextmanager
 def _registered(name: str) -> Iterator[None]:
     """Mark `name` as a temporary path in use by this process while the block runs."""

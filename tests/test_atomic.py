@@ -149,3 +149,23 @@ def test_symlink_failure_keeps_old_link_and_cleans_up(tmp_path: Path, monkeypatc
         atomic_symlink("000200", link)
     assert os.readlink(link) == "000100"
     assert _names(tmp_path) == ["000100", "last"]
+
+
+def test_stale_temps_in_a_folder_are_removed_for_every_final_but_live_ones_are_kept(tmp_path: Path):
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True).stdout.strip()  # a pid whose process has ended
+    live = str(os.getppid())
+    for name in (f".000100.tmp-{atomic._HOST}-{dead}-a", f".last.tmp-{atomic._HOST}-{dead}-b"):
+        (tmp_path / name).mkdir()
+    (tmp_path / f".000200.tmp-{atomic._HOST}-{live}-c").mkdir()
+    (tmp_path / f".000300.tmp-00000000-{dead}-d").mkdir()  # another machine's: never touched
+    (tmp_path / "000100").mkdir()
+    removed = atomic.remove_stale_temps_in(tmp_path)
+    assert sorted(p.name for p in removed) == [f".000100.tmp-{atomic._HOST}-{dead}-a",
+                                               f".last.tmp-{atomic._HOST}-{dead}-b"]
+    assert _names(tmp_path) == sorted(["000100", f".000200.tmp-{atomic._HOST}-{live}-c",
+                                       f".000300.tmp-00000000-{dead}-d"])
+    assert atomic.remove_stale_temps_in(tmp_path / "missing") == []

@@ -20,7 +20,7 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
     for argv, message in [
         (["--size.fm_steps=-1"], "error: FullSize: size.fm_steps=-1: sizes must be >= 0; fix "
          "--size.fm_steps"),
-        (["--obs_mode=depth"], "error: DemoConfig: obs_mode='depth': choose one of ('state', 'rgb'); fix "
+        (["--obs_mode=depth"], "error: DemoConfig: obs_mode='depth': choose one of ('rgb', 'state'); fix "
          "--obs_mode"),
         ([f"--expert_path={tmp_path}"], "error: DemoConfig: --expert_path is only used with --expert=sac: "
          "add --expert=sac or drop it"),

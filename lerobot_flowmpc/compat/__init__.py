@@ -12,10 +12,11 @@ here, behind named functions, so that an upgrade that moves one of them fails he
   `uses_streaming_encoder(build)` gives a `LeRobotDataset` subclass its streaming video encoder through
   LeRobot's private `LeRobotDataset._build_streaming_encoder` (`STREAMING_ENCODER_METHODS`: what LeRobot's
   writer calls on it); `cancel_pending_videos(dataset)` through the `DatasetWriter` a dataset holds.
-- `policies`: `normalizer_stats(step)`; `read_policy_config`, `policy_config_to_dict`,
-  `policy_config_from_dict`, `config_dict_features`, `config_dict_normalization` (policy configs as LeRobot
-  saves them); `policy_config_from_cli()` (the `--policy.path` config with overrides, from LeRobot's CLI
-  parser state).
+- `policies`: `normalizer_stats(step)`; `diffusion_global_conditioning(model, batch)` (LeRobot's private
+  `DiffusionModel._prepare_global_conditioning`, for the FM-vs-diffusion benchmarks); `read_policy_config`,
+  `policy_config_to_dict`, `policy_config_from_dict`, `config_dict_features`, `config_dict_normalization`
+  (policy configs as LeRobot saves them); `policy_config_from_cli()` (the `--policy.path` config with
+  overrides, from LeRobot's CLI parser state).
 - `envs`: `rollout(...)` (LeRobot's `lerobot.scripts.lerobot_eval.rollout`), `set_rollout_episode_length`
   (the private attribute `rollout` reads), `maniskill_state_dict(env)` (ManiSkill's private
   `BaseEnv._get_obs_state_dict`).
@@ -46,6 +47,7 @@ from lerobot_flowmpc.compat.policies import (
     POLICY_CONFIG_ERRORS,
     config_dict_features,
     config_dict_normalization,
+    diffusion_global_conditioning,
     normalizer_stats,
     policy_config_from_cli,
     policy_config_from_dict,
@@ -85,6 +87,7 @@ __all__ = [
     "check_versions",
     "config_dict_features",
     "config_dict_normalization",
+    "diffusion_global_conditioning",
     "episode_write_shortcuts",
     "import_maniskill_tasks",
     "installed_version",

@@ -1,6 +1,6 @@
 """Policy configs and processors as LeRobot saves and parses them: the config.json layout (draccus choice
 "type", features and normalization modes by name), the CLI parser state `--policy.path` is resolved from,
-and a normalizer step's statistics."""
+a normalizer step's statistics, and the observation encoding of LeRobot's diffusion model."""
 
 from __future__ import annotations
 
@@ -8,6 +8,12 @@ import json
 import tempfile
 from pathlib import Path
 from typing import Any
+
+
+def diffusion_global_conditioning(model: Any, batch: dict[str, Any]) -> Any:
+    """What LeRobot's ``DiffusionModel`` conditions its denoiser on for an observation batch (its private
+    ``_prepare_global_conditioning``; the encoding a policy computes once per observation): (B, G)."""
+    return model._prepare_global_conditioning(batch)
 
 
 def normalizer_stats(step: Any) -> dict[str, dict[str, Any]]:

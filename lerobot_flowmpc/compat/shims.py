@@ -82,6 +82,14 @@ def _check_parser() -> str | None:
     return f"lerobot.configs.parser lacks {missing}" if missing else None
 
 
+def _check_diffusion() -> str | None:
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionModel
+
+    missing = [m for m in ("_prepare_global_conditioning", "conditional_sample")
+               if not callable(getattr(DiffusionModel, m, None))]
+    return f"lerobot's DiffusionModel lacks {missing}" if missing else None
+
+
 def _check_rollout() -> str | None:
     from lerobot.scripts import lerobot_eval
 
@@ -115,6 +123,7 @@ SHIM_CHECKS: tuple[tuple[str, str, Callable[[], str | None]], ...] = (
     ("episode_write_shortcuts", "datasets", _check_fingerprint),
     ("uses_streaming_encoder", "lerobot", _check_streaming_encoder),
     ("normalizer_stats", "lerobot", _check_normalizer),
+    ("diffusion_global_conditioning", "lerobot", _check_diffusion),
     ("policy_config_from_cli", "lerobot", _check_parser),
     ("rollout", "lerobot", _check_rollout),
     ("maniskill_state_dict", "mani-skill", _check_maniskill),

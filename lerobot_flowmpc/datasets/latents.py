@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from lerobot_flowmpc.atomic import atomic_dir
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.policies.flowmpc.latent_cache import (
     FM_LATENT,
@@ -149,16 +150,17 @@ def cache_fm_latents(
     repo_id = repo_id or f"{dataset.repo_id}_fm_latent"
     info = {"dtype": "float32", "shape": [int(fm.viz_dim)], "names": None}
     dropped = list(fm.image_keys) if drop_images else []
-    modify_features(dataset, add_features={FM_LATENT: (latents, info)}, remove_features=dropped or None,
-                    output_dir=output_root, repo_id=repo_id)
-    stats = json.loads((output_root / "meta/stats.json").read_text())
-    stats[FM_LATENT] = get_feature_stats(latents, axis=0, keepdims=False)
-    write_stats(stats, output_root)
-    for src in sorted((Path(dataset.root) / "meta").glob("*.json")):  # sidecars (env metadata, ...)
-        if not (output_root / "meta" / src.name).exists():
-            shutil.copy(src, output_root / "meta" / src.name)
-    write_latent_metadata(output_root, latent_metadata(fm, fm_policy_path, images_dropped=bool(drop_images),
-                                                       source_dataset=str(dataset.root)))
+    with atomic_dir(output_root, create=False) as tmp:  # nothing at output_root unless every step succeeds
+        modify_features(dataset, add_features={FM_LATENT: (latents, info)}, remove_features=dropped or None,
+                        output_dir=tmp, repo_id=repo_id)
+        stats = json.loads((tmp / "meta/stats.json").read_text())
+        stats[FM_LATENT] = get_feature_stats(latents, axis=0, keepdims=False)
+        write_stats(stats, tmp)
+        for src in sorted((Path(dataset.root) / "meta").glob("*.json")):  # sidecars (env metadata, ...)
+            if not (tmp / "meta" / src.name).exists():
+                shutil.copy(src, tmp / "meta" / src.name)
+        write_latent_metadata(tmp, latent_metadata(fm, fm_policy_path, images_dropped=bool(drop_images),
+                                                   source_dataset=str(dataset.root)))
     return LeRobotDataset(repo_id, root=output_root)
 
 

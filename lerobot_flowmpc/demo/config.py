@@ -17,9 +17,10 @@ import draccus
 
 from lerobot_flowmpc.compat import reports_errors
 from lerobot_flowmpc.datasets.collect import EXPERTS
+from lerobot_flowmpc.envs.configuration_maniskill import OBS_MODES
 from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import WORLD_MODELS
 
-OBS_MODES = ("state", "rgb")
+# The planner modes the demo trains and evaluates with (a subset of configuration_flowmpc.MODES).
 FLOWMPC_MODES = ("flowmpc", "rerank")
 
 

@@ -59,7 +59,7 @@ SAC_RECIPE = (
 ONLINE_SEED, ONLINE_EVAL_SEED, EVAL_SEED = 10_000, 300_000, 100_000
 
 
-def _cpu_seconds() -> float:
+def cpu_seconds() -> float:
     """CPU time of this process plus its finished subprocesses (load-independent stage cost)."""
     own = resource.getrusage(resource.RUSAGE_SELF)
     kids = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -154,11 +154,11 @@ def run_demo(
     t0 = time.perf_counter()
     stage_s: dict[str, float] = {}
     stage_cpu: dict[str, float] = {}
-    cpu_mark = [_cpu_seconds()]
+    cpu_mark = [cpu_seconds()]
 
     def stage_done(name: str, t_stage: float) -> None:
         stage_s[name] = time.perf_counter() - t_stage
-        now = _cpu_seconds()
+        now = cpu_seconds()
         stage_cpu[name], cpu_mark[0] = now - cpu_mark[0], now
         print(f"[{name}] {stage_s[name]:.0f}s wall, {stage_cpu[name]:.0f} CPU-s", flush=True)
     train_sac = expert == "sac" and expert_path is None
@@ -272,7 +272,7 @@ def run_demo(
                "world_model": world_model, "horizon": horizon,
                "expert": expert, "expert_path": None if expert_path is None else str(expert_path),
                "stage_seconds": stage_s,
-               "stage_cpu_seconds": stage_cpu,
+               "stagecpu_seconds": stage_cpu,
                "total_seconds": total, "cpu_count": os.cpu_count(),
                "results": {k: {m: v[m] for m in ("anytime", "end", "n_episodes")}
                            for k, v in out["results"].items()}}

@@ -7,7 +7,6 @@ replay, the run's counters and its random generators; it is written to a tempora
 """
 
 import json
-import shutil
 import zipfile
 from pathlib import Path
 
@@ -26,7 +25,7 @@ from lerobot.utils.constants import (
     TRAINING_STATE_DIR,
 )
 
-from lerobot_flowmpc.atomic import atomic_dir, atomic_symlink
+from lerobot_flowmpc.atomic import atomic_dir, atomic_symlink, remove_stale_temps_in
 from lerobot_flowmpc.online.config import OnlineTrainConfig
 from lerobot_flowmpc.online.replay import IMAGE_PREFIX, ReplayBuffer
 from lerobot_flowmpc.paths import check_writable_dir
@@ -92,8 +91,7 @@ def prepare_run_dir(cfg: OnlineTrainConfig) -> Path:
     if cfg.resume:
         if not last_ckpt.is_dir():
             raise SystemExit(f"--resume=true but {last_ckpt} does not exist: start without --resume")
-        for stale in (output_dir / CHECKPOINTS_DIR).glob(".*.tmp-*"):  # left by a kill during a save
-            shutil.rmtree(stale, ignore_errors=True) if stale.is_dir() else stale.unlink()
+        remove_stale_temps_in(output_dir / CHECKPOINTS_DIR)  # left by a kill during a save
         check_checkpoint_files(last_ckpt)
         cfg.policy = PreTrainedConfig.from_pretrained(last_ckpt / PRETRAINED_MODEL_DIR)
         cfg.policy.pretrained_path = last_ckpt / PRETRAINED_MODEL_DIR
