@@ -22,9 +22,9 @@ What each writes (compare like with like):
   it does not upscale to its 640x480 default): qpos as state and actions only, OpenCV mp4v video, one video
   file per episode, stats without quantiles; it loads every episode into memory first.
 
-Usage: python benchmarks/bench_convert.py [--episodes=[5,20]] [--repeats=2] [--camera=128]
+Usage: python benchmarks/bench_convert.py [--n_episodes=[5,20]] [--repeats=2] [--camera=128]
        [--converters="[ours h264]"] [--recorded=20]
-       [--workdir=outputs/bench_convert]
+       [--output_dir=outputs/bench_convert]
 
 ``--help`` lists the options (``ConvertBenchConfig``).
 """
@@ -52,8 +52,8 @@ CONVERTERS = ("ours h264", "ours av1", "ours image", "maniskill")
 class ConvertBenchConfig:
     """Conversion throughput and peak memory of each converter on copies of one recorded file."""
 
-    # Episode counts to convert (e.g. --episodes=[5,20]).
-    episodes: list[int] = field(default_factory=lambda: [5, 20])
+    # Episode counts to convert (e.g. --n_episodes=[5,20]).
+    n_episodes: list[int] = field(default_factory=lambda: [5, 20])
     # Rounds of all converters back to back.
     repeats: int = 2
     # Episodes to record; None: the largest count.
@@ -63,7 +63,7 @@ class ConvertBenchConfig:
     # Square camera size in pixels.
     camera: int = 128
     # Scratch folder (kept: the recording).
-    workdir: str = "outputs/bench_convert"
+    output_dir: str = "outputs/bench_convert"
     # Another checkout of this repo (e.g. an older commit checked out elsewhere): its converter, with its
     # defaults, is timed too as 'before'.
     before: str | None = None
@@ -74,14 +74,14 @@ class ConvertBenchConfig:
 
     @reports_errors
     def __post_init__(self) -> None:
-        if not self.episodes:
-            raise ValueError("episodes=[]: name at least one episode count; fix --episodes")
+        if not self.n_episodes:
+            raise ValueError("n_episodes=[]: name at least one episode count; fix --n_episodes")
         if self.repeats < 1:
             raise ValueError(f"repeats={self.repeats}: must be >= 1; fix --repeats")
-        recorded = self.recorded or max(self.episodes)
+        recorded = self.recorded or max(self.n_episodes)
         if recorded < 1:
-            source = "" if self.recorded else f" (the largest of episodes={self.episodes})"
-            raise ValueError(f"recorded={recorded}{source}: must be >= 1; fix --recorded or --episodes")
+            source = "" if self.recorded else f" (the largest of n_episodes={self.n_episodes})"
+            raise ValueError(f"recorded={recorded}{source}: must be >= 1; fix --recorded or --n_episodes")
         known = CONVERTERS + (("before",) if self.before else ())
         unknown = {c.strip() for c in self.converters or ()} - set(known)
         if unknown:
@@ -191,12 +191,12 @@ def converters(
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_cli(ConvertBenchConfig, argv)
-    recorded = args.recorded or max(args.episodes)
+    recorded = args.recorded or max(args.n_episodes)
     if args.record_to:
         record(Path(args.record_to), recorded, args.camera, args.steps)
         return 0
-    counts = sorted(set(args.episodes))
-    work = (REPO / args.workdir).resolve()
+    counts = sorted(set(args.n_episodes))
+    work = (REPO / args.output_dir).resolve()
     work.mkdir(parents=True, exist_ok=True)
     src = work / f"pickcube_rgb_{args.camera}_{recorded}x{args.steps}.h5"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}

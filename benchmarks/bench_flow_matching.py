@@ -52,7 +52,7 @@ class FlowMatchingBenchConfig:
     # Torch device.
     device: str = "cpu"
     # Torch CPU threads.
-    threads: int = 1
+    torch_threads: int = 1
     # PickCube rgb-mode proprioceptive state.
     state_dim: int = 29
     # Action size.
@@ -187,7 +187,7 @@ def diffusion_latencies(policy, obs, args, iters: int) -> tuple[float, float]:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.torch_threads)
     g = torch.Generator().manual_seed(0)
     batch = make_batch(args, g)
     obs = {STATE: batch[STATE][:1], CAM: batch[CAM][:1]}
@@ -218,7 +218,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"parameters: flow_matching {n_params / 1e6:.2f} M, diffusion {n_params_diff / 1e6:.2f} M")
 
     print(
-        f"device={args.device} threads={args.threads} batch={args.batch_size} image={args.image_size} "
+        f"device={args.device} threads={args.torch_threads} batch={args.batch_size} image={args.image_size} "
         f"encoder={args.vision_backbone} down_dims={args.down_dims} horizon={args.horizon} "
         f"n_obs_steps={args.n_obs_steps} proposals={args.num_samples}"
     )

@@ -104,7 +104,7 @@ class FmVsDiffusionConfig:
     # Eval episodes per policy (>= 100).
     n_episodes: int = 100
     # Parallel eval envs.
-    eval_batch: int = 10
+    eval_batch_size: int = 10
     # First eval env seed.
     eval_seed: int = 100_000
 
@@ -121,7 +121,7 @@ class FmVsDiffusionConfig:
         if self.n_episodes < 100:
             raise ValueError(f"n_episodes={self.n_episodes}: the benchmark needs >= 100 episodes per policy; "
                              "fix --n_episodes")
-        for name in ("steps", "batch_size", "horizon", "n_obs_steps", "n_action_steps", "eval_batch"):
+        for name in ("steps", "batch_size", "horizon", "n_obs_steps", "n_action_steps", "eval_batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)}: must be >= 1; fix --{name}")
         if self.n_action_steps > self.horizon:
@@ -199,7 +199,7 @@ def eval_cmd(ckpt: Path, label: str, a: FmVsDiffusionConfig, out: Path) -> list[
     return [sys.executable, "-m", "lerobot_flowmpc.eval.cli", "--env.type=maniskill", "--env.obs_mode=state",
             f"--env.episode_length={a.episode_length}", "--env.sim_backend=cpu", "--env.render=false",
             "--env.privileged_state=true", f"--policy.path={ckpt}", f"--label={label}",
-            f"--n_episodes={a.n_episodes}", f"--batch_size={a.eval_batch}", f"--seed={a.eval_seed}",
+            f"--n_episodes={a.n_episodes}", f"--batch_size={a.eval_batch_size}", f"--seed={a.eval_seed}",
             f"--output_dir={out}"]
 
 

@@ -35,9 +35,9 @@ class LatentCacheBenchConfig:
     """World-model updates/s with images vs with the cached FM latent, on a toy RGB dataset."""
 
     # Episodes of the toy dataset.
-    episodes: int = 6
+    n_episodes: int = 6
     # Frames per episode of the toy dataset.
-    episode_len: int = 50
+    episode_length: int = 50
     # World-model batch size.
     batch_size: int = 64
     # Timed updates per training data.
@@ -96,8 +96,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_cli(LatentCacheBenchConfig, argv)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        src = write_dataset(tmp / "rgb", STATE_DIM, with_camera=True, n_episodes=args.episodes,
-                            episode_len=args.episode_len)
+        src = write_dataset(tmp / "rgb", STATE_DIM, with_camera=True, n_episodes=args.n_episodes,
+                            episode_len=args.episode_length)
         fm_kw = {} if args.vision_backbone == "small_conv" else {"vision_backbone": args.vision_backbone,
                                                                  "pretrained_backbone_weights": None}
         fm_dir = save_fm_checkpoint(tmp / "fm", dataset=src, **fm_kw)

@@ -53,9 +53,9 @@ class PlannerBenchConfig:
     # Timed repetitions per measurement (median).
     reps: int = 5
     # Torch threads (0: leave torch's default).
-    threads: int = 0
+    torch_threads: int = 0
     # Also write the rows here (a JSON file).
-    json: Path | None = None
+    output_json: Path | None = None
 
     @reports_errors
     def __post_init__(self) -> None:
@@ -117,8 +117,8 @@ def timeit(fn, device, reps: int, warmup: int = 2) -> float:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_cli(PlannerBenchConfig, argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    if args.torch_threads:
+        torch.set_num_threads(args.torch_threads)
     device = torch.device(args.device)
     torch.manual_seed(0)
 
@@ -235,8 +235,9 @@ def main(argv: list[str] | None = None) -> None:
         "(FM proposals "
         "+ plan); FM-only ms: per env step, encoder every step + one chunk every n_action_steps."
     )
-    if args.json:
-        args.json.write_text(json.dumps(dict(device=str(device), peak_gflops=peak, rows=rows), indent=2))
+    if args.output_json:
+        result = dict(device=str(device), peak_gflops=peak, rows=rows)
+        args.output_json.write_text(json.dumps(result, indent=2))
 
 
 if __name__ == "__main__":

@@ -1,9 +1,9 @@
 """Evaluate a trained SAC expert: success_once / success_at_end over N seeds with 95% Wilson intervals.
 
-    python benchmarks/bench_sac_expert.py --checkpoint=outputs/sac_pickcube --episodes=100
+    python benchmarks/bench_sac_expert.py --checkpoint=outputs/sac_pickcube --n_episodes=100
 
 Episodes ignore terminations (ManiSkill's evaluation convention) and run the full time limit with the
-expert's deterministic mean action. Seeds are seed_start .. seed_start + episodes - 1. With --curve=true,
+expert's deterministic mean action. Seeds are seed .. seed + n_episodes - 1. With --curve=true,
 also prints the training curve recorded in the run folder's metrics.jsonl. ``--help`` lists the options
 (``SACExpertBenchConfig``).
 """
@@ -29,12 +29,12 @@ class SACExpertBenchConfig:
 
     # Run folder or checkpoint folder of flowmpc-train-sac; required.
     checkpoint: str | None = None
-    # Episodes to evaluate (seeds seed_start .. seed_start + episodes - 1).
-    episodes: int = 100
+    # Episodes to evaluate (seeds seed .. seed + n_episodes - 1).
+    n_episodes: int = 100
     # First env seed.
-    seed_start: int = 0
+    seed: int = 0
     # Parallel envs (CPU: separate instances).
-    num_envs: int = 1
+    n_envs: int = 1
     # Simulation backend: cpu or gpu.
     sim_backend: str = "cpu"
     # Also print the run's training curve (its metrics.jsonl).
@@ -44,8 +44,8 @@ class SACExpertBenchConfig:
     def __post_init__(self) -> None:
         if self.checkpoint is None:
             raise ValueError("no checkpoint: pass --checkpoint=<run or checkpoint folder>")
-        if self.episodes < 1:
-            raise ValueError(f"episodes={self.episodes}: must be >= 1; fix --episodes")
+        if self.n_episodes < 1:
+            raise ValueError(f"n_episodes={self.n_episodes}: must be >= 1; fix --n_episodes")
         if self.sim_backend not in SIM_BACKENDS:
             raise ValueError(f"sim_backend={self.sim_backend!r}: choose one of {SIM_BACKENDS}; "
                              "fix --sim_backend")
@@ -73,9 +73,9 @@ def main(argv: list[str] | None = None) -> None:
         expert = SACExpert.load(args.checkpoint)
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"bench_sac_expert: {e}") from None
-    seeds = list(range(args.seed_start, args.seed_start + args.episodes))
+    seeds = list(range(args.seed, args.seed + args.n_episodes))
     t0 = time.perf_counter()
-    res = evaluate(expert.act, expert.env_id, expert.control_mode, seeds, num_envs=args.num_envs,
+    res = evaluate(expert.act, expert.env_id, expert.control_mode, seeds, num_envs=args.n_envs,
                    sim_backend=args.sim_backend, progress=True)
     dt = time.perf_counter() - t0
     n = len(seeds)

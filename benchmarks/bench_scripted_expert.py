@@ -1,6 +1,6 @@
 """Anytime / end success of the scripted privileged expert over N seeds, with 95% Wilson intervals.
 
-    python benchmarks/bench_scripted_expert.py --task=PickCube-v1 --episodes=100 \\
+    python benchmarks/bench_scripted_expert.py --task=PickCube-v1 --n_episodes=100 \\
         --control_mode=[pd_ee_delta_pos,pd_ee_delta_pose]
 
 ``--help`` lists the options (``ScriptedExpertBenchConfig``).
@@ -29,12 +29,12 @@ class ScriptedExpertBenchConfig:
     task: str = "PickCube-v1"
     # Control modes to evaluate, one table row each (e.g. --control_mode=[pd_ee_delta_pos]).
     control_mode: list[str] = field(default_factory=lambda: ["pd_ee_delta_pos", "pd_ee_delta_pose"])
-    # Episodes per control mode (seeds start_seed .. start_seed + episodes - 1).
-    episodes: int = 100
+    # Episodes per control mode (seeds seed .. seed + n_episodes - 1).
+    n_episodes: int = 100
     # Parallel envs.
     n_envs: int = 10
     # First env seed.
-    start_seed: int = 0
+    seed: int = 0
 
     @reports_errors
     def __post_init__(self) -> None:
@@ -76,13 +76,13 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_cli(ScriptedExpertBenchConfig, argv)
     rows = []
     for mode in args.control_mode:
-        r = run(args.task, mode, args.episodes, args.n_envs, args.start_seed)
+        r = run(args.task, mode, args.n_episodes, args.n_envs, args.seed)
         n = len(r["once"])
         k1, k2 = int(r["once"].sum()), int(r["end"].sum())
         solved = r["first"][r["first"] > 0]
         rows.append((mode, n, k1, wilson(k1, n), k2, wilson(k2, n),
                      float(np.median(solved)) if len(solved) else float("nan"), r["wall"]))
-    print(f"\n{args.task}, seeds {args.start_seed}..{args.start_seed + args.episodes - 1}, "
+    print(f"\n{args.task}, seeds {args.seed}..{args.seed + args.n_episodes - 1}, "
           f"episode length 50, terminations ignored")
     print(f"{'control mode':<18} {'n':>4} {'anytime success [95% CI]':>28} {'end success [95% CI]':>28} "
           f"{'median 1st succ step':>21} {'wall s':>7}")

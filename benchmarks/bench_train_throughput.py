@@ -11,7 +11,7 @@ batch), averaged after the first ``--warmup`` steps. The table gives updates/s (
 of each run, with and without this package's column cache (``FLOWMPC_COLUMN_CACHE=1``).
 
     python benchmarks/bench_train_throughput.py --output_dir=outputs/bench_throughput
-    python benchmarks/bench_train_throughput.py --output_dir=outputs/bench_throughput --workers=[1] \\
+    python benchmarks/bench_train_throughput.py --output_dir=outputs/bench_throughput --num_workers=[1] \\
         --policies=[flow_matching] --obs_modes=[state] --steps=60 --warmup=20
 
 LeRobot's ``diffusion`` needs ``diffusers`` (``pip install -e .[bench]``).
@@ -41,7 +41,7 @@ class ThroughputConfig:
     # New folder for the datasets, the runs' logs and results.json / results.md; required.
     output_dir: Path | None = None
     # Episodes per recorded dataset (50 steps each).
-    episodes: int = 20
+    n_episodes: int = 20
     # Reuse this state dataset (a flowmpc-collect root) instead of recording one.
     state_root: Path | None = None
     # Reuse this RGB dataset (64x64 camera) instead of recording one.
@@ -55,7 +55,7 @@ class ThroughputConfig:
     # Batch size.
     batch_size: int = 32
     # Dataloader worker counts to compare (--num_workers of lerobot-train).
-    workers: list[int] = field(default_factory=lambda: [0, 1, 2])
+    num_workers: list[int] = field(default_factory=lambda: [0, 1, 2])
     # Policies: flow_matching (this package) and diffusion (LeRobot's).
     policies: list[str] = field(default_factory=lambda: list(POLICIES))
     # Datasets: state (ManiSkill's flat state) and rgb (camera + proprioception).
@@ -67,7 +67,7 @@ class ThroughputConfig:
     def __post_init__(self) -> None:
         if self.output_dir is None:
             raise ValueError("no output folder: pass --output_dir=<new folder>")
-        for name in ("episodes", "steps", "log_freq", "batch_size"):
+        for name in ("n_episodes", "steps", "log_freq", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)}: must be >= 1; fix --{name}")
         if not 0 <= self.warmup < self.steps - self.log_freq:
@@ -77,8 +77,8 @@ class ThroughputConfig:
             bad = [v for v in getattr(self, name) if v not in allowed]
             if bad or not getattr(self, name):
                 raise ValueError(f"{name}={getattr(self, name)}: choose from {allowed}; fix --{name}")
-        if any(w < 0 for w in self.workers) or not self.workers:
-            raise ValueError(f"workers={self.workers}: give counts >= 0; fix --workers")
+        if any(w < 0 for w in self.num_workers) or not self.num_workers:
+            raise ValueError(f"num_workers={self.num_workers}: give counts >= 0; fix --num_workers")
 
 
 def policy_args(kind: str, obs_mode: str) -> list[str]:
@@ -156,12 +156,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for obs_mode in cfg.obs_modes:
         if roots[obs_mode] is None:
             roots[obs_mode] = cfg.output_dir / "datasets" / obs_mode
-            print(f"recording {cfg.episodes} scripted {obs_mode} episodes -> {roots[obs_mode]}", flush=True)
-            record(obs_mode, roots[obs_mode], cfg.episodes)
+            print(f"recording {cfg.n_episodes} scripted {obs_mode} episodes -> {roots[obs_mode]}", flush=True)
+            record(obs_mode, roots[obs_mode], cfg.n_episodes)
     rows = []
     for obs_mode in cfg.obs_modes:
         for kind in cfg.policies:
-            for workers in cfg.workers:
+            for workers in cfg.num_workers:
                 for cache in cfg.column_cache:
                     print(f"lerobot-train {kind} on {obs_mode}, {workers} workers, column cache {cache}, "
                           f"{cfg.steps} steps", flush=True)

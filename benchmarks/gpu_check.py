@@ -9,7 +9,7 @@ state world model H=1 hidden 512 and latent world model H=3 hidden 384, env batc
 seconds. ``--help`` lists the options (``GpuCheckConfig``).
 
     python benchmarks/gpu_check.py --output_dir=outputs/gpu_check             # cuda if available
-    python benchmarks/gpu_check.py --output_dir=outputs/gpu_check --tiny=true --device=cpu --threads=1
+    python benchmarks/gpu_check.py --output_dir=outputs/gpu_check --tiny=true --device=cpu --torch_threads=1
 """
 
 import json
@@ -83,7 +83,7 @@ class GpuCheckConfig:
     # Timed repetitions per measurement (median); None: the size's own (10 paper, 2 tiny).
     reps: int | None = None
     # Torch CPU threads (0: torch's default).
-    threads: int = 0
+    torch_threads: int = 0
 
     @reports_errors
     def __post_init__(self) -> None:
@@ -210,8 +210,8 @@ def run_check(size: CheckSize, device: torch.device, size_name: str) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_cli(GpuCheckConfig, argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    if args.torch_threads:
+        torch.set_num_threads(args.torch_threads)
     out = check_new_output_dir(args.output_dir)
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     size = TINY if args.tiny else PAPER

@@ -2,9 +2,10 @@
 the demo or its benchmarks) against one baseline, on the env seeds both ran (exact sign test).
 
     python benchmarks/paired_runs.py --runs=[outputs/bench_fm_vs_flowmpc,outputs/bench_latent] \\
-        --names=[state,latent] --baseline=state/FM
+        --label=[state,latent] --baseline=state/FM
 
-A run is a folder holding ``results.json`` (or the file itself); its policies are named ``<name>/<label>``.
+A run is a folder holding ``results.json`` (or the file itself); its policies are named
+``<run label>/<policy label>``.
 """
 
 from dataclasses import dataclass, field
@@ -22,19 +23,19 @@ class PairedRunsConfig:
     # Evaluation runs: folders holding results.json, or the files.
     runs: list[Path] = field(default_factory=list)
     # A short name per run, used as the prefix of its policies' labels.
-    names: list[str] = field(default_factory=list)
-    # The policy every other one is compared with, "<name>/<label>" (default: the first run's first policy).
+    label: list[str] = field(default_factory=list)
+    # The policy every other one is compared with, "<run label>/<policy label>" (default: the first policy).
     baseline: str | None = None
 
     @reports_errors
     def __post_init__(self) -> None:
-        if not self.runs or len(self.names) != len(self.runs):
-            raise ValueError(f"got {len(self.runs)} --runs and {len(self.names)} --names: give one name per "
+        if not self.runs or len(self.label) != len(self.runs):
+            raise ValueError(f"got {len(self.runs)} --runs and {len(self.label)} --label: give one name per "
                              "run")
 
 
 def load(runs: list[Path], names: list[str]) -> dict[str, dict]:
-    """``{"<name>/<label>": result}`` over every run, in order."""
+    """``{"<run label>/<policy label>": result}`` over every run, in order."""
     import json
 
     results = {}
@@ -50,7 +51,7 @@ def load(runs: list[Path], names: list[str]) -> dict[str, dict]:
 
 def main(argv: list[str] | None = None) -> str:
     cfg = parse_cli(PairedRunsConfig, argv)
-    results = load(cfg.runs, cfg.names)
+    results = load(cfg.runs, cfg.label)
     baseline = cfg.baseline or next(iter(results))
     if baseline not in results:
         raise SystemExit(f"--baseline={baseline!r} is none of {sorted(results)}")

@@ -74,8 +74,8 @@ def test_options_parse_with_their_defaults(tmp_path):
     assert list(bench.summary_args(d)) == [
         "output_dir", "repo_id", "root", "collect_episodes", "collect_seed", "fm_checkpoint", "skip", "steps",
         "batch_size", "lr", "warmup", "seed", "num_workers", "horizon", "n_obs_steps", "n_action_steps",
-        "down_dims", "time_embed_dim", "fm_inference_steps", "episode_length", "n_episodes", "eval_batch",
-        "eval_seed"]
+        "down_dims", "time_embed_dim", "fm_inference_steps", "episode_length", "n_episodes",
+        "eval_batch_size", "eval_seed"]
     assert bench.summary_args(d)["root"] == str(tmp_path / "data")
     assert bench.summary_args(d)["down_dims"] == "(32, 64, 128)"
 

@@ -15,65 +15,66 @@ _BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 # (script, config class, argv, expected field values, [(bad argv, its one stderr line)])
 CASES = [
     ("bench_convert.py", "ConvertBenchConfig",
-     ["--episodes=[20,100,300]", "--recorded=20", "--converters=[ours h264,ours av1]"],
-     {"episodes": [20, 100, 300], "recorded": 20, "converters": ["ours h264", "ours av1"], "repeats": 2,
-      "steps": 50, "camera": 128, "workdir": "outputs/bench_convert", "before": None, "record_to": None},
+     ["--n_episodes=[20,100,300]", "--recorded=20", "--converters=[ours h264,ours av1]"],
+     {"n_episodes": [20, 100, 300], "recorded": 20, "converters": ["ours h264", "ours av1"], "repeats": 2,
+      "steps": 50, "camera": 128, "output_dir": "outputs/bench_convert", "before": None, "record_to": None},
      [(["--repeats=0"], "error: ConvertBenchConfig: repeats=0: must be >= 1; fix --repeats"),
       (["--converters=[ours h265]"], "error: ConvertBenchConfig: converters=['ours h265']: unknown "
        "['ours h265'], pick from ['maniskill', 'ours av1', 'ours h264', 'ours image']; fix --converters"),
       (["--converters=[before]"], "error: ConvertBenchConfig: converters=['before']: unknown ['before'], "
        "pick from ['maniskill', 'ours av1', 'ours h264', 'ours image']; fix --converters"),
-      (["--episodes=[0]"], "error: ConvertBenchConfig: recorded=0 (the largest of episodes=[0]): must be "
-       ">= 1; fix --recorded or --episodes"),
+      (["--n_episodes=[0]"], "error: ConvertBenchConfig: recorded=0 (the largest of n_episodes=[0]): must "
+       "be >= 1; fix --recorded or --n_episodes"),
       (["--recorded=-1"], "error: ConvertBenchConfig: recorded=-1: must be >= 1; fix --recorded or "
-       "--episodes")]),
+       "--n_episodes")]),
     ("bench_flow_matching.py", "FlowMatchingBenchConfig",
      ["--down_dims=[256,512,1024]", "--vision_backbone=resnet18", "--device=cuda"],
-     {"down_dims": [256, 512, 1024], "vision_backbone": "resnet18", "device": "cuda", "threads": 1,
+     {"down_dims": [256, 512, 1024], "vision_backbone": "resnet18", "device": "cuda", "torch_threads": 1,
       "fm_steps": 10, "num_samples": 24, "ddpm_iters": 2},
      [(["--down_dims=[]"], "error: FlowMatchingBenchConfig: down_dims=[]: name at least one U-Net width; "
        "fix --down_dims")]),
     ("bench_latent_cache.py", "LatentCacheBenchConfig", ["--updates=5", "--vision_backbone=resnet18"],
-     {"updates": 5, "vision_backbone": "resnet18", "episodes": 6, "episode_len": 50, "batch_size": 64,
+     {"updates": 5, "vision_backbone": "resnet18", "n_episodes": 6, "episode_length": 50, "batch_size": 64,
       "warmup": 3, "num_workers": 0, "world_model": "latent", "horizon": 3, "device": "cpu"},
      [(["--updates=x"], "error: `updates`: Couldn't parse 'x' into an int (invalid literal for int() with "
        "base 10: 'x')")]),
     ("bench_planner.py", "PlannerBenchConfig",
-     ["--preset=cpu", "--batches=[1,8]", "--horizons=[3]", "--state_dim=42", "--json=rows.json"],
+     ["--preset=cpu", "--batches=[1,8]", "--horizons=[3]", "--state_dim=42",
+      "--output_json=rows.json"],
      {"preset": "cpu", "batches": [1, 8], "horizons": [3], "state_dim": 42, "image_size": 64, "reps": 5,
-      "threads": 0, "json": Path("rows.json")},
+      "torch_threads": 0, "output_json": Path("rows.json")},
      [(["--preset=gpu"], "error: PlannerBenchConfig: preset='gpu': choose one of ('paper', 'cpu'); fix "
        "--preset"),
       (["--state-dim=42"], "error: unrecognized arguments: --state-dim=42")]),
     ("bench_sac_expert.py", "SACExpertBenchConfig",
-     ["--checkpoint=outputs/sac_pickcube", "--episodes=5", "--curve=true"],
-     {"checkpoint": "outputs/sac_pickcube", "episodes": 5, "curve": True, "seed_start": 0, "num_envs": 1,
+     ["--checkpoint=outputs/sac_pickcube", "--n_episodes=5", "--curve=true"],
+     {"checkpoint": "outputs/sac_pickcube", "n_episodes": 5, "curve": True, "seed": 0, "n_envs": 1,
       "sim_backend": "cpu"},
-     [(["--checkpoint=x", "--episodes=0"], "error: SACExpertBenchConfig: episodes=0: must be >= 1; fix "
-       "--episodes"),
+     [(["--checkpoint=x", "--n_episodes=0"], "error: SACExpertBenchConfig: n_episodes=0: must be >= 1; fix "
+       "--n_episodes"),
       (["--checkpoint=x", "--sim_backend=tpu"], "error: SACExpertBenchConfig: sim_backend='tpu': choose one "
        "of ('cpu', 'gpu'); fix --sim_backend"),
-      (["--episodes=5"], "error: SACExpertBenchConfig: no checkpoint: pass --checkpoint=<run or checkpoint "
+      (["--n_episodes=5"], "error: SACExpertBenchConfig: no checkpoint: pass --checkpoint=<run or checkpoint "
        "folder>")]),
     ("bench_scripted_expert.py", "ScriptedExpertBenchConfig",
-     ["--control_mode=[pd_ee_delta_pos]", "--n_envs=2", "--start_seed=7"],
-     {"control_mode": ["pd_ee_delta_pos"], "n_envs": 2, "start_seed": 7, "task": "PickCube-v1",
-      "episodes": 100},
+     ["--control_mode=[pd_ee_delta_pos]", "--n_envs=2", "--seed=7"],
+     {"control_mode": ["pd_ee_delta_pos"], "n_envs": 2, "seed": 7, "task": "PickCube-v1",
+      "n_episodes": 100},
      [(["--control_mode=[]"], "error: ScriptedExpertBenchConfig: control_mode=[]: name at least one control "
        "mode; fix --control_mode"),
       (["--n-envs=2"], "error: unrecognized arguments: --n-envs=2")]),
     ("bench_train_throughput.py", "ThroughputConfig",
-     ["--output_dir=out", "--workers=[0,2]", "--policies=[flow_matching]", "--steps=60"],
-     {"output_dir": Path("out"), "workers": [0, 2], "policies": ["flow_matching"], "steps": 60, "warmup": 20,
-      "obs_modes": ["state", "rgb"], "batch_size": 32},
+     ["--output_dir=out", "--num_workers=[0,2]", "--policies=[flow_matching]", "--steps=60"],
+     {"output_dir": Path("out"), "num_workers": [0, 2], "policies": ["flow_matching"], "steps": 60,
+      "warmup": 20, "obs_modes": ["state", "rgb"], "batch_size": 32},
      [(["--output_dir=o", "--policies=[act]"], "error: ThroughputConfig: policies=['act']: choose from "
        "('flow_matching', 'diffusion'); fix --policies"),
       (["--output_dir=o", "--steps=25"], "error: ThroughputConfig: warmup=20: must leave at least one log "
        "interval of the 25 steps; fix --warmup or --steps"),
       (["--steps=60"], "error: ThroughputConfig: no output folder: pass --output_dir=<new folder>")]),
-    ("paired_runs.py", "PairedRunsConfig", ["--runs=[a,b]", "--names=[x,y]", "--baseline=x/FM"],
-     {"runs": [Path("a"), Path("b")], "names": ["x", "y"], "baseline": "x/FM"},
-     [(["--runs=[a,b]", "--names=[x]"], "error: PairedRunsConfig: got 2 --runs and 1 --names: give one name "
+    ("paired_runs.py", "PairedRunsConfig", ["--runs=[a,b]", "--label=[x,y]", "--baseline=x/FM"],
+     {"runs": [Path("a"), Path("b")], "label": ["x", "y"], "baseline": "x/FM"},
+     [(["--runs=[a,b]", "--label=[x]"], "error: PairedRunsConfig: got 2 --runs and 1 --label: give one name "
        "per run")]),
 ]
 
@@ -149,7 +150,7 @@ def test_paired_runs_pairs_policies_of_two_runs_on_their_common_seeds(tmp_path, 
 
     run("a", "FM", [True, False, False, True])
     run("b", "FlowMPC", [True, True, True])  # seeds 100-102: the common ones
-    text = module.main([f"--runs=[{tmp_path / 'a'},{tmp_path / 'b'}]", "--names=[s,l]", "--baseline=s/FM"])
+    text = module.main([f"--runs=[{tmp_path / 'a'},{tmp_path / 'b'}]", "--label=[s,l]", "--baseline=s/FM"])
     assert "| l/FlowMPC | 3 | end | 1 | 3 | 0 | 2 | 0.5 |" in text
     with pytest.raises(SystemExit, match="is none of"):
-        module.main([f"--runs=[{tmp_path / 'a'}]", "--names=[s]", "--baseline=s/ACT"])
+        module.main([f"--runs=[{tmp_path / 'a'}]", "--label=[s]", "--baseline=s/ACT"])

@@ -170,12 +170,12 @@ def test_collect_with_sac_checkpoint_cli(tmp_path, capsys):
     train(
         SACConfig(
             env=SACEnvConfig(task="PickCube-v1", control_mode="pd_ee_delta_pos"),
-            num_envs=2,
+            n_envs=2,
             total_steps=40,
             learning_starts=20,
             batch_size=16,
             hidden_dims=(32, 32),
-            utd=0.5,
+            utd_ratio=0.5,
             buffer_size=1000,
             eval_freq=0,
             eval=SACEvalConfig(n_episodes=1),
@@ -214,18 +214,18 @@ def test_collect_with_sac_checkpoint_cli(tmp_path, capsys):
 def test_collect_with_action_noise_records_the_executed_actions(tmp_path):
     cfg = ManiSkillEnvConfig(obs_mode="state", episode_length=12, sim_backend="cpu", render=False)
     clean = collect_demos(cfg, tmp_path / "clean", 2, seed=3, progress=False)
-    noisy = collect_demos(cfg, tmp_path / "noisy", 2, seed=3, progress=False, action_noise=0.2)
+    noisy = collect_demos(cfg, tmp_path / "noisy", 2, seed=3, progress=False, action_noise_std=0.2)
     ds_clean = LeRobotDataset("local/clean", root=clean.root)
     ds_noisy = LeRobotDataset("local/noisy", root=noisy.root)
     a_clean, a_noisy = _rows(ds_clean, "action"), _rows(ds_noisy, "action")
     assert np.abs(a_noisy).max() <= 1.0 and not np.allclose(a_clean, a_noisy)
     assert 0.05 < np.std(a_noisy[:, :3] - a_clean[:, :3]) < 1.0  # noise at about its std (first steps align)
     _replay(cfg, ds_noisy, seed=3)  # the recorded (noisy) actions reproduce every observation exactly
-    assert read_env_metadata(ds_noisy.meta)["action_noise"] == 0.2
-    again = collect_demos(cfg, tmp_path / "again", 2, seed=3, progress=False, action_noise=0.2)
+    assert read_env_metadata(ds_noisy.meta)["action_noise_std"] == 0.2
+    again = collect_demos(cfg, tmp_path / "again", 2, seed=3, progress=False, action_noise_std=0.2)
     np.testing.assert_array_equal(_rows(LeRobotDataset("local/again", root=again.root), "action"), a_noisy)
-    with pytest.raises(ValueError, match="action_noise"):
-        collect_demos(cfg, tmp_path / "bad", 1, progress=False, action_noise=-0.1)
+    with pytest.raises(ValueError, match="action_noise_std"):
+        collect_demos(cfg, tmp_path / "bad", 1, progress=False, action_noise_std=-0.1)
     assert not (tmp_path / "bad").exists()
 
 
@@ -242,7 +242,7 @@ def test_collect_cli_help_lists_every_option_with_its_default(capsys):
     assert "--dataset.root [str] Folder the dataset is written to" in text
     assert "--dataset.writer.vcodec str Video codec" in text and "(default: h264)" in text
     for name in ("seed", "expert", "expert_path", "only_successful", "success_criterion", "max_attempts",
-                 "action_noise", "env.obs_mode", "env.control_mode", "env.reward_mode",
+                 "action_noise_std", "env.obs_mode", "env.control_mode", "env.reward_mode",
                  "env.privileged_state", "env.camera_width", "env.episode_length", "dataset.repo_id",
                  "dataset.video", "dataset.push_to_hub", "dataset.private", "dataset.writer.crf",
                  "dataset.writer.streaming"):

@@ -24,7 +24,7 @@ def gpu_check():
 
 def test_tiny_check_writes_json_and_table(gpu_check, tmp_path):
     out = tmp_path / "check"
-    result = gpu_check.main([f"--output_dir={out}", "--tiny=true", "--device=cpu", "--threads=1"])
+    result = gpu_check.main([f"--output_dir={out}", "--tiny=true", "--device=cpu", "--torch_threads=1"])
     assert json.loads((out / "gpu_check.json").read_text()) == json.loads(json.dumps(result))
     rows = result["planning"]
     assert [(r["envs"], r["world_model"], r["H"]) for r in rows] == [
@@ -48,7 +48,8 @@ def test_options_parse_and_bad_values_are_refused_in_one_line(gpu_check, tmp_pat
     from lerobot_flowmpc.cli_config import parse_cli
 
     cfg = parse_cli(gpu_check.GpuCheckConfig, [f"--output_dir={tmp_path / 'o'}", "--tiny=true", "--reps=3"])
-    assert (cfg.output_dir, cfg.tiny, cfg.reps, cfg.device, cfg.threads) == (tmp_path / "o", True, 3, None, 0)
+    assert (cfg.output_dir, cfg.tiny, cfg.reps, cfg.device, cfg.torch_threads) == (
+        tmp_path / "o", True, 3, None, 0)
     for argv, message in [
         ([f"--output_dir={tmp_path / 'o'}", "--reps=0"],
          "error: GpuCheckConfig: reps=0: must be >= 1; fix --reps"),

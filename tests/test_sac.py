@@ -34,8 +34,8 @@ def tiny_config(out: Path, **overrides) -> SACConfig:
     """A run of a few hundred env steps with small networks (fast on 2 CPU cores)."""
     env = {"task": "PickCube-v1", "control_mode": "pd_ee_delta_pos"}
     env.update({k: overrides.pop(k) for k in ("task", "control_mode") if k in overrides})
-    kw = dict(num_envs=2, total_steps=200,
-              learning_starts=100, batch_size=32, hidden_dims=(32, 32), utd=0.5, buffer_size=10_000,
+    kw = dict(n_envs=2, total_steps=200,
+              learning_starts=100, batch_size=32, hidden_dims=(32, 32), utd_ratio=0.5, buffer_size=10_000,
               eval_freq=0, eval=SACEvalConfig(n_episodes=2), save_freq=100, output_dir=str(out),
               progress=False, device="cpu", seed=3)
     kw.update(overrides)
@@ -154,8 +154,8 @@ def test_config_rejects_bad_values():
         SACEnvConfig(sim_backend="tpu")
     with pytest.raises(ValueError, match="gamma"):
         SACConfig(gamma=1.0)
-    with pytest.raises(ValueError, match="num_envs must be >= 1, got 0"):
-        SACConfig(num_envs=0)
+    with pytest.raises(ValueError, match="n_envs must be >= 1, got 0"):
+        SACConfig(n_envs=0)
     with pytest.raises(ValueError, match="log_std_min"):
         SACConfig(log_std_min=3.0)
 
@@ -348,7 +348,7 @@ def test_cli_help_lists_every_option_with_its_default(capsys):
             "(default: PickCube-v1)") in text
     assert "--env.reward_mode str" in text and "(default: normalized_dense)" in text
     assert "--gamma float Discount factor" in text and "(default: 0.8)" in text
-    for name in ("num_envs", "output_dir", "resume", "hidden_dims", "eval.n_episodes", "eval_freq", "seed"):
+    for name in ("n_envs", "output_dir", "resume", "hidden_dims", "eval.n_episodes", "eval_freq", "seed"):
         assert f"--{name} " in text
 
 
@@ -356,17 +356,17 @@ def test_cli_config_path_gives_the_same_config_as_flags(tmp_path: Path):
     from lerobot_flowmpc.cli_config import parse_cli
 
     flags = ["--env.task=PickSingleYCB-v1", "--env.control_mode=pd_ee_delta_pose", "--hidden_dims=[64,32]",
-             "--obs_norm=false", "--utd=2", "--resume=true", f"--output_dir={tmp_path}"]
+             "--obs_norm=false", "--utd_ratio=2", "--resume=true", f"--output_dir={tmp_path}"]
     from_flags = parse_cli(SACConfig, flags)
     assert from_flags.env == SACEnvConfig(task="PickSingleYCB-v1", control_mode="pd_ee_delta_pose")
-    assert from_flags.hidden_dims == (64, 32) and from_flags.obs_norm is False and from_flags.utd == 2.0
+    assert from_flags.hidden_dims == (64, 32) and from_flags.obs_norm is False and from_flags.utd_ratio == 2.0
     path = tmp_path / "sac.json"
     path.write_text(json.dumps({"env": {"task": "PickSingleYCB-v1", "control_mode": "pd_ee_delta_pose"},
-                                "hidden_dims": [64, 32], "obs_norm": False, "utd": 2, "resume": True,
+                                "hidden_dims": [64, 32], "obs_norm": False, "utd_ratio": 2, "resume": True,
                                 "output_dir": str(tmp_path)}))
     assert parse_cli(SACConfig, [f"--config_path={path}"]) == from_flags
     # flags beside the file override it
-    assert parse_cli(SACConfig, [f"--config_path={path}", "--utd=0.5"]).utd == 0.5
+    assert parse_cli(SACConfig, [f"--config_path={path}", "--utd_ratio=0.5"]).utd_ratio == 0.5
 
 
 def test_config_json_reads_checkpoints_with_flat_env_keys():
@@ -383,8 +383,10 @@ def test_config_json_reads_checkpoints_with_flat_env_keys():
 def test_config_json_reads_checkpoints_with_the_earlier_evaluation_and_checkpoint_names():
     from lerobot_flowmpc.experts.sac.config import config_from_json, config_to_json
 
-    cfg = config_from_json({"eval_every": 700, "eval_episodes": 3, "eval_seed": 5, "checkpoint_every": 900})
+    cfg = config_from_json({"eval_every": 700, "eval_episodes": 3, "eval_seed": 5, "checkpoint_every": 900,
+                            "num_envs": 4, "utd": 0.25})
     assert (cfg.eval_freq, cfg.eval, cfg.save_freq) == (700, SACEvalConfig(n_episodes=3, seed=5), 900)
+    assert (cfg.n_envs, cfg.utd_ratio) == (4, 0.25)
     assert config_from_json(config_to_json(cfg)) == cfg
     assert config_to_json(cfg)["eval"] == {"n_episodes": 3, "batch_size": 2, "seed": 5}
 

@@ -53,7 +53,7 @@ class CollectConfig:
     # Rollout cap; null: 3 x n_episodes with only_successful, else n_episodes.
     max_attempts: int | None = None
     # Std of Gaussian noise on the executed and recorded expert actions (DART-style coverage); 0: clean.
-    action_noise: float = 0.0
+    action_noise_std: float = 0.0
 
     def validate(self) -> None:
         """Raise ValueError naming the flag of the first bad value."""
@@ -129,7 +129,7 @@ def collect_main(argv: Sequence[str] | None = None) -> int:
             max_attempts=cfg.max_attempts,
             use_videos=cfg.dataset.video,
             writer=cfg.dataset.writer,
-            action_noise=cfg.action_noise,
+            action_noise_std=cfg.action_noise_std,
         )
     except (ValueError, FileExistsError, RuntimeError) as err:
         raise SystemExit(f"error: {err}") from None

@@ -12,7 +12,7 @@ An episode is buffered in memory until it is known to be kept, then written with
 NaN/inf in an observation, an expert action (checked before the env executes it) or a reward stops the
 collection, naming the episode's index and seed; nothing is written then.
 
-``action_noise`` > 0 executes the expert's action plus Gaussian noise of that std (clipped to the action
+``action_noise_std`` > 0 executes the expert's action plus Gaussian noise of that std (clipped to the action
 bounds; noise injection as in DART) and records the executed action. A deterministic expert otherwise
 never shows two actions in one state, so a world model trained on its data cannot learn what actions do.
 The noise of episode i is drawn from a generator seeded with the episode's seed.
@@ -114,7 +114,7 @@ def rollout_episode(
     store_env_state: bool,
     cameras: tuple[str, ...],
     task: str,
-    action_noise: float = 0.0,
+    action_noise_std: float = 0.0,
 ) -> tuple[list[dict[str, Any]], bool, bool]:
     """One episode -> (frames ready for add_frame, success_at_end, success_once).
 
@@ -130,8 +130,8 @@ def rollout_episode(
     done = False
     while not done:
         action = np.asarray(expert.act(obs["environment_state"][None]), dtype=np.float32)[0]  # (A,)
-        if action_noise > 0:
-            noise = rng.normal(0.0, action_noise, action.shape)
+        if action_noise_std > 0:
+            noise = rng.normal(0.0, action_noise_std, action.shape)
             action = np.clip(action + noise, low, high).astype(np.float32)
         step: dict[str, Any] = {"observation.state": obs["agent_pos"], "action": action}
         if store_env_state:
@@ -170,7 +170,7 @@ def collect_demos(
     use_videos: bool = True,
     progress: bool = True,
     writer: WriterOptions | None = None,
-    action_noise: float = 0.0,
+    action_noise_std: float = 0.0,
 ) -> CollectResult:
     """Record `num_episodes` expert episodes of `env_cfg` into a new LeRobotDataset at `root`
     (which must not exist).
@@ -178,11 +178,11 @@ def collect_demos(
     keep_only_successful: discard failed episodes and go on until `num_episodes` are kept (at most
     `max_attempts` rollouts, default 3 * num_episodes); success is judged `at_end` (success_at_end) or
     `once` (success at any step). `writer`: codec / quality / thread options of LeRobot's writer
-    (default `WriterOptions()`: h264, streamed). `action_noise`: std of Gaussian noise added to the
+    (default `WriterOptions()`: h264, streamed). `action_noise_std`: std of Gaussian noise added to the
     executed (and recorded) expert actions, in action units (bounds [-1, 1]); 0 records the clean expert.
     """
-    if not 0.0 <= action_noise <= 1.0:
-        raise ValueError(f"action_noise must be in [0, 1] (std in action units), got {action_noise}.")
+    if not 0.0 <= action_noise_std <= 1.0:
+        raise ValueError(f"action_noise_std must be in [0, 1] (std in action units), got {action_noise_std}.")
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes!r}: pass --n_episodes=N with N >= 1.")
     if success_criterion not in SUCCESS_CRITERIA:
@@ -231,7 +231,7 @@ def collect_demos(
                             env_cfg.privileged_state,
                             env_cfg.cameras,
                             env_cfg.task_description,
-                            action_noise,
+                            action_noise_std,
                         )
                     except NonFiniteEpisodeError as err:
                         raise RuntimeError(
@@ -265,7 +265,7 @@ def collect_demos(
                     keep_only_successful=keep_only_successful,
                     success_criterion=success_criterion,
                     attempts=attempts,
-                    action_noise=action_noise,
+                    action_noise_std=action_noise_std,
                 ),
             )
     finally:

@@ -51,8 +51,8 @@ PLANNER_FLAGS = (
 # core); its size-dependent flags come from _sac_cmd. CPU SAC runs are not reproducible here (the same command
 # gave other losses after 5k steps) and learn PickCube after 55k-130k env steps, hence sac_steps = 150k.
 SAC_RECIPE = (
-    "--env.control_mode=pd_ee_delta_pos", "--num_envs=2", "--hidden_dims=[256,256]",
-    "--batch_size=128", "--utd=1.0", "--buffer_size=500000", "--eval.n_episodes=10", "--eval.batch_size=2",
+    "--env.control_mode=pd_ee_delta_pos", "--n_envs=2", "--hidden_dims=[256,256]", "--batch_size=128",
+    "--utd_ratio=1.0", "--buffer_size=500000", "--eval.n_episodes=10", "--eval.batch_size=2",
 )
 # Seeds: demonstrations seed .. seed + episodes - 1, online collection 10000+, online evaluation 300000+,
 # the reported evaluation 100000+.

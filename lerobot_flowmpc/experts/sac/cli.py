@@ -5,13 +5,13 @@ reads them from a JSON or YAML file, flags beside it override it. CPU recipe use
 itself after 29 minutes; run it again with ``--resume=true`` to continue)::
 
     flowmpc-train-sac --env.task=PickCube-v1 --env.control_mode=pd_ee_delta_pos \\
-        --num_envs=2 --total_steps=500000 --time_limit_s=1740 --hidden_dims=[256,256] --batch_size=128 \\
-        --utd=1.0 --learning_starts=2000 --buffer_size=500000 --eval_freq=5000 --eval.n_episodes=10 \\
+        --n_envs=2 --total_steps=500000 --time_limit_s=1740 --hidden_dims=[256,256] --batch_size=128 \\
+        --utd_ratio=1.0 --learning_starts=2000 --buffer_size=500000 --eval_freq=5000 --eval.n_episodes=10 \\
         --save_freq=5000 --seed=0 --output_dir=outputs/sac_pickcube
 
 (evaluate with benchmarks/bench_sac_expert.py). GPU sim (many envs in one physx_cuda process)::
 
-    flowmpc-train-sac --env.sim_backend=gpu --num_envs=32 --device=cuda ...
+    flowmpc-train-sac --env.sim_backend=gpu --n_envs=32 --device=cuda ...
 """
 
 from __future__ import annotations

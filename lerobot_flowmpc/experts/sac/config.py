@@ -21,7 +21,8 @@ IDENTITY_FIELDS = (
 _FLAT_ENV_KEYS = {"env_id": "task", "control_mode": "control_mode", "reward_mode": "reward_mode",
                   "sim_backend": "sim_backend"}
 # Keys of checkpoints written before the options took the names of the other CLIs -> their field now.
-_RENAMED_KEYS = {"eval_every": "eval_freq", "checkpoint_every": "save_freq"}
+_RENAMED_KEYS = {"eval_every": "eval_freq", "checkpoint_every": "save_freq", "num_envs": "n_envs",
+                 "utd": "utd_ratio"}
 _FLAT_EVAL_KEYS = {"eval_episodes": "n_episodes", "eval_seed": "seed"}
 
 
@@ -68,7 +69,7 @@ class SACConfig:
     # The env trained in (`--env.task`, `--env.control_mode`, `--env.reward_mode`, `--env.sim_backend`).
     env: SACEnvConfig = field(default_factory=SACEnvConfig)
     # Number of parallel training envs.
-    num_envs: int = 1
+    n_envs: int = 1
     # Total environment steps (summed over envs) to train for.
     total_steps: int = 100_000
     # Wall-clock budget in seconds for this invocation (0: none); training stops early, then evaluates/saves.
@@ -90,7 +91,7 @@ class SACConfig:
     # Env steps collected with uniform random actions before learning starts.
     learning_starts: int = 4_000
     # Gradient updates per environment step (update-to-data ratio).
-    utd: float = 0.5
+    utd_ratio: float = 0.5
     # Discount factor (ManiSkill's baseline uses 0.8 for its 50-step tasks).
     gamma: float = 0.8
     # Target network EMA rate: theta_target <- tau * theta + (1 - tau) * theta_target.
@@ -135,7 +136,7 @@ class SACConfig:
     def __post_init__(self) -> None:
         self.hidden_dims = tuple(int(h) for h in self.hidden_dims)
         positive = {
-            "num_envs": self.num_envs, "total_steps": self.total_steps, "buffer_size": self.buffer_size,
+            "n_envs": self.n_envs, "total_steps": self.total_steps, "buffer_size": self.buffer_size,
             "batch_size": self.batch_size, "target_update_every": self.target_update_every,
             "actor_update_every": self.actor_update_every, "num_q": self.num_q,
             "torch_threads": self.torch_threads,
@@ -150,8 +151,8 @@ class SACConfig:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
         if not 0.0 < self.tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {self.tau}")
-        if self.utd <= 0:
-            raise ValueError(f"utd must be > 0, got {self.utd}")
+        if self.utd_ratio <= 0:
+            raise ValueError(f"utd_ratio must be > 0, got {self.utd_ratio}")
         if self.init_alpha <= 0:
             raise ValueError(f"init_alpha must be > 0, got {self.init_alpha}")
         if not self.hidden_dims or min(self.hidden_dims) < 1:

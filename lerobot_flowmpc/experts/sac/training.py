@@ -128,7 +128,7 @@ def _setup(cfg: SACConfig, resumed: tuple[Path, dict[str, Any]] | None) -> _Run:
     if resumed is not None:  # fresh env seeds, not a replay of the first episodes
         env_seed = cfg.seed + int(resumed[1]["counters"]["env_steps"])
     e = cfg.env
-    envs = StateVecEnv(e.task, e.control_mode, e.reward_mode, e.sim_backend, cfg.num_envs, env_seed)
+    envs = StateVecEnv(e.task, e.control_mode, e.reward_mode, e.sim_backend, cfg.n_envs, env_seed)
     eval_envs = StateVecEnv(e.task, e.control_mode, e.reward_mode, e.sim_backend,
                             min(cfg.eval.batch_size, cfg.eval.n_episodes), cfg.seed + 1)
     env_info = {"env_id": e.task, "control_mode": e.control_mode, "obs_mode": "state",
@@ -172,7 +172,7 @@ def _collect(run: _Run, obs: torch.Tensor, step: int, stats: _EpisodeStats) -> t
     store the transitions and return the next observations (N, D)."""
     cfg, envs, device = run.cfg, run.envs, run.device
     if step < cfg.learning_starts:
-        u = torch.rand((cfg.num_envs, envs.action_dim), generator=run.gen, device=device)
+        u = torch.rand((cfg.n_envs, envs.action_dim), generator=run.gen, device=device)
         low = torch.as_tensor(envs.action_low, device=device)
         high = torch.as_tensor(envs.action_high, device=device)
         action = low + u * (high - low)  # uniform over the action box, (N, A)
@@ -239,7 +239,7 @@ def train(cfg: SACConfig) -> dict[str, Any]:
     step = int(resumed[1]["counters"]["env_steps"]) if resumed is not None else 0
     last_eval: dict[str, Any] = {}
     obs = run.envs.reset()
-    stats = _EpisodeStats(cfg.num_envs)
+    stats = _EpisodeStats(cfg.n_envs)
     update_credit, info = 0.0, {}
     bar = tqdm(total=cfg.total_steps, initial=step, desc="sac", disable=not cfg.progress, mininterval=2.0)
     t_last = t_start = time.perf_counter()
@@ -251,15 +251,15 @@ def train(cfg: SACConfig) -> dict[str, Any]:
                 bar.write(f"[sac] time limit {cfg.time_limit_s:.0f}s reached at step {step}")
                 break
             obs = _collect(run, obs, step, stats)
-            step += cfg.num_envs
-            bar.update(cfg.num_envs)
+            step += cfg.n_envs
+            bar.update(cfg.n_envs)
             if step >= cfg.learning_starts and run.buffer.size >= cfg.batch_size:
-                update_credit, info = _learn(run, update_credit + cfg.utd * cfg.num_envs, info)
+                update_credit, info = _learn(run, update_credit + cfg.utd_ratio * cfg.n_envs, info)
 
             now = time.perf_counter()
             run.counters["train_seconds"] += now - t_last
             t_last = now
-            if stats.recent and step % (10 * cfg.num_envs) == 0:
+            if stats.recent and step % (10 * cfg.n_envs) == 0:
                 bar.set_postfix(train_succ=f"{stats.success_rate():.2f}", ret=f"{stats.mean_return():.1f}",
                                 alpha=f"{info.get('alpha', float('nan')):.3f}",
                                 eval_succ=f"{last_eval.get('success_once', float('nan')):.2f}", refresh=False)
