@@ -258,13 +258,13 @@ def _cell(r: dict) -> str:
 
 def table(rows: list[dict]) -> str:
     """Markdown table of the benchmark rows."""
-    lines = ["| policy | episodes | anytime success [95% CI] | end success [95% CI] | train wall / CPU | "
+    lines = ["| policy | episodes | end success [95% CI] | anytime success [95% CI] | train wall / CPU | "
              "eval wall / CPU |",
              "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
         train = ("reused checkpoint" if r["train_s"] is None
                  else f"{r['train_s'] / 60:.1f} min / {r['train_cpu_s'] / 60:.1f} CPU-min")
-        lines.append(f"| {r['label']} | {r['n_episodes']} | {_cell(r['anytime'])} | {_cell(r['end'])} | "
+        lines.append(f"| {r['label']} | {r['n_episodes']} | {_cell(r['end'])} | {_cell(r['anytime'])} | "
                      f"{train} | {r['eval_s'] / 60:.1f} min / {r['eval_cpu_s'] / 60:.1f} CPU-min |")
     return "\n".join(lines)
 

@@ -162,11 +162,13 @@ def test_collect_command_records_privileged_state(tmp_path):
 
 def test_table_rows():
     ci = {"successes": 41, "n": 100, "ci_low": 0.3187, "ci_high": 0.5080, "rate": 0.41}
-    rows = [{"label": "FM", "n_episodes": 100, "anytime": ci, "end": ci, "train_s": None, "train_cpu_s": None,
-             "eval_s": 120.0, "eval_cpu_s": 60.0},
+    anytime = {"successes": 47, "n": 100, "ci_low": 0.3752, "ci_high": 0.5667, "rate": 0.47}
+    rows = [{"label": "FM", "n_episodes": 100, "anytime": anytime, "end": ci, "train_s": None,
+             "train_cpu_s": None, "eval_s": 120.0, "eval_cpu_s": 60.0},
             {"label": "diffusion", "n_episodes": 100, "anytime": ci, "end": ci, "train_s": 900.0,
              "train_cpu_s": 600.0, "eval_s": 600.0, "eval_cpu_s": 300.0}]
     lines = bench.table(rows).splitlines()
-    assert lines[2] == ("| FM | 100 | 41/100 [0.32, 0.51] | 41/100 [0.32, 0.51] | reused checkpoint | "
+    assert lines[0].startswith("| policy | episodes | end success [95% CI] | anytime success [95% CI] |")
+    assert lines[2] == ("| FM | 100 | 41/100 [0.32, 0.51] | 47/100 [0.38, 0.57] | reused checkpoint | "
                         "2.0 min / 1.0 CPU-min |")
     assert lines[3].endswith("| 15.0 min / 10.0 CPU-min | 10.0 min / 5.0 CPU-min |")
