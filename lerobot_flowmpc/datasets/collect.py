@@ -30,9 +30,10 @@ import numpy as np
 from tqdm import tqdm
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_flowmpc.datasets.env_metadata import env_metadata, write_env_metadata
-from lerobot_flowmpc.datasets.features import DONE, REWARD, SUCCESS
+from lerobot_flowmpc.datasets.features import REWARD, lerobot_frame
 from lerobot_flowmpc.datasets.writer_options import WriterOptions
 from lerobot_flowmpc.datasets.writing import abandon_dataset, atomic_output_dir, create_dataset
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
@@ -133,24 +134,18 @@ def rollout_episode(
         if action_noise_std > 0:
             noise = rng.normal(0.0, action_noise_std, action.shape)
             action = np.clip(action + noise, low, high).astype(np.float32)
-        step: dict[str, Any] = {"observation.state": obs["agent_pos"], "action": action}
+        step: dict[str, Any] = {OBS_STATE: obs["agent_pos"], ACTION: action}
         if store_env_state:
-            step["observation.environment_state"] = obs["environment_state"]
+            step[OBS_ENV_STATE] = obs["environment_state"]
         _check_finite(step, len(frames))
         next_obs, reward, terminated, truncated, info = env.step(action)
         done = bool(terminated or truncated)
         success = bool(info["is_success"])
         success_once |= success
-        frame: dict[str, Any] = {"task": task, "observation.state": obs["agent_pos"].copy()}
-        for cam in cameras:
-            frame[f"observation.images.{cam}"] = obs["pixels"][cam].copy()
-        if store_env_state:
-            frame["observation.environment_state"] = obs["environment_state"].copy()
-        frame["action"] = action
-        frame[REWARD] = np.array([reward], dtype=np.float32)
+        env_state = obs["environment_state"].copy() if store_env_state else None
+        images = {cam: obs["pixels"][cam].copy() for cam in cameras}  # {cam: (H, W, 3) uint8}
+        frame = lerobot_frame(task, obs["agent_pos"].copy(), images, env_state, action, reward, done, success)
         _check_finite({REWARD: frame[REWARD]}, len(frames))
-        frame[DONE] = np.array([done])
-        frame[SUCCESS] = np.array([success])
         frames.append(frame)
         obs = next_obs
     return frames, success, success_once

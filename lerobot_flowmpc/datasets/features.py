@@ -1,9 +1,12 @@
-"""The LeRobotDataset feature spec of a ManiSkill env configuration (`lerobot_features`). The per-frame
-reward / done / success feature names are LeRobot's own constants, re-exported here."""
+"""The LeRobotDataset feature spec of a ManiSkill env configuration (`lerobot_features`) and one frame in that
+layout (`lerobot_frame`). The per-frame reward / done / success feature names are LeRobot's own constants,
+re-exported here."""
 
 from __future__ import annotations
 
 from typing import Any
+
+import numpy as np
 
 from lerobot.utils.constants import ACTION, DONE, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE, REWARD, SUCCESS
 
@@ -28,4 +31,21 @@ def lerobot_features(env_cfg: Any, use_videos: bool = True) -> dict[str, dict]:
     return features
 
 
-__all__ = ["DONE", "REWARD", "SUCCESS", "lerobot_features"]
+def lerobot_frame(task: str, state: Any, images: dict[str, Any], env_state: Any | None, action: Any,
+                  reward: Any, done: Any, success: Any) -> dict[str, Any]:
+    """One frame of a `lerobot_features` dataset, for `add_frame`: observation t (proprioceptive state (S,),
+    camera images {cam: (H, W, 3) uint8}, privileged state (D,) or None), action t (A,) and its outcome
+    (reward, done, success, each stored as shape (1,))."""
+    frame: dict[str, Any] = {"task": task, OBS_STATE: state}
+    for cam, image in images.items():
+        frame[f"{OBS_IMAGES}.{cam}"] = image
+    if env_state is not None:
+        frame[OBS_ENV_STATE] = env_state
+    frame[ACTION] = action
+    frame[REWARD] = np.asarray(reward, dtype=np.float32).reshape(1)
+    frame[DONE] = np.asarray(done, dtype=bool).reshape(1)
+    frame[SUCCESS] = np.asarray(success, dtype=bool).reshape(1)
+    return frame
+
+
+__all__ = ["DONE", "REWARD", "SUCCESS", "lerobot_features", "lerobot_frame"]

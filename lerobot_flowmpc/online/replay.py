@@ -20,12 +20,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from lerobot.utils.constants import ACTION, OBS_PREFIX, REWARD
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_PREFIX, REWARD
 
 from lerobot_flowmpc.atomic import atomic_file
 from lerobot_flowmpc.policies.flowmpc.latent_cache import FM_LATENT
 
-IMAGE_PREFIX = "observation.images."
+IMAGE_PREFIX = f"{OBS_IMAGES}."  # the camera keys' common prefix (LeRobot's OBS_IMAGES)
 
 
 def image_floats(images: torch.Tensor) -> torch.Tensor:
