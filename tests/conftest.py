@@ -209,6 +209,12 @@ def save_fm_checkpoint(
 
 
 # ------------------------------------------------------------------------------------------------ fixtures
+def assert_nothing_left(parent: Path, name: str) -> None:
+    """Neither ``parent/name`` nor a temporary folder of an atomic write to it is there."""
+    assert not (parent / name).exists()
+    assert [p.name for p in parent.iterdir() if p.name.startswith(f".{name}.tmp")] == []
+
+
 def _cached(tmp_path_factory, name: str, build):
     cache: dict[str, Any] = {}
 

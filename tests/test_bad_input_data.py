@@ -17,6 +17,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from conftest import assert_nothing_left
 
 from lerobot_flowmpc.datasets.cli import collect_main, convert_main
 from lerobot_flowmpc.datasets.convert import ConversionError, convert_maniskill
@@ -53,11 +54,6 @@ def _copy(src: Path, dst_dir: Path) -> Path:
     return dst_dir / src.name
 
 
-def _nothing_left(parent: Path, name: str) -> None:
-    assert not (parent / name).exists()
-    assert [p.name for p in parent.iterdir() if p.name.startswith(f".{name}.tmp")] == []
-
-
 def _cli_error(main, argv: list[str]) -> str:
     """The one line a dataset script exits with."""
     with pytest.raises(SystemExit) as err:
@@ -82,7 +78,7 @@ def test_convert_overwritten_bytes_stop_naming_file_and_episode(traj_file, tmp_p
         "(data overwritten?): re-record it, or remove traj_1 from the episodes of traj.json to convert the "
         "others."
     )
-    _nothing_left(tmp_path, "ds")
+    assert_nothing_left(tmp_path, "ds")
 
 
 @pytest.mark.parametrize(
@@ -115,7 +111,7 @@ def test_convert_bad_values_stop_before_writing(
         f"{h5}: {message}; the file is corrupt (data overwritten?): re-record it, or remove {episode} from "
         "the episodes of traj.json to convert the others."
     )
-    _nothing_left(tmp_path, "ds")
+    assert_nothing_left(tmp_path, "ds")
 
 
 @pytest.mark.parametrize("n", [0, -1])
@@ -129,7 +125,7 @@ def test_convert_max_episodes_must_be_positive(traj_file, tmp_path, n):
         f"max_episodes must be >= 1, got {n}: pass a positive --n_episodes, or leave it out to convert every "
         "episode."
     )
-    _nothing_left(tmp_path, "ds")
+    assert_nothing_left(tmp_path, "ds")
 
 
 def test_convert_writing_no_episode_stops_with_the_fix(traj_file, tmp_path):
@@ -139,7 +135,7 @@ def test_convert_writing_no_episode_stops_with_the_fix(traj_file, tmp_path):
         f"error: No episode of {traj_file} to convert: none of its 3 episodes is successful at the end "
         "(only_successful=True); drop --only_successful, or record more or better demos."
     )
-    _nothing_left(tmp_path, "ds")
+    assert_nothing_left(tmp_path, "ds")
     h5 = _copy(traj_file, tmp_path / "empty")
     json_path = h5.with_suffix(".json")
     meta = json.loads(json_path.read_text())
@@ -150,7 +146,7 @@ def test_convert_writing_no_episode_stops_with_the_fix(traj_file, tmp_path):
         f"No episode to convert: {json_path} lists none; pass a trajectory recorded with at least one "
         "episode."
     )
-    _nothing_left(tmp_path, "ds")
+    assert_nothing_left(tmp_path, "ds")
 
 
 # ------------------------------------------------------------------------------------------------ collect
@@ -184,7 +180,7 @@ def test_collect_non_finite_episode_stops_naming_index_and_seed(tmp_path, monkey
         "was written: the expert or the simulation diverged, check the expert (--expert_path) and the env "
         "settings, or start from another --seed."
     )
-    _nothing_left(tmp_path, "ds")
+    assert_nothing_left(tmp_path, "ds")
 
 
 def test_collect_no_episode_to_write_is_one_line(tmp_path):

@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from conftest import assert_nothing_left
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -84,11 +85,6 @@ def _frames_by_episode(ds: LeRobotDataset) -> dict[int, list[int]]:
 
 def _col(ds: LeRobotDataset, key: str, rows: list[int]) -> np.ndarray:
     return np.stack([np.asarray(ds.hf_dataset[i][key]) for i in rows])
-
-
-def _nothing_left(parent: Path, name: str) -> None:
-    assert not (parent / name).exists()
-    assert [p.name for p in parent.iterdir() if p.name.startswith(f".{name}.tmp")] == []
 
 
 def _check_common(ds: LeRobotDataset, f: h5py.File, meta: dict, derive_reward: bool) -> list[str]:
@@ -287,7 +283,7 @@ def test_convert_cli_bad_value_is_one_line(traj_files, tmp_path, args, message):
         convert_main([f"--traj_path={traj_files['state']}", f"--dataset.root={tmp_path / 'ds'}", *args])
     code = err.value.code
     assert isinstance(code, str) and code.startswith("error: ") and message in code and "\n" not in code
-    _nothing_left(tmp_path, "ds")
+    assert_nothing_left(tmp_path, "ds")
     with pytest.raises(SystemExit, match="^error: --traj_path is required"):
         convert_main([f"--dataset.root={tmp_path / 'ds'}"])
 
@@ -306,7 +302,7 @@ def test_bad_inputs_give_errors_and_leave_nothing(traj_files, tmp_path):
     def fails(h5: Path, match: str, exc: type[Exception] = ConversionError, **kw) -> None:
         with pytest.raises(exc, match=match):
             convert_maniskill(h5, out / "ds", progress=False, **kw)
-        _nothing_left(out, "ds")
+        assert_nothing_left(out, "ds")
 
     # missing obs groups
     h5 = _copy_traj(traj_files["rgb_state"], tmp_path / "a")
@@ -360,7 +356,7 @@ def test_failure_mid_write_leaves_nothing(traj_files, tmp_path, monkeypatch):
     with pytest.raises(ConversionError, match="disk went away"):
         convert_maniskill(traj_files["state"], tmp_path / "ds", progress=False)
     assert calls["n"] == 3
-    _nothing_left(tmp_path, "ds")
+    assert_nothing_left(tmp_path, "ds")
 
 
 def test_cli_converts_quietly(traj_files, tmp_path, capfd):
