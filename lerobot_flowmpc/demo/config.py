@@ -230,6 +230,8 @@ class DemoConfig:
     rerank: bool = True
     # Do not echo the training commands' output (logs/ keeps it).
     quiet: bool = False
+    # Policies evaluated at once, one flowmpc-eval process each (0: one per CPU core; 1: in-process, in turn).
+    eval_jobs: int = 0
 
     @reports_errors
     def __post_init__(self) -> None:
@@ -242,6 +244,8 @@ class DemoConfig:
             raise ValueError("--expert_path is only used with --expert=sac: add --expert=sac or drop it")
         if self.horizon < 1:
             raise ValueError(f"horizon={self.horizon}: must be >= 1; fix --horizon")
+        if self.eval_jobs < 0:
+            raise ValueError(f"eval_jobs={self.eval_jobs}: must be >= 0; fix --eval_jobs")
 
 
 __all__ = ["BENCH", "BENCH_RGB", "FULL", "TOY", "BenchSize", "DemoConfig", "DemoSize", "FullSize",

@@ -91,6 +91,54 @@ def _run(cmd: list[str], log_path: Path, quiet: bool) -> None:
         raise SystemExit(f"stage failed (exit {proc.returncode}): {' '.join(cmd[1:4])} ... see {log_path}")
 
 
+def _run_parallel(jobs: list[tuple[list[str], Path]], workers: int) -> None:
+    """Run the ``(command, log file)`` jobs, at most ``workers`` at once (one torch thread each, as ``_run``);
+    on a failure the others are stopped and its log's tail is printed."""
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
+           "FLOWMPC_COLUMN_CACHE": os.environ.get("FLOWMPC_COLUMN_CACHE", "1")}
+    pending, running = list(jobs), []
+    try:
+        while pending or running:
+            while pending and len(running) < workers:
+                cmd, log_path = pending.pop(0)
+                print("$ " + " ".join(cmd[1:] if cmd[0] == sys.executable else cmd), flush=True)
+                log = open(log_path, "w")  # noqa: SIM115 - closed when the process ends
+                running.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log,
+                                log_path))
+            time.sleep(0.5)
+            for job in [j for j in running if j[0].poll() is not None]:
+                proc, log, log_path = job
+                log.close()
+                running.remove(job)
+                if proc.returncode != 0:
+                    sys.stdout.write("".join(log_path.read_text().splitlines(keepends=True)[-30:]))
+                    raise SystemExit(f"stage failed (exit {proc.returncode}): {' '.join(proc.args[1:4])} ... "
+                                     f"see {log_path}")
+    finally:
+        for proc, log, _ in running:
+            proc.kill()
+            proc.wait()
+            log.close()
+
+
+def _evaluate_in_processes(groups: list[tuple[list, int]], env_args: list[str], batch: int, parts: Path,
+                           logs: Path, workers: int) -> dict[str, dict]:
+    """``flowmpc-eval`` once per variant (groups: variants and their episode count, seeds ``EVAL_SEED``+),
+    ``workers`` at a time; returns ``{label: result}`` in the variants' order, as ``evaluate_variants``."""
+    jobs, outs = [], []
+    for variants, n_episodes in groups:
+        for variant in variants:
+            out = parts / f"{len(outs):02d}"
+            overrides = [f"--policy.{o.removeprefix('--')}" for o in variant.overrides]
+            jobs.append(([sys.executable, "-m", "lerobot_flowmpc.eval.cli", *env_args,
+                          f"--policy.path={variant.path}", f"--label={variant.label}", *overrides,
+                          f"--n_episodes={n_episodes}", f"--batch_size={batch}", f"--seed={EVAL_SEED}",
+                          f"--output_dir={out}"], logs / f"eval_{len(outs):02d}.log"))
+            outs.append((variant.label, out))
+    _run_parallel(jobs, workers)
+    return {label: json.loads((out / "results.json").read_text())["results"][label] for label, out in outs}
+
+
 def _train_cmd(args: list[str], steps: int, batch: int, workers: int, seed: int, out: Path) -> list[str]:
     """``lerobot-train`` with the stage's own ``args`` and the flags every training stage shares."""
     return [sys.executable, "-m", "lerobot.scripts.lerobot_train", *args, f"--steps={steps}",
@@ -128,6 +176,7 @@ def run_demo(
     world_model: str = "state",
     horizon: int = 1,
     task: str = "PickCube-v1",
+    eval_jobs: int = 0,
 ) -> dict:
     """Run all stages into ``output_dir`` (must be new); returns the evaluation results.
 
@@ -137,7 +186,9 @@ def run_demo(
     ``ablations`` adds, on the first ``size.ablation_episodes`` of the same seeds: ``mppi`` (no FM proposals,
     no constraint), the offline checkpoint (no online data) and the online one without the trust region
     and gate (no constraint). ``expert="sac"`` collects the demonstrations with the SAC checkpoint at
-    ``expert_path``, or trains one first (``SAC_RECIPE``, ``size.sac_steps`` env steps) into ``sac/``."""
+    ``expert_path``, or trains one first (``SAC_RECIPE``, ``size.sac_steps`` env steps) into ``sac/``.
+    ``eval_jobs``: policies evaluated at once, each in its own ``flowmpc-eval`` process (0: one per CPU core;
+    1: one after the other in this process)."""
     import lerobot_flowmpc  # noqa: F401
     from lerobot_flowmpc.datasets.collect import collect_demos
     from lerobot_flowmpc.datasets.writing import quiet_writer_logs
@@ -250,12 +301,20 @@ def run_demo(
             evaluate.Variant("no online data", offline),
             evaluate.Variant("no constraint", online, unconstrained),
         ]
-    env_cfg = evaluate.parse_env_config([*_env_args(task, obs_mode, size), *cam])
-    results = evaluate.evaluate_variants(variants, env_cfg, size.eval_episodes, size.eval_batch, EVAL_SEED)
-    if ablation_variants:
-        n_abl = min(size.ablation_episodes, size.eval_episodes)
-        results.update(evaluate.evaluate_variants(ablation_variants, env_cfg, n_abl, size.eval_batch,
-                                                  EVAL_SEED))
+    env_args = [*_env_args(task, obs_mode, size), *cam]
+    env_cfg = evaluate.parse_env_config(env_args)
+    n_abl = min(size.ablation_episodes, size.eval_episodes)
+    workers = eval_jobs or os.cpu_count() or 1
+    if workers > 1:
+        groups = [(variants, size.eval_episodes), (ablation_variants, n_abl)]
+        results = _evaluate_in_processes(groups, env_args, size.eval_batch, output_dir / "eval_parts", logs,
+                                         workers)
+    else:
+        results = evaluate.evaluate_variants(variants, env_cfg, size.eval_episodes, size.eval_batch,
+                                             EVAL_SEED)
+        if ablation_variants:
+            results.update(evaluate.evaluate_variants(ablation_variants, env_cfg, n_abl, size.eval_batch,
+                                                      EVAL_SEED))
     meta = {"env": evaluate.config_metadata(env_cfg), "n_episodes": size.eval_episodes,
             "seeds": [EVAL_SEED, EVAL_SEED + size.eval_episodes - 1], "confidence": 0.95,
             "interval": "wilson"}
@@ -269,10 +328,10 @@ def run_demo(
     total = time.perf_counter() - t0
     summary = {"size": asdict(size), "task": task, "obs_mode": obs_mode, "seed": seed,
                "flowmpc_mode": flowmpc_mode,
-               "world_model": world_model, "horizon": horizon,
+               "world_model": world_model, "horizon": horizon, "eval_jobs": eval_jobs,
                "expert": expert, "expert_path": None if expert_path is None else str(expert_path),
                "stage_seconds": stage_s,
-               "stagecpu_seconds": stage_cpu,
+               "stage_cpu_seconds": stage_cpu,
                "total_seconds": total, "cpu_count": os.cpu_count(),
                "results": {k: {m: v[m] for m in ("anytime", "end", "n_episodes")}
                            for k, v in out["results"].items()}}
