@@ -18,7 +18,7 @@ import torch
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.compat import reports_errors
 from lerobot_flowmpc.eval.metrics import wilson_interval
-from lerobot_flowmpc.experts.sac import SACExpert, evaluate
+from lerobot_flowmpc.experts.sac import SACExpert, evaluate_expert
 
 SIM_BACKENDS = ("cpu", "gpu")
 
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"bench_sac_expert: {e}") from None
     seeds = list(range(args.seed, args.seed + args.n_episodes))
     t0 = time.perf_counter()
-    res = evaluate(expert.act, expert.env_id, expert.control_mode, seeds, num_envs=args.n_envs,
+    res = evaluate_expert(expert.act, expert.env_id, expert.control_mode, seeds, num_envs=args.n_envs,
                    sim_backend=args.sim_backend, progress=True)
     dt = time.perf_counter() - t0
     n = len(seeds)

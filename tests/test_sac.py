@@ -188,7 +188,7 @@ def test_smoke_run_writes_checkpoint(trained_run: Path):
     assert evals and evals[-1]["env_steps"] == 200 and evals[-1]["episodes"] == 2
     # the logged evaluation is that of the saved policy: re-running it on the same seeds gives the same
     # numbers (deterministic actions, CPU physics)
-    again = sac.evaluate(SACExpert.load(trained_run).act, "PickCube-v1", "pd_ee_delta_pos",
+    again = sac.evaluate_expert(SACExpert.load(trained_run).act, "PickCube-v1", "pd_ee_delta_pos",
                          seeds=[1_000_000, 1_000_001], num_envs=2)  # as in training
     assert evals[-1]["success_once"] == float(again["success_once"].mean())
     assert evals[-1]["success_at_end"] == float(again["success_at_end"].mean())

@@ -9,7 +9,7 @@ One concern per module:
   json form; ``cli``: ``flowmpc-train-sac`` (also ``datasets_scripts/train_sac_expert.py``).
 - ``networks``: actor, critic ensemble and observation normalizer; ``agent``: `SACAgent`, one SAC update.
 - ``buffer``: the replay of transitions; ``env``: `StateVecEnv`, N ManiSkill envs in state mode.
-- ``evaluation``: `evaluate`, one deterministic episode per seed; ``checkpoint``: checkpoint folders.
+- ``evaluation``: `evaluate_expert`, one deterministic episode per seed; ``checkpoint``: checkpoint folders.
 - ``training``: `train`, the resumable training loop; ``expert``: `SACExpert`, a trained actor as expert.
 """
 
@@ -25,7 +25,7 @@ from .checkpoint import (
 )
 from .config import IDENTITY_FIELDS, SACConfig, SACEnvConfig, SACEvalConfig
 from .env import StateVecEnv, make_sac_state_env
-from .evaluation import evaluate
+from .evaluation import evaluate_expert
 from .expert import SACExpert
 from .networks import CriticEnsemble, RunningMeanStd, TanhGaussianActor
 from .training import train
@@ -46,7 +46,7 @@ __all__ = [
     "StateVecEnv",
     "TanhGaussianActor",
     "TransitionBuffer",
-    "evaluate",
+    "evaluate_expert",
     "make_sac_state_env",
     "read_checkpoint_meta",
     "save_checkpoint",

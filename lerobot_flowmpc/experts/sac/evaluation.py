@@ -11,9 +11,10 @@ from tqdm import tqdm
 from .env import StateVecEnv
 
 
-def evaluate(policy: Callable[[np.ndarray], np.ndarray], env_id: str, control_mode: str, seeds: list[int],
-             num_envs: int = 1, sim_backend: str = "cpu", reward_mode: str = "normalized_dense",
-             progress: bool = False, envs: StateVecEnv | None = None) -> dict[str, np.ndarray]:
+def evaluate_expert(policy: Callable[[np.ndarray], np.ndarray], env_id: str, control_mode: str,
+                    seeds: list[int], num_envs: int = 1, sim_backend: str = "cpu",
+                    reward_mode: str = "normalized_dense", progress: bool = False,
+                    envs: StateVecEnv | None = None) -> dict[str, np.ndarray]:
     """Roll out `policy` (obs (N, D) -> action (N, A)) for one full episode per seed, terminations ignored.
 
     Returns per-episode arrays (in seed order) `success_once`, `success_at_end` (bool) and `return`.

@@ -32,7 +32,7 @@ from .checkpoint import (
 )
 from .config import IDENTITY_FIELDS, SACConfig, config_field, config_from_json, config_to_json
 from .env import StateVecEnv
-from .evaluation import evaluate
+from .evaluation import evaluate_expert
 
 # Finished training episodes the progress bar and the train records average over.
 RECENT_EPISODES = 20
@@ -205,7 +205,7 @@ def _evaluate(run: _Run, step: int) -> dict[str, Any]:
         return agent.act(torch.as_tensor(o, device=device), deterministic=True).cpu().numpy()
 
     t0 = time.perf_counter()
-    res = evaluate(policy, cfg.env.task, cfg.env.control_mode, seeds, envs=run.eval_envs)
+    res = evaluate_expert(policy, cfg.env.task, cfg.env.control_mode, seeds, envs=run.eval_envs)
     rec = {"type": "eval", "env_steps": step, "episodes": len(seeds),
            "success_once": float(res["success_once"].mean()),
            "success_at_end": float(res["success_at_end"].mean()),
