@@ -33,7 +33,7 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
 @pytest.mark.slow
 def test_demo_toy_pipeline(tmp_path, capsys):
     out = tmp_path / "demo"
-    result = run_demo(out, TOY, quiet=True, ablations=True, eval_jobs=2)  # one flowmpc-eval per policy
+    result = run_demo(out, TOY, quiet=True, ablations=True, eval_jobs=1)  # in-process evaluation
     printed = capsys.readouterr().out
     for stage in range(1, 6):
         assert f"=== [{stage}/5]" in printed  # progress through every stage
@@ -46,8 +46,7 @@ def test_demo_toy_pipeline(tmp_path, capsys):
                          "no constraint"]
     assert res["no constraint"]["overrides"] == ["--trust_radius=null", "--trust_scale=null",
                                                  "--anchor_margin=null"]
-    eval_logs = sorted(p.name for p in (out / "logs").glob("eval_*.log"))  # one flowmpc-eval per policy
-    assert eval_logs == [f"eval_{i:02d}.log" for i in range(6)]
+    assert not list((out / "logs").glob("eval_*.log"))  # evaluated in this process
     online_cfg = json.loads((out / "flowmpc_online" / "checkpoints" / "last" / "pretrained_model" /
                              "config.json").read_text())
     assert ((online_cfg["mode"], online_cfg["trust_scale"], online_cfg["anchor_margin"])
@@ -74,7 +73,7 @@ def test_demo_toy_pipeline(tmp_path, capsys):
 def test_demo_toy_pipeline_with_a_sac_expert_and_the_latent_world_model(tmp_path, capsys):
     out = tmp_path / "demo"
     result = run_demo(out, TOY, quiet=True, expert="sac", world_model="latent", horizon=2,
-                      eval_jobs=1)  # in-process evaluation (the toy pipeline above: one process per policy)
+                      eval_jobs=2)  # one flowmpc-eval process per policy (the toy pipeline above: in-process)
     printed = capsys.readouterr().out
     for stage in range(1, 7):
         assert f"=== [{stage}/6]" in printed  # the SAC expert is trained first
@@ -91,4 +90,5 @@ def test_demo_toy_pipeline_with_a_sac_expert_and_the_latent_world_model(tmp_path
     assert set(summary["stage_seconds"]) == {"sac_train", "collect", "fm_train", "flowmpc_offline_train",
                                              "flowmpc_online", "eval"}
     assert list(result["results"]) == ["FM", "FlowMPC", "FlowMPC rerank"]
-    assert not list((out / "logs").glob("eval_*.log"))  # evaluated in this process
+    eval_logs = sorted(p.name for p in (out / "logs").glob("eval_*.log"))  # one flowmpc-eval per policy
+    assert eval_logs == ["eval_00.log", "eval_01.log", "eval_02.log"]
