@@ -70,12 +70,21 @@ def _banner(i: int, n: int, title: str, t_start: float) -> None:
     print(f"\n=== [{i}/{n}] {title}  (elapsed {time.perf_counter() - t_start:.0f}s) ===", flush=True)
 
 
+def _stage_env() -> dict[str, str]:
+    """A stage's environment: one thread per stage; LeRobotDataset windows from cached columns (the same
+    items, compat.column_cache)."""
+    return {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
+            "FLOWMPC_COLUMN_CACHE": os.environ.get("FLOWMPC_COLUMN_CACHE", "1")}
+
+
+def _echo(cmd: list[str]) -> None:
+    print("$ " + " ".join(cmd[1:] if cmd[0] == sys.executable else cmd), flush=True)
+
+
 def _run(cmd: list[str], log_path: Path, quiet: bool) -> None:
     """Run a CLI stage, echoing its output (or only its tail when quiet) and keeping a log file."""
-    # One thread per stage; LeRobotDataset windows from cached columns (the same items, compat.column_cache).
-    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
-           "FLOWMPC_COLUMN_CACHE": os.environ.get("FLOWMPC_COLUMN_CACHE", "1")}
-    print("$ " + " ".join(cmd[1:] if cmd[0] == sys.executable else cmd), flush=True)
+    env = _stage_env()
+    _echo(cmd)
     tail: list[str] = []
     with open(log_path, "w") as log, subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, bufsize=1
@@ -94,14 +103,13 @@ def _run(cmd: list[str], log_path: Path, quiet: bool) -> None:
 def _run_parallel(jobs: list[tuple[list[str], Path]], workers: int) -> None:
     """Run the ``(command, log file)`` jobs, at most ``workers`` at once (one torch thread each, as ``_run``);
     on a failure the others are stopped and its log's tail is printed."""
-    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
-           "FLOWMPC_COLUMN_CACHE": os.environ.get("FLOWMPC_COLUMN_CACHE", "1")}
+    env = _stage_env()
     pending, running = list(jobs), []
     try:
         while pending or running:
             while pending and len(running) < workers:
                 cmd, log_path = pending.pop(0)
-                print("$ " + " ".join(cmd[1:] if cmd[0] == sys.executable else cmd), flush=True)
+                _echo(cmd)
                 log = open(log_path, "w")  # noqa: SIM115 - closed when the process ends
                 running.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log,
                                 log_path))
