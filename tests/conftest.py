@@ -68,9 +68,11 @@ def write_dataset(
     with_reward: bool = True,
     seed: int = 0,
     repo_id: str = "local/flowmpc_tiny",
+    camera_as_video: bool = True,
 ):
     """Write a LeRobotDataset v3 (observation.state, action, next.reward/done/success unless
-    ``with_reward=False``, and ``observation.images.base_camera`` as video with ``with_camera``).
+    ``with_reward=False``, and ``observation.images.base_camera`` with ``with_camera``: video, or PNG images
+    with ``camera_as_video=False``).
 
     Frames come from the toy system of ``_toy_episode`` (``state_dim`` >= 4 needed), or, with ``env`` (a
     ``ManiSkillEnvConfig`` with obs_mode="state"), from random actions in that env: episode e starts at
@@ -96,8 +98,10 @@ def write_dataset(
         features["next.done"] = {"dtype": "bool", "shape": (1,), "names": None}
         features["next.success"] = {"dtype": "bool", "shape": (1,), "names": None}
     if with_camera:
-        features[CAM] = {"dtype": "video", "shape": (IMG, IMG, 3), "names": ["height", "width", "channels"]}
-    ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=features, root=root, use_videos=with_camera)
+        features[CAM] = {"dtype": "video" if camera_as_video else "image", "shape": (IMG, IMG, 3),
+                         "names": ["height", "width", "channels"]}
+    ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=features, root=root,
+                               use_videos=with_camera and camera_as_video)
     rng = np.random.default_rng(seed)
     live_env = None
     if env is not None:

@@ -1,8 +1,10 @@
 """``compat.column_cache``: LeRobotDataset windows from cached column tensors equal LeRobot's own, item for
-item (padding at episode ends included), through pickling (as into a spawned DataLoader worker) too."""
+item (padding at episode ends included), through pickling (as into a spawned DataLoader worker) too, with
+the camera stored as video (left to LeRobot) or as PNG images (cached as uint8)."""
 
 import pickle
 
+import pytest
 import torch
 
 from lerobot_flowmpc.compat import column_cache
@@ -27,12 +29,14 @@ def _assert_equal(a: list[dict], b: list[dict]) -> None:
                 assert value == y[key], key
 
 
-def test_cached_reader_gives_lerobots_items_exactly(tiny_dataset, monkeypatch):
+@pytest.mark.parametrize("camera_as_video", [True, False], ids=["video", "png"])
+def test_cached_reader_gives_lerobots_items_exactly(tiny_dataset, monkeypatch, camera_as_video):
     from lerobot.datasets import lerobot_dataset
     from lerobot.datasets.dataset_reader import DatasetReader
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    dataset = tiny_dataset(state_dim=5, with_camera=True, episode_len=6, n_episodes=2)
+    dataset = tiny_dataset(state_dim=5, with_camera=True, episode_len=6, n_episodes=2,
+                           camera_as_video=camera_as_video)
     deltas = {k: [d / dataset.fps for d in v] for k, v in DELTAS.items()}
     plain = LeRobotDataset(dataset.repo_id, root=dataset.root, delta_timestamps=deltas)
     assert type(plain.reader) is DatasetReader
@@ -43,7 +47,9 @@ def test_cached_reader_gives_lerobots_items_exactly(tiny_dataset, monkeypatch):
     expected = _items(plain)
     assert any(bool(item["action_is_pad"].any()) for item in expected)  # episode ends are padded
     _assert_equal(_items(cached), expected)
-    assert set(cached.reader._flowmpc_columns[1]) == {"observation.state", "action", "next.reward"}
+    cached_keys = {k for k, v in cached.reader._flowmpc_columns[1].items() if v is not None}
+    camera = set() if camera_as_video else {"observation.images.base_camera"}
+    assert cached_keys == {"observation.state", "action", "next.reward"} | camera
     copy = pickle.loads(pickle.dumps(cached))  # a spawned worker's view: its class, no cache
     assert type(copy.reader) is type(cached.reader) and "_flowmpc_columns" not in copy.reader.__dict__
     _assert_equal(_items(copy), expected)

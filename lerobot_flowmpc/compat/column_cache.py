@@ -1,18 +1,20 @@
-"""Faster ``LeRobotDataset`` windows: the numeric columns a delta-timestamp query reads, kept as tensors.
+"""Faster ``LeRobotDataset`` windows: the columns a delta-timestamp query reads, kept as tensors.
 
 For every item with ``delta_timestamps`` LeRobot's ``DatasetReader._query_hf_dataset`` indexes the
 `datasets` table once per key; each of those indexings deep-copies the table's features (measured: about 87%
-of an item's time on a state dataset, 64 items profiled). ``ColumnCachedReader`` answers the same query from
-a tensor copy of each numeric (not image or video) column, made once per reader on first use: the same
-values, dtypes and shapes (tested against LeRobot's own reader, ``torch.equal``). Image and video keys, and
-padding, go through LeRobot's code unchanged.
+of an item's time on a state dataset, 64 items profiled), and a PNG camera key decodes its frames again at
+every query. ``ColumnCachedReader`` answers the same query from a tensor copy of each numeric column and of
+each RGB image column (as uint8, converted to float32 / 255 per query exactly as LeRobot's ``ToTensor``),
+made once per reader on first use: the same values, dtypes and shapes (tested against LeRobot's own reader,
+``torch.equal``; an image column whose frames do not round-trip exactly through uint8 is left to LeRobot).
+Video keys, depth images and padding go through LeRobot's code unchanged.
 
 ``enable_column_cache()`` makes ``LeRobotDataset`` build this reader (one module global of
 ``lerobot.datasets.lerobot_dataset``). It is opt-in: ``FLOWMPC_COLUMN_CACHE=1`` in the environment of
 ``lerobot-train`` (the plugin enables it when LeRobot loads it), or a call in Python. Memory: one copy of
-the numeric columns per process (DataLoader workers included), e.g. about 0.2 MB for 3000 frames of a 42-D
-state. A reader pickled into a worker carries its class, so spawned workers use it too; the cache itself is
-not pickled, each process builds its own.
+the queried columns per process (DataLoader workers included), e.g. about 0.2 MB for 3000 frames of a 42-D
+state and 490 MB for 10000 frames of a 128x128 camera. A reader pickled into a worker carries its class, so
+spawned workers use it too; the cache itself is not pickled, each process builds its own.
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ import os
 from typing import Any
 
 ENV_FLAG = "FLOWMPC_COLUMN_CACHE"
-NOT_CACHED_DTYPES = ("image", "video")
+# Rows decoded at a time while an image column is copied into the cache.
+IMAGE_CHUNK = 500
 
 
 def _reader_class() -> type:
@@ -45,18 +48,40 @@ def _make_cached_class() -> type:
             return cache[1]
 
         def _query_hf_dataset(self, query_indices: dict[str, list[int]]) -> dict:
-            features = self._meta.features
-            numeric = {k: v for k, v in query_indices.items()
-                       if k in features and features[k]["dtype"] not in NOT_CACHED_DTYPES}
-            result = super()._query_hf_dataset({k: v for k, v in query_indices.items() if k not in numeric})
             columns = self._cached_columns()
-            for key, q_idx in numeric.items():
-                if key not in columns:
-                    columns[key] = torch.stack(list(self.hf_dataset[key]))  # (N, *shape)
+            cached = {k: v for k, v in query_indices.items() if self._cacheable(k, columns)}
+            result = super()._query_hf_dataset({k: v for k, v in query_indices.items() if k not in cached})
+            for key, q_idx in cached.items():
                 rel = (q_idx if self._absolute_to_relative_idx is None
                        else [self._absolute_to_relative_idx[i] for i in q_idx])
-                result[key] = columns[key][rel]  # (len(q_idx), *shape), as torch.stack of the rows
+                rows = columns[key][rel]  # (len(q_idx), *shape), as torch.stack of the rows
+                is_image = self._meta.features[key]["dtype"] == "image"
+                result[key] = rows.to(torch.float32).div(255) if is_image else rows  # as LeRobot's ToTensor
             return result
+
+        def _cacheable(self, key: str, columns: dict[str, Any]) -> bool:
+            """Whether ``key`` is answered from the cache (building its column on first use)."""
+            if key not in columns:
+                feature = self._meta.features.get(key)
+                if feature is None or feature["dtype"] == "video" or key in self._meta.depth_keys:
+                    columns[key] = None
+                elif feature["dtype"] == "image":
+                    columns[key] = self._image_column(key)
+                else:
+                    columns[key] = torch.stack(list(self.hf_dataset[key]))  # (N, *shape)
+            return columns[key] is not None
+
+        def _image_column(self, key: str) -> torch.Tensor | None:
+            """(N, C, H, W) uint8 frames of an RGB image column; None if one does not round-trip exactly."""
+            chunks = []
+            for start in range(0, len(self.hf_dataset), IMAGE_CHUNK):
+                rows = list(range(start, min(start + IMAGE_CHUNK, len(self.hf_dataset))))
+                frames = torch.stack(list(self.hf_dataset[key][rows]))  # (n, C, H, W) float32 in [0, 1]
+                as_uint8 = frames.mul(255).round().to(torch.uint8)
+                if not torch.equal(as_uint8.to(torch.float32).div(255), frames):
+                    return None
+                chunks.append(as_uint8)
+            return torch.cat(chunks)
 
         def __getstate__(self) -> dict:
             state = self.__dict__.copy()
