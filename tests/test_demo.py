@@ -2,12 +2,15 @@
 
 import json
 
+import draccus
 import pytest
 
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.demo import BENCH, FULL, TOY, DemoConfig, run_demo
-from lerobot_flowmpc.demo.config import ToySize
+from lerobot_flowmpc.demo.config import BENCH_RGB, ToySize
+from lerobot_flowmpc.demo.pipeline import fm_camera_args
 from lerobot_flowmpc.eval.metrics import wilson_interval
+from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 
 
 def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
@@ -24,10 +27,21 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
          "--obs_mode"),
         ([f"--expert_path={tmp_path}"], "error: DemoConfig: --expert_path is only used with --expert=sac: "
          "add --expert=sac or drop it"),
+        (["--size.camera_size=48"], "error: FullSize: size.fm_crop=56 is larger than size.camera_size=48; "
+         "fix --size.fm_crop (0: no crop)"),
     ]:
         with pytest.raises(SystemExit) as err:
             parse_cli(DemoConfig, argv)
         assert err.value.code == 1 and capsys.readouterr().err.splitlines() == [message]
+
+
+def test_fm_camera_flags_parse_to_the_preset_encoder():
+    """The flags the pipeline gives lerobot-train build the camera encoder each preset names."""
+    for size, crop in ((FULL, (56, 56)), (BENCH_RGB, None)):  # bench_rgb: no crop ("null")
+        args = [a.replace("--policy.", "--") for a in fm_camera_args(size)]
+        cfg = draccus.parse(FlowMatchingConfig, args=args)
+        assert (cfg.vision_backbone, cfg.crop_shape, cfg.small_conv_channels) == (
+            "small_conv", crop, size.fm_conv_channels)
 
 
 @pytest.mark.slow

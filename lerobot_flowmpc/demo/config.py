@@ -48,6 +48,14 @@ class DemoSize(draccus.ChoiceRegistry):
     fm_inference_steps: int = 10
     # FM learning rate.
     fm_lr: float = 1e-3
+    # Side in pixels of the square observation camera (obs_mode=rgb; ManiSkill's default is 128).
+    camera_size: int = 64
+    # Side of the FM's random training crop of camera frames (center crop at inference); 0: no crop.
+    fm_crop: int = 56
+    # Channel widths of the FM's small_conv camera encoder (obs_mode=rgb).
+    fm_conv_channels: tuple[int, ...] = (32, 64, 64)
+    # Store camera frames as h264 video (smaller files); false: PNG images, exactly what the env rendered.
+    video: bool = True
     # Offline world-model steps.
     wm_steps: int = 600
     # World-model batch size.
@@ -87,12 +95,18 @@ class DemoSize(draccus.ChoiceRegistry):
 
     @reports_errors
     def __post_init__(self) -> None:
-        object.__setattr__(self, "fm_down_dims", tuple(int(d) for d in self.fm_down_dims))
+        for name in ("fm_down_dims", "fm_conv_channels"):
+            object.__setattr__(self, name, tuple(int(d) for d in getattr(self, name)))
         for f in fields(self):
             value = getattr(self, f.name)
             low = -1 if f.name == "online_eval_freq" else 0
             if any(v < low for v in (value if isinstance(value, tuple) else (value,))):
                 raise ValueError(f"size.{f.name}={value}: sizes must be >= {low}; fix --size.{f.name}")
+        if self.camera_size < 1:
+            raise ValueError(f"size.camera_size={self.camera_size}: must be >= 1; fix --size.camera_size")
+        if self.fm_crop > self.camera_size:
+            raise ValueError(f"size.fm_crop={self.fm_crop} is larger than size.camera_size="
+                             f"{self.camera_size}; fix --size.fm_crop (0: no crop)")
 
 
 @DemoSize.register_subclass("full")
@@ -179,16 +193,25 @@ class BenchSize(DemoSize):
 @DemoSize.register_subclass("bench_rgb")
 @dataclass(frozen=True)
 class RgbBenchSize(DemoSize):
-    """``benchmarks/bench_fm_vs_flowmpc.py --obs_mode=rgb --size.type=bench_rgb``: the camera pipeline in
-    about 2 hours on a 2-core CPU (more demonstrations and FM updates than the state one, half its online
-    phase), 200 evaluation episodes per policy."""
+    """``benchmarks/bench_fm_vs_flowmpc.py --obs_mode=rgb --size.type=bench_rgb``: the camera pipeline with
+    ManiSkill's 128x128 camera, PNG frames and no crop (the camera is fixed, so where the cube is in the frame
+    is where it is on the table), more demonstrations and FM updates than the state one, half its online
+    phase, 200 evaluation episodes per policy."""
 
     # Expert demonstrations (every episode kept, failed ones too, as in the paper).
-    episodes: int = 100
+    episodes: int = 200
     # FM gradient steps.
     fm_steps: int = 4000
     # FM batch size.
     fm_batch: int = 64
+    # Side in pixels of the square observation camera (obs_mode=rgb; ManiSkill's default is 128).
+    camera_size: int = 128
+    # Side of the FM's random training crop of camera frames (center crop at inference); 0: no crop.
+    fm_crop: int = 0
+    # Channel widths of the FM's small_conv camera encoder (obs_mode=rgb).
+    fm_conv_channels: tuple[int, ...] = (16, 32, 32)
+    # Store camera frames as h264 video (smaller files); false: PNG images, exactly what the env rendered.
+    video: bool = False
     # Online env transitions.
     online_steps: int = 4000
     # Evaluate the planner every this many online env steps (-1: never).

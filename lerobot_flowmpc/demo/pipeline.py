@@ -165,6 +165,13 @@ def _sac_cmd(task: str, size: DemoSize, seed: int, out: Path) -> list[str]:
             f"--output_dir={out}"]
 
 
+def fm_camera_args(size: DemoSize) -> list[str]:
+    """The FM's camera-encoder flags of lerobot-train for obs_mode=rgb."""
+    crop = f"[{size.fm_crop},{size.fm_crop}]" if size.fm_crop else "null"
+    return ["--policy.vision_backbone=small_conv", f"--policy.crop_shape={crop}",
+            f"--policy.small_conv_channels=[{','.join(map(str, size.fm_conv_channels))}]"]
+
+
 def _env_args(task: str, obs_mode: str, size: DemoSize) -> list[str]:
     return ["--env.type=maniskill", f"--env.task={task}", f"--env.obs_mode={obs_mode}",
             f"--env.episode_length={size.episode_length}", "--env.sim_backend=cpu", "--env.render=false"]
@@ -234,15 +241,16 @@ def run_demo(
     _banner(i, n, f"{expert} expert -> LeRobotDataset ({size.episodes} episodes, obs_mode={obs_mode})", t0)
     t = time.perf_counter()
     env_cfg = ManiSkillEnvConfig(task=task, obs_mode=obs_mode, episode_length=size.episode_length,
-                                 sim_backend="cpu",
-                                 camera_width=64, camera_height=64)
+                                 sim_backend="cpu", camera_width=size.camera_size,
+                                 camera_height=size.camera_size)
     res = collect_demos(env_cfg, data_root, size.episodes, repo_id=repo_id, expert=expert,
-                        expert_path=expert_path, seed=seed, use_videos=True)
+                        expert_path=expert_path, seed=seed, use_videos=size.video)
     print(f"{res.num_episodes} episodes, {res.num_frames} frames, expert end-success {res.success_rate:.0%}, "
           f"{res.seconds:.0f}s", flush=True)
     stage_done("collect", t)
     data_args = [f"--dataset.repo_id={repo_id}", f"--dataset.root={data_root}"]
-    cam = [] if obs_mode == "state" else ["--env.camera_width=64", "--env.camera_height=64"]
+    cam = [] if obs_mode == "state" else [f"--env.camera_width={size.camera_size}",
+                                          f"--env.camera_height={size.camera_size}"]
 
     _banner(i + 1, n, f"Flow Matching policy: lerobot-train ({size.fm_steps} steps)", t0)
     t = time.perf_counter()
@@ -256,7 +264,7 @@ def run_demo(
         f"--policy.optimizer_lr={size.fm_lr}", f"--policy.scheduler_warmup_steps={min(100, size.fm_steps)}",
     ]
     if obs_mode == "rgb":
-        fm_policy += ["--policy.vision_backbone=small_conv", "--policy.crop_shape=[56,56]"]
+        fm_policy += fm_camera_args(size)
     _run(_train_cmd(fm_policy + data_args, size.fm_steps, size.fm_batch, size.num_workers, seed, fm_dir),
          logs / "fm_train.log", quiet)
     stage_done("fm_train", t)
