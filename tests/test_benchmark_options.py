@@ -72,6 +72,12 @@ CASES = [
       (["--output_dir=o", "--steps=25"], "error: ThroughputConfig: warmup=20: must leave at least one log "
        "interval of the 25 steps; fix --warmup or --steps"),
       (["--steps=60"], "error: ThroughputConfig: no output folder: pass --output_dir=<new folder>")]),
+    ("camera_fm_probe.py", "ProbeConfig", ["--policy_path=fm", "--datasets=[a,b]"],
+     {"policy_path": "fm", "datasets": ["a", "b"], "n_windows": 256, "seed": 0},
+     [(["--datasets=[a]"], "error: ProbeConfig: pass --policy_path=<FM checkpoint> and "
+       "--datasets='[<root>, ...]'"),
+      (["--policy_path=fm", "--datasets=[a]", "--n_windows=1"], "error: ProbeConfig: n_windows=1: needs >= 2 "
+       "windows; fix --n_windows")]),
     ("paired_runs.py", "PairedRunsConfig", ["--runs=[a,b]", "--label=[x,y]", "--baseline=x/FM"],
      {"runs": [Path("a"), Path("b")], "label": ["x", "y"], "baseline": "x/FM"},
      [(["--runs=[a,b]", "--label=[x]"], "error: PairedRunsConfig: got 2 --runs and 1 --label: give one name "

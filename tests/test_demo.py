@@ -27,8 +27,12 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
          "--obs_mode"),
         ([f"--expert_path={tmp_path}"], "error: DemoConfig: --expert_path is only used with --expert=sac: "
          "add --expert=sac or drop it"),
-        (["--size.camera_size=48"], "error: FullSize: size.fm_crop=56 is larger than size.camera_size=48; "
-         "fix --size.fm_crop (0: no crop)"),
+        (["--size.camera_size=48"], "error: FullSize: size.fm_crop=56 is larger than the 48-pixel frames the "
+         "encoder sees; fix --size.fm_crop (0: no crop)"),
+        (["--size.fm_resize=32"], "error: FullSize: size.fm_crop=56 is larger than the 32-pixel frames the "
+         "encoder sees; fix --size.fm_crop (0: no crop)"),
+        (["--size.fm_pool=avg"], "error: FullSize: size.fm_pool='avg': choose one of ('spatial_softmax', "
+         "'flatten'); fix --size.fm_pool"),
     ]:
         with pytest.raises(SystemExit) as err:
             parse_cli(DemoConfig, argv)
@@ -40,8 +44,9 @@ def test_fm_camera_flags_parse_to_the_preset_encoder():
     for size, crop in ((FULL, (56, 56)), (BENCH_RGB, None)):  # bench_rgb: no crop ("null")
         args = [a.replace("--policy.", "--") for a in fm_camera_args(size)]
         cfg = draccus.parse(FlowMatchingConfig, args=args)
-        assert (cfg.vision_backbone, cfg.crop_shape, cfg.small_conv_channels) == (
-            "small_conv", crop, size.fm_conv_channels)
+        resize = (size.fm_resize, size.fm_resize) if size.fm_resize else None
+        assert (cfg.vision_backbone, cfg.crop_shape, cfg.resize_shape, cfg.small_conv_channels,
+                cfg.small_conv_pool) == ("small_conv", crop, resize, size.fm_conv_channels, size.fm_pool)
 
 
 @pytest.mark.slow

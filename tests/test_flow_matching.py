@@ -278,9 +278,10 @@ def test_missing_camera_at_inference_is_a_clear_error():
 
 
 # ---------------------------------------------------------------- save / load
-@pytest.mark.parametrize("with_camera", [False, True])
-def test_save_load_round_trip_is_exact(tmp_path, with_camera):
-    policy = make_policy(with_camera)
+@pytest.mark.parametrize(("with_camera", "pool"), [(False, "spatial_softmax"), (True, "spatial_softmax"),
+                                                  (True, "flatten")])
+def test_save_load_round_trip_is_exact(tmp_path, with_camera, pool):
+    policy = make_policy(with_camera, small_conv_pool=pool)
     batch = make_batch(with_camera)
     # One optimizer step so that weights differ from a fresh init with the same seed.
     opt = torch.optim.Adam(policy.parameters(), lr=1e-2)
@@ -296,6 +297,20 @@ def test_save_load_round_trip_is_exact(tmp_path, with_camera):
     torch.testing.assert_close(got, expected, rtol=0, atol=0)
     torch.testing.assert_close(loaded(batch, generator=torch.Generator().manual_seed(1))[0], expected_loss,
                                rtol=0, atol=0)
+
+
+def test_flatten_pool_keeps_the_latent_width_and_sees_where_a_pixel_is():
+    policy = make_policy(True, small_conv_pool="flatten").eval()
+    batch = make_batch(True)
+    z = policy.encode_observations(batch)
+    assert z.shape == (B, 2, 2 * 4) and policy.viz_dim == 8
+    enc = policy.rgb_encoder[0]
+    assert enc.out.in_features == 8 * 5 * 5  # 20x20 crop -> two stride-2 convs -> (8, 5, 5), flattened
+    # the same bright blob at two places of a blank image: different latents before the output ReLU
+    a, b = torch.zeros(1, 3, 20, 20), torch.zeros(1, 3, 20, 20)
+    a[..., 2:6, 2:6], b[..., 12:16, 12:16] = 3.0, 3.0
+    feats = [enc.out(enc.pool(enc.backbone(x))) for x in (a, b)]
+    assert not torch.allclose(feats[0], feats[1])
 
 
 def test_resnet_encoder_builds_offline_and_encodes():
@@ -324,6 +339,7 @@ def test_delta_indices_follow_brief():
         ({"num_inference_steps": 0}, "num_inference_steps"),
         ({"vision_backbone": "vit"}, "vision_backbone"),
         ({"crop_shape": (0, 4)}, "crop_shape"),
+        ({"small_conv_pool": "avg"}, "small_conv_pool"),
     ],
 )
 def test_bad_config_values_raise(overrides, message):

@@ -18,6 +18,7 @@ import draccus
 from lerobot_flowmpc.compat import reports_errors
 from lerobot_flowmpc.datasets.collect import EXPERTS
 from lerobot_flowmpc.envs.configuration_maniskill import OBS_MODES
+from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import SMALL_CONV_POOLS
 from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import WORLD_MODELS
 
 # The planner modes the demo trains and evaluates with (a subset of configuration_flowmpc.MODES).
@@ -54,6 +55,10 @@ class DemoSize(draccus.ChoiceRegistry):
     fm_crop: int = 56
     # Channel widths of the FM's small_conv camera encoder (obs_mode=rgb).
     fm_conv_channels: tuple[int, ...] = (32, 64, 64)
+    # Side the FM's encoder resizes camera frames to before any crop; 0: no resize.
+    fm_resize: int = 0
+    # Pooling of the FM's small_conv feature map: "spatial_softmax" or "flatten".
+    fm_pool: str = "spatial_softmax"
     # Store camera frames as h264 video (smaller files); false: PNG images, exactly what the env rendered.
     video: bool = True
     # Offline world-model steps.
@@ -99,14 +104,20 @@ class DemoSize(draccus.ChoiceRegistry):
             object.__setattr__(self, name, tuple(int(d) for d in getattr(self, name)))
         for f in fields(self):
             value = getattr(self, f.name)
+            if isinstance(value, str):
+                continue
             low = -1 if f.name == "online_eval_freq" else 0
             if any(v < low for v in (value if isinstance(value, tuple) else (value,))):
                 raise ValueError(f"size.{f.name}={value}: sizes must be >= {low}; fix --size.{f.name}")
         if self.camera_size < 1:
             raise ValueError(f"size.camera_size={self.camera_size}: must be >= 1; fix --size.camera_size")
-        if self.fm_crop > self.camera_size:
-            raise ValueError(f"size.fm_crop={self.fm_crop} is larger than size.camera_size="
-                             f"{self.camera_size}; fix --size.fm_crop (0: no crop)")
+        seen = self.fm_resize or self.camera_size
+        if self.fm_crop > seen:
+            raise ValueError(f"size.fm_crop={self.fm_crop} is larger than the {seen}-pixel frames the "
+                             "encoder sees; fix --size.fm_crop (0: no crop)")
+        if self.fm_pool not in SMALL_CONV_POOLS:
+            raise ValueError(f"size.fm_pool={self.fm_pool!r}: choose one of {SMALL_CONV_POOLS}; fix "
+                             "--size.fm_pool")
 
 
 @DemoSize.register_subclass("full")

@@ -168,8 +168,11 @@ def _sac_cmd(task: str, size: DemoSize, seed: int, out: Path) -> list[str]:
 def fm_camera_args(size: DemoSize) -> list[str]:
     """The FM's camera-encoder flags of lerobot-train for obs_mode=rgb."""
     crop = f"[{size.fm_crop},{size.fm_crop}]" if size.fm_crop else "null"
+    resize = f"[{size.fm_resize},{size.fm_resize}]" if size.fm_resize else "null"
     return ["--policy.vision_backbone=small_conv", f"--policy.crop_shape={crop}",
-            f"--policy.small_conv_channels=[{','.join(map(str, size.fm_conv_channels))}]"]
+            f"--policy.resize_shape={resize}",
+            f"--policy.small_conv_channels=[{','.join(map(str, size.fm_conv_channels))}]",
+            f"--policy.small_conv_pool={size.fm_pool}"]
 
 
 def _env_args(task: str, obs_mode: str, size: DemoSize) -> list[str]:

@@ -16,6 +16,7 @@ from lerobot_flowmpc import compat
 
 TIME_SAMPLINGS = ("uniform", "beta")
 SMALL_CONV_BACKBONE = "small_conv"
+SMALL_CONV_POOLS = ("spatial_softmax", "flatten")
 
 
 @PreTrainedConfig.register_subclass("flow_matching")
@@ -72,6 +73,8 @@ class FlowMatchingConfig(PreTrainedConfig):
     use_separate_rgb_encoder_per_camera: bool = True
     # Channel widths of the small_conv backbone (each layer is a 3x3 conv; the first two have stride 2).
     small_conv_channels: tuple[int, ...] = (32, 64, 64)
+    # small_conv feature pooling: "spatial_softmax" (keypoints) or "flatten" (a Linear over the whole map).
+    small_conv_pool: str = "spatial_softmax"
 
     # --- Velocity U-Net (LeRobot's DiffusionConditionalUnet1d) ---
     # Channel widths of the U-Net stages; the horizon must be divisible by 2 ** (len(down_dims) - 1).
@@ -179,6 +182,10 @@ class FlowMatchingConfig(PreTrainedConfig):
         if len(self.small_conv_channels) < 2 or any(c < 1 for c in self.small_conv_channels):
             raise ValueError(
                 f"small_conv_channels needs >= 2 positive widths, got {self.small_conv_channels}."
+            )
+        if self.small_conv_pool not in SMALL_CONV_POOLS:
+            raise ValueError(
+                f"small_conv_pool must be one of {SMALL_CONV_POOLS}, got {self.small_conv_pool!r}."
             )
         if self.drop_n_last_frames < 0:
             raise ValueError(f"drop_n_last_frames must be >= 0, got {self.drop_n_last_frames}.")

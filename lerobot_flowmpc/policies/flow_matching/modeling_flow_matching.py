@@ -41,7 +41,8 @@ ACTION_IS_PAD = "action_is_pad"
 
 
 class SmallConvRgbEncoder(nn.Module):
-    """Small CNN + spatial softmax encoder for CPU training; same interface as ``DiffusionRgbEncoder``.
+    """Small CNN encoder for CPU training, pooled by spatial softmax or flattened (``small_conv_pool``);
+    same interface as ``DiffusionRgbEncoder``.
 
     Resize / crop follow the diffusion encoder: random crop in training (if enabled), center crop otherwise.
     """
@@ -72,9 +73,13 @@ class SmallConvRgbEncoder(nn.Module):
         self.backbone = nn.Sequential(*layers)
         with torch.no_grad():
             feature_shape = self.backbone(torch.zeros(1, channels, height, width)).shape[1:]  # (C', H', W')
-        self.pool = SpatialSoftmax(tuple(feature_shape), num_kp=config.spatial_softmax_num_keypoints)
         self.feature_dim = config.spatial_softmax_num_keypoints * 2
-        self.out = nn.Linear(self.feature_dim, self.feature_dim)
+        if config.small_conv_pool == "flatten":
+            self.pool = nn.Flatten()  # (B, C', H', W') -> (B, C'*H'*W'): every position keeps its own weight
+            self.out = nn.Linear(feature_shape.numel(), self.feature_dim)
+        else:
+            self.pool = SpatialSoftmax(tuple(feature_shape), num_kp=config.spatial_softmax_num_keypoints)
+            self.out = nn.Linear(self.feature_dim, self.feature_dim)
 
     def forward(self, x: Tensor) -> Tensor:
         """(B, C, H, W) normalized images -> (B, feature_dim)."""
@@ -82,7 +87,7 @@ class SmallConvRgbEncoder(nn.Module):
             x = self.resize(x)
         if self.crop_shape is not None:
             x = self.random_crop(x) if self.training else self.center_crop(x)
-        x = torch.flatten(self.pool(self.backbone(x)), start_dim=1)  # (B, K, 2) -> (B, 2K)
+        x = torch.flatten(self.pool(self.backbone(x)), start_dim=1)  # (B, K, 2) -> (B, 2K), or (B, C'*H'*W')
         return F.relu(self.out(x))
 
 
