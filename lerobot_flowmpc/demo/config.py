@@ -206,8 +206,9 @@ class BenchSize(DemoSize):
 class RgbBenchSize(DemoSize):
     """``benchmarks/bench_fm_vs_flowmpc.py --obs_mode=rgb --size.type=bench_rgb``: the camera pipeline with
     ManiSkill's 128x128 camera, PNG frames and no crop (the camera is fixed, so where the cube is in the frame
-    is where it is on the table), more demonstrations and FM updates than the state one, half its online
-    phase, 200 evaluation episodes per policy."""
+    is where it is on the table), an FM encoder that resizes to 64x64 and flattens its feature map (a spatial
+    softmax one collapsed to a constant latent, docs/results.md), more demonstrations and FM updates than the
+    state one, half its online phase, 200 evaluation episodes per policy."""
 
     # Expert demonstrations (every episode kept, failed ones too, as in the paper).
     episodes: int = 200
@@ -221,6 +222,10 @@ class RgbBenchSize(DemoSize):
     fm_crop: int = 0
     # Channel widths of the FM's small_conv camera encoder (obs_mode=rgb).
     fm_conv_channels: tuple[int, ...] = (16, 32, 32)
+    # Side the FM's encoder resizes camera frames to before any crop; 0: no resize.
+    fm_resize: int = 64
+    # Pooling of the FM's small_conv feature map: "spatial_softmax" or "flatten".
+    fm_pool: str = "flatten"
     # Store camera frames as h264 video (smaller files); false: PNG images, exactly what the env rendered.
     video: bool = False
     # Online env transitions.
