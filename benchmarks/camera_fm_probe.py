@@ -106,7 +106,8 @@ def _frame_latents(root: str, policy, preprocessor) -> tuple[Tensor, Tensor | No
     zs = []
     for start in range(0, len(ds), 100):
         rows = range(start, min(start + 100, len(ds)))
-        frames = {k: torch.stack([ds[i][k] for i in rows]) for k in policy.config.image_features}
+        items = [ds[i] for i in rows]  # each frame read once, whatever the number of cameras
+        frames = {k: torch.stack([it[k] for it in items]) for k in policy.config.image_features}
         batch = preprocessor({**frames, "observation.state": state[start:start + len(rows)]})
         zs.append(policy.encode_observations(batch)[:, 0])  # (n, D)
     return torch.cat(zs), env_state, table["episode_index"]
