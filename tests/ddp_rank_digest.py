@@ -1,10 +1,13 @@
-"""``lerobot-train`` (its ``main()``) that also prints, on every rank, a digest of the trained policy's
+"""``lerobot-train`` (its ``main()``) that also writes, on every rank, a digest of the trained policy's
 weights per top-level module (frozen FM, world model, EMA targets), to check that DDP keeps ranks identical.
 
-Run under ``accelerate launch`` with the usual ``lerobot-train`` flags (tests/test_accelerate.py)."""
+Each rank writes its own file ``$RANK_DIGEST_DIR/rank<r>.txt`` (two processes printing to one shared stdout
+pipe can lose a line to interleaving). Run under ``accelerate launch`` with the usual ``lerobot-train`` flags
+(tests/test_accelerate.py)."""
 
 import hashlib
 import os
+from pathlib import Path
 
 import lerobot.scripts.lerobot_train as lerobot_train
 
@@ -32,4 +35,8 @@ def digest_line(policy) -> str:
 if __name__ == "__main__":
     lerobot_train.update_policy = _spy
     lerobot_train.main()
-    print(digest_line(_seen["policy"]), flush=True)
+    rank = os.environ.get("RANK", "0")
+    out = Path(os.environ["RANK_DIGEST_DIR"]) / f"rank{rank}.txt"
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text(digest_line(_seen["policy"]) + "\n")
+    tmp.replace(out)  # complete or absent, never half-written

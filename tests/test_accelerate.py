@@ -54,7 +54,8 @@ def free_port() -> int:
 
 
 def accelerate_train(
-    tmp_path: Path, data: LeRobotDataset, out: Path, *policy_args: str, script: list[str] | None = None
+    tmp_path: Path, data: LeRobotDataset, out: Path, *policy_args: str, script: list[str] | None = None,
+    extra_env: dict[str, str] | None = None,
 ) -> str:
     """``accelerate launch --multi_gpu --num_processes=2 -m lerobot.scripts.lerobot_train ...`` on the CPU.
 
@@ -62,7 +63,7 @@ def accelerate_train(
     ``--policy.device=cpu`` makes LeRobot's Accelerator run them as a MULTI_CPU (gloo) DDP job.
     """
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", HF_HUB_OFFLINE="1")
-    env["WANDB_MODE"] = "disabled"
+    env.update(extra_env or {}, WANDB_MODE="disabled")
     env["HF_HOME"] = str(tmp_path / "hf_home")  # no user accelerate config file can change the launch
     env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     cmd = [
@@ -120,12 +121,16 @@ def test_accelerate_launch_two_cpu_processes(tmp_path, tiny_dataset):
 
     # --- flowmpc on that FM checkpoint: the FM stays frozen, the world model trains, targets follow by EMA
     mpc_out = tmp_path / "flowmpc"
-    # same lerobot-train main(), plus a per-rank digest of the trained weights at the end
+    # same lerobot-train main(), plus a per-rank digest of the trained weights at the end, one file per rank
+    digest_dir = tmp_path / "rank_digests"
+    digest_dir.mkdir()
     log = accelerate_train(tmp_path, data, mpc_out, *FLOWMPC_ARGS, f"--policy.fm_policy_path={fm_ckpt}",
-                           script=[str(Path(__file__).with_name("ddp_rank_digest.py"))])
+                           script=[str(Path(__file__).with_name("ddp_rank_digest.py"))],
+                           extra_env={"RANK_DIGEST_DIR": str(digest_dir)})
     mpc_first, mpc_last = check_two_process_run(log, mpc_out)
-    digests = sorted(line.split(" ", 2)[1:] for line in log.splitlines() if line.startswith("RANK_DIGEST"))
-    assert [rank for rank, _ in digests] == ["rank=0", "rank=1"], log[-3000:]
+    assert sorted(p.name for p in digest_dir.iterdir()) == ["rank0.txt", "rank1.txt"], log[-3000:]
+    digests = [(digest_dir / f"rank{r}.txt").read_text().strip().split(" ", 2)[1:] for r in (0, 1)]
+    assert [rank for rank, _ in digests] == ["rank=0", "rank=1"]
     assert digests[0][1] == digests[1][1]  # identical FM, world model and EMA targets on both ranks
     assert digests[0][1].startswith("wrapper=DistributedDataParallel ")
     assert {"fm", "world_model", "world_model/targets"} <= {p.split("=")[0] for p in digests[0][1].split()}
