@@ -278,10 +278,11 @@ def test_missing_camera_at_inference_is_a_clear_error():
 
 
 # ---------------------------------------------------------------- save / load
-@pytest.mark.parametrize(("with_camera", "pool"), [(False, "spatial_softmax"), (True, "spatial_softmax"),
-                                                  (True, "flatten")])
-def test_save_load_round_trip_is_exact(tmp_path, with_camera, pool):
-    policy = make_policy(with_camera, small_conv_pool=pool)
+@pytest.mark.parametrize(("with_camera", "pool", "out_relu"),
+                         [(False, "spatial_softmax", True), (True, "spatial_softmax", True),
+                          (True, "flatten", True), (True, "flatten", False)])
+def test_save_load_round_trip_is_exact(tmp_path, with_camera, pool, out_relu):
+    policy = make_policy(with_camera, small_conv_pool=pool, small_conv_out_relu=out_relu)
     batch = make_batch(with_camera)
     # One optimizer step so that weights differ from a fresh init with the same seed.
     opt = torch.optim.Adam(policy.parameters(), lr=1e-2)
@@ -293,6 +294,7 @@ def test_save_load_round_trip_is_exact(tmp_path, with_camera, pool):
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = FlowMatchingPolicy.from_pretrained(tmp_path / "ckpt")
     assert loaded.config.type == "flow_matching" and not loaded.training
+    assert loaded.config.small_conv_out_relu is out_relu
     got = loaded.sample_action_chunks(batch, 4, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(got, expected, rtol=0, atol=0)
     torch.testing.assert_close(loaded(batch, generator=torch.Generator().manual_seed(1))[0], expected_loss,
@@ -311,6 +313,16 @@ def test_flatten_pool_keeps_the_latent_width_and_sees_where_a_pixel_is():
     a[..., 2:6, 2:6], b[..., 12:16, 12:16] = 3.0, 3.0
     feats = [enc.out(enc.pool(enc.backbone(x))) for x in (a, b)]
     assert not torch.allclose(feats[0], feats[1])
+
+
+@pytest.mark.parametrize("out_relu", [True, False])
+def test_small_conv_out_relu_is_the_only_difference_on_the_latent(out_relu):
+    policy = make_policy(True, small_conv_pool="flatten", small_conv_out_relu=out_relu).eval()
+    enc = policy.rgb_encoder[0]
+    x = torch.randn(6, 3, 20, 20, generator=torch.Generator().manual_seed(0))
+    linear = enc.out(enc.pool(enc.backbone(x)))  # (6, 8) before the optional ReLU
+    assert (linear < 0).any() and (linear > 0).any()
+    torch.testing.assert_close(enc(x), linear.relu() if out_relu else linear, rtol=0, atol=0)
 
 
 def test_resnet_encoder_builds_offline_and_encodes():

@@ -75,6 +75,8 @@ class FlowMatchingConfig(PreTrainedConfig):
     small_conv_channels: tuple[int, ...] = (32, 64, 64)
     # small_conv feature pooling: "spatial_softmax" (keypoints) or "flatten" (a Linear over the whole map).
     small_conv_pool: str = "spatial_softmax"
+    # ReLU on the small_conv latent (as in LeRobot's diffusion encoder); False: no latent dim stuck at 0.
+    small_conv_out_relu: bool = True
 
     # --- Velocity U-Net (LeRobot's DiffusionConditionalUnet1d) ---
     # Channel widths of the U-Net stages; the horizon must be divisible by 2 ** (len(down_dims) - 1).

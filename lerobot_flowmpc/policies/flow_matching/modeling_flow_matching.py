@@ -74,6 +74,7 @@ class SmallConvRgbEncoder(nn.Module):
         with torch.no_grad():
             feature_shape = self.backbone(torch.zeros(1, channels, height, width)).shape[1:]  # (C', H', W')
         self.feature_dim = config.spatial_softmax_num_keypoints * 2
+        self.out_relu = config.small_conv_out_relu
         if config.small_conv_pool == "flatten":
             self.pool = nn.Flatten()  # (B, C', H', W') -> (B, C'*H'*W'): every position keeps its own weight
             self.out = nn.Linear(feature_shape.numel(), self.feature_dim)
@@ -88,7 +89,8 @@ class SmallConvRgbEncoder(nn.Module):
         if self.crop_shape is not None:
             x = self.random_crop(x) if self.training else self.center_crop(x)
         x = torch.flatten(self.pool(self.backbone(x)), start_dim=1)  # (B, K, 2) -> (B, 2K), or (B, C'*H'*W')
-        return F.relu(self.out(x))
+        z = self.out(x)  # (B, feature_dim)
+        return F.relu(z) if self.out_relu else z
 
 
 def _unet_view(config: FlowMatchingConfig) -> SimpleNamespace:
