@@ -46,7 +46,9 @@ def test_fm_camera_flags_parse_to_the_preset_encoder():
         cfg = draccus.parse(FlowMatchingConfig, args=args)
         resize = (size.fm_resize, size.fm_resize) if size.fm_resize else None
         assert (cfg.vision_backbone, cfg.crop_shape, cfg.resize_shape, cfg.small_conv_channels,
-                cfg.small_conv_pool) == ("small_conv", crop, resize, size.fm_conv_channels, size.fm_pool)
+                cfg.small_conv_pool, cfg.small_conv_out_relu) == (
+            "small_conv", crop, resize, size.fm_conv_channels, size.fm_pool, size.fm_out_relu)
+    assert FULL.fm_out_relu and not BENCH_RGB.fm_out_relu  # both values reach the encoder
 
 
 @pytest.mark.slow

@@ -59,6 +59,8 @@ class DemoSize(draccus.ChoiceRegistry):
     fm_resize: int = 0
     # Pooling of the FM's small_conv feature map: "spatial_softmax" or "flatten".
     fm_pool: str = "spatial_softmax"
+    # ReLU on the FM's small_conv latent (as in LeRobot's diffusion encoder); false: none.
+    fm_out_relu: bool = True
     # Store camera frames as h264 video (smaller files); false: PNG images, exactly what the env rendered.
     video: bool = True
     # Offline world-model steps.
@@ -226,6 +228,8 @@ class RgbBenchSize(DemoSize):
     fm_resize: int = 64
     # Pooling of the FM's small_conv feature map: "spatial_softmax" or "flatten".
     fm_pool: str = "flatten"
+    # ReLU on the FM's small_conv latent (as in LeRobot's diffusion encoder); false: none.
+    fm_out_relu: bool = False
     # Store camera frames as h264 video (smaller files); false: PNG images, exactly what the env rendered.
     video: bool = False
     # Online env transitions.

@@ -172,7 +172,8 @@ def fm_camera_args(size: DemoSize) -> list[str]:
     return ["--policy.vision_backbone=small_conv", f"--policy.crop_shape={crop}",
             f"--policy.resize_shape={resize}",
             f"--policy.small_conv_channels=[{','.join(map(str, size.fm_conv_channels))}]",
-            f"--policy.small_conv_pool={size.fm_pool}"]
+            f"--policy.small_conv_pool={size.fm_pool}",
+            f"--policy.small_conv_out_relu={str(size.fm_out_relu).lower()}"]
 
 
 def _env_args(task: str, obs_mode: str, size: DemoSize) -> list[str]:
