@@ -22,7 +22,7 @@ expert, then the same FM, world model, online phase and evaluation.
 object pose; FlowMPC's model state x = [s, z_viz] with the frozen FM's visual latent): ManiSkill's 128x128
 camera stored as PNG, 200 demos, FM 64 x 4000 without random crop, its encoder resizing to 64x64 and
 flattening the feature map, 4000 online env steps, 200 evaluation episodes per policy. The evaluation stage
-runs one process per policy, as many at once as there are cores (``--eval_jobs``).
+splits each policy's seeds into one range per core, one ``flowmpc-eval`` process each (``--eval_jobs``).
 
 Options as the demo's (``DemoConfig``), with this benchmark's defaults: ``--size.type=bench``,
 ``--ablations=true``, ``--quiet=true``.

@@ -1,5 +1,6 @@
 """The main job's pipeline end to end at toy size: every stage runs for real, outputs are complete."""
 
+import dataclasses
 import json
 
 import draccus
@@ -9,7 +10,9 @@ from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.demo import BENCH, FULL, TOY, DemoConfig, run_demo
 from lerobot_flowmpc.demo.config import BENCH_RGB, ToySize
 from lerobot_flowmpc.demo.pipeline import fm_camera_args
-from lerobot_flowmpc.eval.metrics import wilson_interval
+from lerobot_flowmpc.demo.processes import merge_parts, seed_ranges
+from lerobot_flowmpc.eval.metrics import EpisodeResult, wilson_interval
+from lerobot_flowmpc.eval.rollouts import Variant, variant_result
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 
 
@@ -93,8 +96,9 @@ def test_demo_toy_pipeline(tmp_path, capsys):
 @pytest.mark.slow
 def test_demo_toy_pipeline_with_a_sac_expert_and_the_latent_world_model(tmp_path, capsys):
     out = tmp_path / "demo"
-    result = run_demo(out, TOY, quiet=True, expert="sac", world_model="latent", horizon=2,
-                      eval_jobs=2)  # one flowmpc-eval process per policy (the toy pipeline above: in-process)
+    size = dataclasses.replace(TOY, eval_batch=1)  # two seed ranges of one episode per policy
+    result = run_demo(out, size, quiet=True, expert="sac", world_model="latent", horizon=2,
+                      eval_jobs=2)  # flowmpc-eval processes (the toy pipeline above: in-process)
     printed = capsys.readouterr().out
     for stage in range(1, 7):
         assert f"=== [{stage}/6]" in printed  # the SAC expert is trained first
@@ -111,5 +115,31 @@ def test_demo_toy_pipeline_with_a_sac_expert_and_the_latent_world_model(tmp_path
     assert set(summary["stage_seconds"]) == {"sac_train", "collect", "fm_train", "flowmpc_offline_train",
                                              "flowmpc_online", "eval"}
     assert list(result["results"]) == ["FM", "FlowMPC", "FlowMPC rerank"]
-    eval_logs = sorted(p.name for p in (out / "logs").glob("eval_*.log"))  # one flowmpc-eval per policy
-    assert eval_logs == ["eval_00.log", "eval_01.log", "eval_02.log"]
+    eval_logs = sorted(p.name for p in (out / "logs").glob("eval_*.log"))  # one flowmpc-eval per seed range
+    assert eval_logs == [f"eval_{k:02d}.log" for k in range(6)]
+    parts = [json.loads((out / "eval_parts" / f"{k:02d}" / "results.json").read_text())["results"]
+             for k in range(6)]
+    for label, res in result["results"].items():  # the two ranges merged back in seed order
+        assert [e["seed"] for e in res["episodes"]] == [100_000, 100_001] and res["n_episodes"] == 2, label
+        part_s = [part[label]["eval_s"] for part in parts if label in part]
+        assert len(part_s) == 2 and res["eval_s"] == sum(part_s)
+
+
+def test_seed_ranges_split_whole_batches():
+    assert seed_ranges(200, 2, 10, 100_000) == [(100_000, 100), (100_100, 100)]
+    assert seed_ranges(25, 2, 10, 0) == [(0, 20), (20, 5)]  # 12.5 rounded up to two batches of 10
+    assert seed_ranges(2, 2, 10, 0) == [(0, 2)]  # fewer episodes than one batch: one range
+    assert seed_ranges(7, 3, 1, 5) == [(5, 3), (8, 3), (11, 1)]
+    assert seed_ranges(4, 1, 3, 0) == [(0, 4)]
+    for n, parts, batch in ((200, 2, 10), (101, 4, 10), (7, 3, 2), (1, 5, 1)):
+        ranges = seed_ranges(n, parts, batch, 0)
+        assert len(ranges) <= parts and sum(k for _, k in ranges) == n  # every seed once, in order
+        assert [first for first, _ in ranges] == [sum(k for _, k in ranges[:i]) for i in range(len(ranges))]
+
+
+def test_merged_seed_ranges_equal_one_evaluation_of_all_seeds():
+    episodes = [EpisodeResult(seed=100 + i, anytime=i % 2 == 0, end=i % 3 == 0, sum_reward=float(i),
+                              length=50) for i in range(5)]
+    variant = Variant("FlowMPC", "ckpt", ["--mode=rerank"])
+    parts = [variant_result(variant, episodes[:3], 2.0), variant_result(variant, episodes[3:], 1.5)]
+    assert merge_parts(variant, parts) == variant_result(variant, episodes, 3.5)

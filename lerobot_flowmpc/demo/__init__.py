@@ -1,7 +1,8 @@
 """The whole FlowMPC pipeline in one command (``python -m lerobot_flowmpc.demo``, ``make demo``).
 
 ``config`` (``DemoConfig`` and the stage sizes ``FULL``, ``TOY``, ``BENCH``), ``pipeline`` (``run_demo``: the
-stages) and ``cli`` (the command line).
+stages), ``processes`` (the stages' subprocesses; the evaluation split into seed ranges) and ``cli`` (the
+command line).
 """
 
 from lerobot_flowmpc.demo.config import BENCH, FULL, TOY, DemoConfig, DemoSize

@@ -273,7 +273,7 @@ class DemoConfig:
     rerank: bool = True
     # Do not echo the training commands' output (logs/ keeps it).
     quiet: bool = False
-    # Policies evaluated at once, one flowmpc-eval process each (0: one per CPU core; 1: in-process, in turn).
+    # flowmpc-eval processes at once, each policy's seeds split over them (0: one per core; 1: in-process).
     eval_jobs: int = 0
 
     @reports_errors

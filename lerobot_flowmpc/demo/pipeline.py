@@ -28,13 +28,13 @@ import json
 import os
 import resource
 import shutil
-import subprocess
 import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
 
 from lerobot_flowmpc.demo.config import DemoSize
+from lerobot_flowmpc.demo.processes import evaluate_in_processes, run_stage
 
 CKPT = Path("checkpoints") / "last" / "pretrained_model"
 
@@ -68,83 +68,6 @@ def cpu_seconds() -> float:
 
 def _banner(i: int, n: int, title: str, t_start: float) -> None:
     print(f"\n=== [{i}/{n}] {title}  (elapsed {time.perf_counter() - t_start:.0f}s) ===", flush=True)
-
-
-def _stage_env() -> dict[str, str]:
-    """A stage's environment: one thread per stage; LeRobotDataset windows from cached columns (the same
-    items, compat.column_cache)."""
-    return {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
-            "FLOWMPC_COLUMN_CACHE": os.environ.get("FLOWMPC_COLUMN_CACHE", "1")}
-
-
-def _echo(cmd: list[str]) -> None:
-    print("$ " + " ".join(cmd[1:] if cmd[0] == sys.executable else cmd), flush=True)
-
-
-def _run(cmd: list[str], log_path: Path, quiet: bool) -> None:
-    """Run a CLI stage, echoing its output (or only its tail when quiet) and keeping a log file."""
-    env = _stage_env()
-    _echo(cmd)
-    tail: list[str] = []
-    with open(log_path, "w") as log, subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, bufsize=1
-    ) as proc:
-        for line in proc.stdout:
-            log.write(line)
-            tail = (tail + [line])[-30:]
-            if not quiet:
-                print(line, end="", flush=True)
-        proc.wait()
-    if proc.returncode != 0:
-        sys.stdout.write("".join(tail))
-        raise SystemExit(f"stage failed (exit {proc.returncode}): {' '.join(cmd[1:4])} ... see {log_path}")
-
-
-def _run_parallel(jobs: list[tuple[list[str], Path]], workers: int) -> None:
-    """Run the ``(command, log file)`` jobs, at most ``workers`` at once (one torch thread each, as ``_run``);
-    on a failure the others are stopped and its log's tail is printed."""
-    env = _stage_env()
-    pending, running = list(jobs), []
-    try:
-        while pending or running:
-            while pending and len(running) < workers:
-                cmd, log_path = pending.pop(0)
-                _echo(cmd)
-                log = open(log_path, "w")  # noqa: SIM115 - closed when the process ends
-                running.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log,
-                                log_path))
-            time.sleep(0.5)
-            for job in [j for j in running if j[0].poll() is not None]:
-                proc, log, log_path = job
-                log.close()
-                running.remove(job)
-                if proc.returncode != 0:
-                    sys.stdout.write("".join(log_path.read_text().splitlines(keepends=True)[-30:]))
-                    raise SystemExit(f"stage failed (exit {proc.returncode}): {' '.join(proc.args[1:4])} ... "
-                                     f"see {log_path}")
-    finally:
-        for proc, log, _ in running:
-            proc.kill()
-            proc.wait()
-            log.close()
-
-
-def _evaluate_in_processes(groups: list[tuple[list, int]], env_args: list[str], batch: int, parts: Path,
-                           logs: Path, workers: int) -> dict[str, dict]:
-    """``flowmpc-eval`` once per variant (groups: variants and their episode count, seeds ``EVAL_SEED``+),
-    ``workers`` at a time; returns ``{label: result}`` in the variants' order, as ``evaluate_variants``."""
-    jobs, outs = [], []
-    for variants, n_episodes in groups:
-        for variant in variants:
-            out = parts / f"{len(outs):02d}"
-            overrides = [f"--policy.{o.removeprefix('--')}" for o in variant.overrides]
-            jobs.append(([sys.executable, "-m", "lerobot_flowmpc.eval.cli", *env_args,
-                          f"--policy.path={variant.path}", f"--label={variant.label}", *overrides,
-                          f"--n_episodes={n_episodes}", f"--batch_size={batch}", f"--seed={EVAL_SEED}",
-                          f"--output_dir={out}"], logs / f"eval_{len(outs):02d}.log"))
-            outs.append((variant.label, out))
-    _run_parallel(jobs, workers)
-    return {label: json.loads((out / "results.json").read_text())["results"][label] for label, out in outs}
 
 
 def _train_cmd(args: list[str], steps: int, batch: int, workers: int, seed: int, out: Path) -> list[str]:
@@ -206,8 +129,8 @@ def run_demo(
     no constraint), the offline checkpoint (no online data) and the online one without the trust region
     and gate (no constraint). ``expert="sac"`` collects the demonstrations with the SAC checkpoint at
     ``expert_path``, or trains one first (``SAC_RECIPE``, ``size.sac_steps`` env steps) into ``sac/``.
-    ``eval_jobs``: policies evaluated at once, each in its own ``flowmpc-eval`` process (0: one per CPU core;
-    1: one after the other in this process)."""
+    ``eval_jobs``: ``flowmpc-eval`` processes at once, each policy's seeds split into that many ranges (0: one
+    per CPU core; 1: one policy after the other in this process)."""
     import lerobot_flowmpc  # noqa: F401
     from lerobot_flowmpc.datasets.collect import collect_demos
     from lerobot_flowmpc.datasets.writing import quiet_writer_logs
@@ -240,7 +163,7 @@ def run_demo(
         _banner(1, n, f"SAC expert: flowmpc-train-sac ({size.sac_steps} env steps)", t0)
         t = time.perf_counter()
         expert_path = output_dir / "sac"
-        _run(_sac_cmd(task, size, seed, expert_path), logs / "sac_train.log", quiet)
+        run_stage(_sac_cmd(task, size, seed, expert_path), logs / "sac_train.log", quiet)
         stage_done("sac_train", t)
     _banner(i, n, f"{expert} expert -> LeRobotDataset ({size.episodes} episodes, obs_mode={obs_mode})", t0)
     t = time.perf_counter()
@@ -269,7 +192,7 @@ def run_demo(
     ]
     if obs_mode == "rgb":
         fm_policy += fm_camera_args(size)
-    _run(_train_cmd(fm_policy + data_args, size.fm_steps, size.fm_batch, size.num_workers, seed, fm_dir),
+    run_stage(_train_cmd(fm_policy + data_args, size.fm_steps, size.fm_batch, size.num_workers, seed, fm_dir),
          logs / "fm_train.log", quiet)
     stage_done("fm_train", t)
 
@@ -288,14 +211,14 @@ def run_demo(
         "--policy.device=cpu", "--policy.push_to_hub=false",
         f"--policy.scheduler_decay_steps={size.wm_steps}",
     ]
-    _run(_train_cmd(wm_policy + data_args, size.wm_steps, size.wm_batch, size.num_workers, seed, wm_dir),
+    run_stage(_train_cmd(wm_policy + data_args, size.wm_steps, size.wm_batch, size.num_workers, seed, wm_dir),
          logs / "flowmpc_offline_train.log", quiet)
     stage_done("flowmpc_offline_train", t)
 
     _banner(i + 3, n, f"FlowMPC online phase: flowmpc-train-online ({size.online_steps} env steps)", t0)
     t = time.perf_counter()
     online_dir = output_dir / "flowmpc_online"
-    _run([py, "-m", "lerobot_flowmpc.online.train_online", f"--policy.path={wm_dir / CKPT}", *data_args,
+    run_stage([py, "-m", "lerobot_flowmpc.online.train_online", f"--policy.path={wm_dir / CKPT}", *data_args,
           *_env_args(task, obs_mode, size), *cam, f"--online_steps={size.online_steps}",
           f"--warmup_updates={size.online_warmup}", f"--batch_size={size.online_batch}",
           f"--n_envs={size.online_envs}",
@@ -327,8 +250,8 @@ def run_demo(
     workers = eval_jobs or os.cpu_count() or 1
     if workers > 1:
         groups = [(variants, size.eval_episodes), (ablation_variants, n_abl)]
-        results = _evaluate_in_processes(groups, env_args, size.eval_batch, output_dir / "eval_parts", logs,
-                                         workers)
+        results = evaluate_in_processes(groups, env_args, size.eval_batch, EVAL_SEED,
+                                        output_dir / "eval_parts", logs, workers)
     else:
         results = evaluate.evaluate_variants(variants, env_cfg, size.eval_episodes, size.eval_batch,
                                              EVAL_SEED)

@@ -6,7 +6,8 @@ Every variant runs on the same env seeds ``seed, seed + 1, ...``.
 
 - ``Variant``: a checkpoint plus config overrides; ``load_policy`` builds it as ``lerobot-eval`` does;
   ``check_variants``: every checkpoint loads and fits the env, checked before the first episode.
-- ``evaluate_policy``: episodes of one loaded policy; ``evaluate_variants``: each variant on the same seeds.
+- ``evaluate_policy``: episodes of one loaded policy; ``evaluate_variants``: each variant on the same seeds;
+  ``variant_result``: one variant's entry of its result.
 - ``find_checkpoints``: the ``checkpoints/<step>`` of a ``lerobot-train`` output dir.
 - ``parse_env_config``: an ``EnvConfig`` from ``--env.*`` arguments.
 """
@@ -130,6 +131,13 @@ def evaluate_policy(
     return episodes[:n_episodes]
 
 
+def variant_result(variant: Variant, episodes: list[EpisodeResult], eval_s: float) -> dict:
+    """One variant's entry of ``evaluate_variants``: ``aggregate(episodes)`` plus the checkpoint, its
+    overrides, the seconds spent and the per-episode results."""
+    return {**aggregate(episodes), "path": variant.path, "overrides": list(variant.overrides),
+            "eval_s": eval_s, "episodes": episodes_to_json(episodes)}
+
+
 def evaluate_variants(
     variants: list[Variant],
     env_cfg: EnvConfig,
@@ -161,12 +169,7 @@ def evaluate_variants(
                 episodes += evaluate_policy(
                     policy, pre, post, env_pre, env_post, vec_env, n_episodes, start_seed
                 )
-            agg = aggregate(episodes)
-            agg["path"] = variant.path
-            agg["overrides"] = list(variant.overrides)
-            agg["eval_s"] = time.perf_counter() - t0
-            agg["episodes"] = episodes_to_json(episodes)
-            results[variant.label] = agg
+            results[variant.label] = agg = variant_result(variant, episodes, time.perf_counter() - t0)
             tqdm.write(
                 f"{variant.label}: end {100 * agg['end']['rate']:.1f}%  anytime "
                 f"{100 * agg['anytime']['rate']:.1f}%  ({agg['n_episodes']} ep, {agg['eval_s']:.1f}s)"
