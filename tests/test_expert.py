@@ -51,3 +51,21 @@ def test_expert_reset_selected_envs_and_bad_inputs():
     assert expert.phase.tolist() == [3, APPROACH, 3]
     expert.reset()
     assert expert.phase is None
+
+
+@pytest.mark.xfail(strict=True, reason="known flaw, not yet mended (docs/results.md, fifth camera run): "
+                   "ManiSkill's is_grasped after reset is the previous episode's")
+def test_the_observation_after_reset_does_not_depend_on_the_episode_before():
+    cfg = ManiSkillEnvConfig(obs_mode="state", privileged_state=True, render=False, sim_backend="cpu")
+    env = make_vector_env(cfg, n_envs=1)
+    try:
+        fresh, _ = env.reset(seed=[SEEDS[0]])
+        expert = ScriptedPickExpert(cfg.task, cfg.control_mode)
+        obs = fresh
+        for _ in range(cfg.episode_length):  # the expert ends its episode holding the cube at the goal
+            obs, *_ = env.step(expert.act(obs["environment_state"]))
+        again, _ = env.reset(seed=[SEEDS[0]])
+        # today only extra/is_grasped differs (1 after a grasping episode, 0 in a fresh env)
+        np.testing.assert_array_equal(again["environment_state"], fresh["environment_state"])
+    finally:
+        env.close()
