@@ -193,7 +193,7 @@ def run_demo(
     if obs_mode == "rgb":
         fm_policy += fm_camera_args(size)
     run_stage(_train_cmd(fm_policy + data_args, size.fm_steps, size.fm_batch, size.num_workers, seed, fm_dir),
-         logs / "fm_train.log", quiet)
+              logs / "fm_train.log", quiet)
     stage_done("fm_train", t)
 
     _banner(i + 2, n, f"FlowMPC world model, offline: lerobot-train ({size.wm_steps} steps)", t0)
@@ -212,20 +212,21 @@ def run_demo(
         f"--policy.scheduler_decay_steps={size.wm_steps}",
     ]
     run_stage(_train_cmd(wm_policy + data_args, size.wm_steps, size.wm_batch, size.num_workers, seed, wm_dir),
-         logs / "flowmpc_offline_train.log", quiet)
+              logs / "flowmpc_offline_train.log", quiet)
     stage_done("flowmpc_offline_train", t)
 
     _banner(i + 3, n, f"FlowMPC online phase: flowmpc-train-online ({size.online_steps} env steps)", t0)
     t = time.perf_counter()
     online_dir = output_dir / "flowmpc_online"
     run_stage([py, "-m", "lerobot_flowmpc.online.train_online", f"--policy.path={wm_dir / CKPT}", *data_args,
-          *_env_args(task, obs_mode, size), *cam, f"--online_steps={size.online_steps}",
-          f"--warmup_updates={size.online_warmup}", f"--batch_size={size.online_batch}",
-          f"--n_envs={size.online_envs}",
-          f"--save_freq={size.online_steps}", f"--eval_freq={size.online_eval_freq}",
-          f"--eval.n_episodes={size.online_eval_episodes}", f"--eval.batch_size={size.eval_batch}",
-          f"--eval.seed={ONLINE_EVAL_SEED}", f"--seed={seed + ONLINE_SEED}", f"--output_dir={online_dir}"],
-         logs / "flowmpc_online.log", quiet)
+               *_env_args(task, obs_mode, size), *cam, f"--online_steps={size.online_steps}",
+               f"--warmup_updates={size.online_warmup}", f"--batch_size={size.online_batch}",
+               f"--n_envs={size.online_envs}",
+               f"--save_freq={size.online_steps}", f"--eval_freq={size.online_eval_freq}",
+               f"--eval.n_episodes={size.online_eval_episodes}", f"--eval.batch_size={size.eval_batch}",
+               f"--eval.seed={ONLINE_EVAL_SEED}", f"--seed={seed + ONLINE_SEED}",
+               f"--output_dir={online_dir}"],
+              logs / "flowmpc_online.log", quiet)
     stage_done("flowmpc_online", t)
 
     _banner(i + 4, n, f"evaluation: FM vs FlowMPC on the same {size.eval_episodes} seeds", t0)
