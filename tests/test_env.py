@@ -9,6 +9,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -16,6 +17,7 @@ import torch
 from lerobot.envs.utils import env_to_policy_features, preprocess_observation
 
 from lerobot_flowmpc.envs.configuration_maniskill import PROPRIO_KEYS, ManiSkillEnvConfig
+from lerobot_flowmpc.envs.contact_flags import ResetContactFlags
 from lerobot_flowmpc.envs.maniskill import (
     ManiSkillGPUVectorEnv,
     derive_state_layout,
@@ -291,3 +293,40 @@ def test_pick_single_ycb_missing_assets_then_synthetic_assets(tmp_path):
 def test_fps_must_match_control_frequency():
     with pytest.raises(ValueError, match=r"fps=30 differs from PickCube-v1's control frequency 20 Hz"):
         make_maniskill_env(ManiSkillEnvConfig(obs_mode="state", fps=30, render=False), 1, "cpu")
+
+
+class _StaleFlagEnv(gym.Env):
+    """Returns a (3, 4) all-ones flat state from reset, as ManiSkill's stale contact report would."""
+
+    def __init__(self, dict_obs: bool):
+        self.dict_obs = dict_obs
+        self.state = torch.ones(3, 4)
+
+    def reset(self, *, seed=None, options=None):
+        return ({"state": self.state, "sensor_data": {}} if self.dict_obs else self.state), {}
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+@pytest.mark.parametrize(("options", "zero_rows"),
+                         [(None, [0, 1, 2]), ({"env_idx": torch.tensor([2, 0])}, [0, 2])])
+def test_reset_contact_flags_zeroes_the_flag_columns_of_the_reset_rows_only(dict_obs, options, zero_rows):
+    inner = _StaleFlagEnv(dict_obs)
+    env = ResetContactFlags(inner, [slice(1, 2), slice(3, 4)])
+    obs, _ = env.reset(seed=0, options=options)
+    state = obs["state"] if dict_obs else obs
+    expected = torch.ones(3, 4)
+    expected[zero_rows, 1] = 0
+    expected[zero_rows, 3] = 0
+    assert torch.equal(state, expected)
+    assert torch.equal(inner.state, torch.ones(3, 4))  # the wrapped env's tensor is not written to
+    if dict_obs:
+        assert obs["sensor_data"] == {}
+
+
+def test_reset_contact_flags_wraps_every_maniskill_env_of_the_package():
+    env = make_maniskill_env(ManiSkillEnvConfig(obs_mode="state", render=False), 1, "cpu")
+    try:
+        assert isinstance(env, ResetContactFlags)
+        assert env.flag_slices == [state_layout("PickCube-v1")["extra/is_grasped"]]
+    finally:
+        env.close()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
-from lerobot_flowmpc.envs.maniskill import make_vector_env
+from lerobot_flowmpc.envs.maniskill import make_vector_env, state_layout
 from lerobot_flowmpc.experts.scripted import APPROACH, ScriptedPickExpert
 
 SEEDS = [11, 12]
@@ -53,8 +53,6 @@ def test_expert_reset_selected_envs_and_bad_inputs():
     assert expert.phase is None
 
 
-@pytest.mark.xfail(strict=True, reason="known flaw, not yet mended (docs/results.md, fifth camera run): "
-                   "ManiSkill's is_grasped after reset is the previous episode's")
 def test_the_observation_after_reset_does_not_depend_on_the_episode_before():
     cfg = ManiSkillEnvConfig(obs_mode="state", privileged_state=True, render=False, sim_backend="cpu")
     env = make_vector_env(cfg, n_envs=1)
@@ -63,9 +61,12 @@ def test_the_observation_after_reset_does_not_depend_on_the_episode_before():
         expert = ScriptedPickExpert(cfg.task, cfg.control_mode)
         obs = fresh
         for _ in range(cfg.episode_length):  # the expert ends its episode holding the cube at the goal
-            obs, *_ = env.step(expert.act(obs["environment_state"]))
+            obs, _, _, _, info = env.step(expert.act(obs["environment_state"]))
+        grasped = state_layout(cfg.task)["extra/is_grasped"]
+        # the episode ended grasping, which ManiSkill alone still reports after reset (envs/contact_flags.py)
+        assert info["final_obs"][0]["environment_state"][grasped] == 1.0
+        assert obs["environment_state"][0, grasped] == 0.0  # the same-step autoreset's first observation
         again, _ = env.reset(seed=[SEEDS[0]])
-        # today only extra/is_grasped differs (1 after a grasping episode, 0 in a fresh env)
         np.testing.assert_array_equal(again["environment_state"], fresh["environment_state"])
     finally:
         env.close()

@@ -1,7 +1,8 @@
 """ManiSkill3 envs behind LeRobot's VectorEnv interface: construction, observation mapping, metrics.
 
 - `make_maniskill_env(cfg, num_envs, sim_backend)`: the raw ManiSkill env (`gym.make`), with clear errors
-  for a missing Vulkan driver or missing YCB assets.
+  for a missing Vulkan driver or missing YCB assets, and the contact flags true after reset
+  (`contact_flags.py`: ManiSkill's `is_grasped` would otherwise be the previous episode's).
 - `map_observation(ms_obs, cfg)`: ManiSkill obs (internally always obs_mode "rgb+state" or "state", so the
   flat privileged state is available) -> LeRobot raw dict of batched numpy arrays.
 - `ManiSkillLeRobotEnv`: one CPU ManiSkill env as a standard (unbatched, numpy) gym env.
@@ -29,6 +30,7 @@ from lerobot_flowmpc.envs.configuration_maniskill import (
     ManiSkillEnvConfig,
     layout_slices,
 )
+from lerobot_flowmpc.envs.contact_flags import reset_contact_flags
 
 ROBOT_UIDS = "panda"
 YCB_DOWNLOAD_CMD = "python -m mani_skill.utils.download_asset ycb"
@@ -129,7 +131,7 @@ def make_maniskill_env(cfg: ManiSkillEnvConfig, num_envs: int = 1, sim_backend: 
             f"ManiSkill's state layout for {cfg.task} is {layout}, not the declared "
             f"{state_layout(cfg.task)}; this package supports mani-skill 3.0.1 with the Panda arm."
         )
-    return env
+    return reset_contact_flags(env, layout)
 
 
 def map_observation(ms_obs: dict | torch.Tensor, cfg: ManiSkillEnvConfig) -> dict[str, Any]:

@@ -23,17 +23,22 @@ def _check_env_id(env_id: str) -> None:
 
 def make_sac_state_env(env_id: str, control_mode: str, reward_mode: str, sim_backend: str, num_envs: int):
     """One raw ManiSkill env (`gym.make`) in privileged flat-state mode with the given reward mode, as SAC
-    trains on (num_envs must be 1 for the CPU backend; the GPU backend batches num_envs sub-scenes)."""
+    trains on (num_envs must be 1 for the CPU backend; the GPU backend batches num_envs sub-scenes), its
+    contact flags true after reset as in the LeRobot env (`envs/contact_flags.py`)."""
     import gymnasium as gym
+
+    from lerobot_flowmpc.envs.contact_flags import reset_contact_flags
+    from lerobot_flowmpc.envs.maniskill import derive_state_layout
 
     _check_env_id(env_id)
     backend = "physx_cpu" if sim_backend == "cpu" else "physx_cuda"
     try:
-        return gym.make(env_id, num_envs=num_envs, obs_mode="state", control_mode=control_mode,
-                        reward_mode=reward_mode, sim_backend=backend, render_mode=None)
+        env = gym.make(env_id, num_envs=num_envs, obs_mode="state", control_mode=control_mode,
+                       reward_mode=reward_mode, sim_backend=backend, render_mode=None)
     except (AssertionError, KeyError, ValueError) as e:  # ManiSkill asserts on unknown controllers
         raise ValueError(f"cannot make {env_id} with control_mode={control_mode!r}, "
                          f"reward_mode={reward_mode!r}: {e}") from e
+    return reset_contact_flags(env, derive_state_layout(env))
 
 
 class StateVecEnv:

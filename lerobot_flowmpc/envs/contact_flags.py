@@ -1,0 +1,52 @@
+"""Contact-derived observation flags made true after `reset`.
+
+ManiSkill computes `extra/is_grasped` from the physics engine's contact report, and that report is the one
+of the last *simulated step*: `reset` sets new poses but simulates nothing, so the first observation of an
+episode carries the previous episode's grasp (1 after an episode that ended holding the object). That made
+a policy's first input depend on whatever ran before it in the same process. At the initial state of the
+supported tasks the gripper is open and away from the object, so the true flag is 0; this wrapper writes
+that value into the rows `reset` touched (all, or `options["env_idx"]` for a partial reset).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import torch
+
+# Entries of ManiSkill's flat state that come from the contact report (zero at every initial state).
+CONTACT_FLAG_KEYS = ("extra/is_grasped",)
+
+
+class ResetContactFlags(gym.Wrapper):
+    """Zero the contact-derived `flag_slices` of the flat state (the obs, or obs["state"]) after `reset`."""
+
+    def __init__(self, env: gym.Env, flag_slices: list[slice]):
+        super().__init__(env)
+        self.flag_slices = list(flag_slices)
+
+    def reset(self, *, seed: Any = None, options: dict | None = None) -> tuple[Any, dict]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        if not self.flag_slices:
+            return obs, info
+        rows = (options or {}).get("env_idx")
+        rows = slice(None) if rows is None else torch.as_tensor(rows, dtype=torch.long)  # (n_reset,)
+        if isinstance(obs, dict):
+            obs = {**obs, "state": self._zeroed(obs["state"], rows)}
+        else:
+            obs = self._zeroed(obs, rows)
+        return obs, info
+
+    def _zeroed(self, state: torch.Tensor, rows: slice | torch.Tensor) -> torch.Tensor:
+        state = state.clone()  # (N, D_priv)
+        if isinstance(rows, torch.Tensor):
+            rows = rows.to(state.device)
+        for flag in self.flag_slices:
+            state[rows, flag] = 0
+        return state
+
+
+def reset_contact_flags(env: gym.Env, layout: dict[str, slice]) -> ResetContactFlags:
+    """`env` wrapped so that the `CONTACT_FLAG_KEYS` present in its state `layout` are 0 after reset."""
+    return ResetContactFlags(env, [layout[k] for k in CONTACT_FLAG_KEYS if k in layout])
