@@ -323,6 +323,12 @@ def test_reset_contact_flags_zeroes_the_flag_columns_of_the_reset_rows_only(dict
         assert obs["sensor_data"] == {}
 
 
+def test_reset_contact_flags_keeps_the_flags_of_a_reset_to_saved_states():
+    env = ResetContactFlags(_StaleFlagEnv(dict_obs=False), [slice(1, 2)])
+    obs, _ = env.reset(options={"reset_to_env_states": {"env_states": {}}})  # a saved state may be grasping
+    assert torch.equal(obs, torch.ones(3, 4))
+
+
 def test_reset_contact_flags_wraps_every_maniskill_env_of_the_package():
     env = make_maniskill_env(ManiSkillEnvConfig(obs_mode="state", render=False), 1, "cpu")
     try:

@@ -5,7 +5,8 @@ of the last *simulated step*: `reset` sets new poses but simulates nothing, so t
 episode carries the previous episode's grasp (1 after an episode that ended holding the object). That made
 a policy's first input depend on whatever ran before it in the same process. At the initial state of the
 supported tasks the gripper is open and away from the object, so the true flag is 0; this wrapper writes
-that value into the rows `reset` touched (all, or `options["env_idx"]` for a partial reset).
+that value into the rows `reset` touched (all, or `options["env_idx"]` for a partial reset). A reset to
+saved states (`options["reset_to_env_states"]`) may restore a grasp, so there the flags stay ManiSkill's.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ class ResetContactFlags(gym.Wrapper):
 
     def reset(self, *, seed: Any = None, options: dict | None = None) -> tuple[Any, dict]:
         obs, info = self.env.reset(seed=seed, options=options)
-        if not self.flag_slices:
+        if not self.flag_slices or "reset_to_env_states" in (options or {}):
             return obs, info
         rows = (options or {}).get("env_idx")
         rows = slice(None) if rows is None else torch.as_tensor(rows, dtype=torch.long)  # (n_reset,)
