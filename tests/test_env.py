@@ -17,7 +17,7 @@ import torch
 from lerobot.envs.utils import env_to_policy_features, preprocess_observation
 
 from lerobot_flowmpc.envs.configuration_maniskill import PROPRIO_KEYS, ManiSkillEnvConfig
-from lerobot_flowmpc.envs.contact_flags import ResetContactFlags
+from lerobot_flowmpc.envs.contact_flags import ResetContactFlags, reset_contact_flags
 from lerobot_flowmpc.envs.maniskill import (
     ManiSkillGPUVectorEnv,
     derive_state_layout,
@@ -336,3 +336,5 @@ def test_reset_contact_flags_wraps_every_maniskill_env_of_the_package():
         assert env.flag_slices == [state_layout("PickCube-v1")["extra/is_grasped"]]
     finally:
         env.close()
+    other = _StaleFlagEnv(dict_obs=False)  # a task not known to start ungrasped stays as ManiSkill makes it
+    assert reset_contact_flags(other, "PlugCharger-v1", {"extra/is_grasped": slice(1, 2)}) is other

@@ -4,9 +4,10 @@ ManiSkill computes `extra/is_grasped` from the physics engine's contact report, 
 of the last *simulated step*: `reset` sets new poses but simulates nothing, so the first observation of an
 episode carries the previous episode's grasp (1 after an episode that ended holding the object). That made
 a policy's first input depend on whatever ran before it in the same process. At the initial state of the
-supported tasks the gripper is open and away from the object, so the true flag is 0; this wrapper writes
-that value into the rows `reset` touched (all, or `options["env_idx"]` for a partial reset). A reset to
-saved states (`options["reset_to_env_states"]`) may restore a grasp, so there the flags stay ManiSkill's.
+tasks in `UNGRASPED_AT_RESET` the gripper is open and away from the object, so the true flag is 0; this
+wrapper writes that value into the rows `reset` touched (all, or `options["env_idx"]` for a partial reset).
+A reset to saved states (`options["reset_to_env_states"]`) may restore a grasp: there the flags stay
+ManiSkill's.
 """
 
 from __future__ import annotations
@@ -16,8 +17,11 @@ from typing import Any
 import gymnasium as gym
 import torch
 
-# Entries of ManiSkill's flat state that come from the contact report (zero at every initial state).
+# Entries of ManiSkill's flat state that come from the contact report.
 CONTACT_FLAG_KEYS = ("extra/is_grasped",)
+# Tasks whose every initial state has the gripper open and away from the object (other tasks are left as
+# ManiSkill makes them: some may start holding something).
+UNGRASPED_AT_RESET = ("PickCube-v1", "PickSingleYCB-v1")
 
 
 class ResetContactFlags(gym.Wrapper):
@@ -48,6 +52,9 @@ class ResetContactFlags(gym.Wrapper):
         return state
 
 
-def reset_contact_flags(env: gym.Env, layout: dict[str, slice]) -> ResetContactFlags:
-    """`env` wrapped so that the `CONTACT_FLAG_KEYS` present in its state `layout` are 0 after reset."""
+def reset_contact_flags(env: gym.Env, task: str, layout: dict[str, slice]) -> gym.Env:
+    """`env` wrapped so that the `CONTACT_FLAG_KEYS` present in its state `layout` are 0 after reset, for
+    the tasks in `UNGRASPED_AT_RESET`; any other task's env unchanged."""
+    if task not in UNGRASPED_AT_RESET:
+        return env
     return ResetContactFlags(env, [layout[k] for k in CONTACT_FLAG_KEYS if k in layout])

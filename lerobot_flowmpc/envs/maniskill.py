@@ -131,7 +131,7 @@ def make_maniskill_env(cfg: ManiSkillEnvConfig, num_envs: int = 1, sim_backend: 
             f"ManiSkill's state layout for {cfg.task} is {layout}, not the declared "
             f"{state_layout(cfg.task)}; this package supports mani-skill 3.0.1 with the Panda arm."
         )
-    return reset_contact_flags(env, layout)
+    return reset_contact_flags(env, cfg.task, layout)
 
 
 def map_observation(ms_obs: dict | torch.Tensor, cfg: ManiSkillEnvConfig) -> dict[str, Any]:

@@ -24,7 +24,7 @@ def _check_env_id(env_id: str) -> None:
 def make_sac_state_env(env_id: str, control_mode: str, reward_mode: str, sim_backend: str, num_envs: int):
     """One raw ManiSkill env (`gym.make`) in privileged flat-state mode with the given reward mode, as SAC
     trains on (num_envs must be 1 for the CPU backend; the GPU backend batches num_envs sub-scenes), its
-    contact flags true after reset as in the LeRobot env (`envs/contact_flags.py`)."""
+    contact flags true after reset as in the LeRobot env (`envs/contact_flags.py`, the pick tasks)."""
     import gymnasium as gym
 
     from lerobot_flowmpc.envs.contact_flags import reset_contact_flags
@@ -38,7 +38,7 @@ def make_sac_state_env(env_id: str, control_mode: str, reward_mode: str, sim_bac
     except (AssertionError, KeyError, ValueError) as e:  # ManiSkill asserts on unknown controllers
         raise ValueError(f"cannot make {env_id} with control_mode={control_mode!r}, "
                          f"reward_mode={reward_mode!r}: {e}") from e
-    return reset_contact_flags(env, derive_state_layout(env))
+    return reset_contact_flags(env, env_id, derive_state_layout(env))
 
 
 class StateVecEnv:
