@@ -210,7 +210,8 @@ class RgbBenchSize(DemoSize):
     ManiSkill's 128x128 camera, PNG frames and no crop (the camera is fixed, so where the cube is in the frame
     is where it is on the table), an FM encoder that resizes to 64x64 and flattens its feature map (a spatial
     softmax one collapsed to a constant latent, docs/results.md), more demonstrations and FM updates than the
-    state one, half its online phase, 200 evaluation episodes per policy."""
+    state one, its 8000 online env steps without the success curve (chosen on validation seeds over 2000 and
+    4000, docs/results.md), 200 evaluation episodes per policy."""
 
     # Expert demonstrations (every episode kept, failed ones too, as in the paper).
     episodes: int = 200
@@ -233,9 +234,7 @@ class RgbBenchSize(DemoSize):
     # Store camera frames as h264 video (smaller files); false: PNG images, exactly what the env rendered.
     video: bool = False
     # Online env transitions.
-    online_steps: int = 4000
-    # Evaluate the planner every this many online env steps (-1: never).
-    online_eval_freq: int = 2000
+    online_steps: int = 8000
     # Episodes per evaluated policy.
     eval_episodes: int = 200
 
