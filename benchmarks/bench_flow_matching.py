@@ -37,10 +37,8 @@ from lerobot_flowmpc import compat
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.compat import reports_errors
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
-from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import (
-    FlowMatchingPolicy,
-    SmallConvRgbEncoder,
-)
+from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
+from lerobot_flowmpc.policies.flow_matching.rgb_encoder import SmallConvRgbEncoder
 
 STATE, ACT, CAM = "observation.state", "action", "observation.images.base_camera"
 

@@ -21,76 +21,19 @@ from types import SimpleNamespace
 
 import torch
 import torch.nn.functional as F  # noqa: N812
-import torchvision
 from torch import Tensor, nn
 
 from lerobot.policies.common.flow_matching import euler_integrate, sample_time_beta
-from lerobot.policies.diffusion.modeling_diffusion import (
-    DiffusionConditionalUnet1d,
-    DiffusionRgbEncoder,
-    SpatialSoftmax,
-)
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUnet1d
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import get_dtype_from_parameters, populate_queues
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from .. import checks
-from .configuration_flow_matching import SMALL_CONV_BACKBONE, FlowMatchingConfig
+from .configuration_flow_matching import FlowMatchingConfig
+from .rgb_encoder import make_rgb_encoder
 
 ACTION_IS_PAD = "action_is_pad"
-
-
-class SmallConvRgbEncoder(nn.Module):
-    """Small CNN encoder for CPU training, pooled by spatial softmax or flattened (``small_conv_pool``);
-    same interface as ``DiffusionRgbEncoder``.
-
-    Resize / crop follow the diffusion encoder: random crop in training (if enabled), center crop otherwise.
-    """
-
-    def __init__(self, config: FlowMatchingConfig):
-        super().__init__()
-        self.resize = torchvision.transforms.Resize(config.resize_shape) if config.resize_shape else None
-        self.crop_shape = config.crop_shape
-        if config.crop_shape is not None:
-            self.center_crop = torchvision.transforms.CenterCrop(config.crop_shape)
-            self.random_crop = (
-                torchvision.transforms.RandomCrop(config.crop_shape)
-                if config.crop_is_random
-                else self.center_crop
-            )
-        channels, height, width = next(iter(config.image_features.values())).shape
-        if config.crop_shape is not None:
-            height, width = config.crop_shape
-        elif config.resize_shape is not None:
-            height, width = config.resize_shape
-        layers: list[nn.Module] = []
-        in_ch = channels
-        for i, out_ch in enumerate(config.small_conv_channels):
-            stride = 2 if i < 2 else 1
-            conv = nn.Conv2d(in_ch, out_ch, 3, stride=stride, padding=1)
-            layers += [conv, nn.GroupNorm(1, out_ch), nn.Mish()]
-            in_ch = out_ch
-        self.backbone = nn.Sequential(*layers)
-        with torch.no_grad():
-            feature_shape = self.backbone(torch.zeros(1, channels, height, width)).shape[1:]  # (C', H', W')
-        self.feature_dim = config.spatial_softmax_num_keypoints * 2
-        self.out_relu = config.small_conv_out_relu
-        if config.small_conv_pool == "flatten":
-            self.pool = nn.Flatten()  # (B, C', H', W') -> (B, C'*H'*W'): every position keeps its own weight
-            self.out = nn.Linear(feature_shape.numel(), self.feature_dim)
-        else:
-            self.pool = SpatialSoftmax(tuple(feature_shape), num_kp=config.spatial_softmax_num_keypoints)
-            self.out = nn.Linear(self.feature_dim, self.feature_dim)
-
-    def forward(self, x: Tensor) -> Tensor:
-        """(B, C, H, W) normalized images -> (B, feature_dim)."""
-        if self.resize is not None:
-            x = self.resize(x)
-        if self.crop_shape is not None:
-            x = self.random_crop(x) if self.training else self.center_crop(x)
-        x = torch.flatten(self.pool(self.backbone(x)), start_dim=1)  # (B, K, 2) -> (B, 2K), or (B, C'*H'*W')
-        z = self.out(x)  # (B, feature_dim)
-        return F.relu(z) if self.out_relu else z
 
 
 def _unet_view(config: FlowMatchingConfig) -> SimpleNamespace:
@@ -104,12 +47,6 @@ def _unet_view(config: FlowMatchingConfig) -> SimpleNamespace:
         use_film_scale_modulation=config.use_film_scale_modulation,
         gradient_checkpointing=config.gradient_checkpointing,
     )
-
-
-def _make_rgb_encoder(config: FlowMatchingConfig) -> nn.Module:
-    if config.vision_backbone == SMALL_CONV_BACKBONE:
-        return SmallConvRgbEncoder(config)
-    return DiffusionRgbEncoder(config)  # reads the same field names as DiffusionConfig
 
 
 def _fit_obs_steps(x: Tensor, n_obs_steps: int) -> Tensor:
@@ -155,7 +92,7 @@ class FlowMatchingPolicy(PreTrainedPolicy):
         self._viz_dim = 0
         if self.image_keys:
             n_enc = len(self.image_keys) if config.use_separate_rgb_encoder_per_camera else 1
-            self.rgb_encoder = nn.ModuleList([_make_rgb_encoder(config) for _ in range(n_enc)])
+            self.rgb_encoder = nn.ModuleList([make_rgb_encoder(config) for _ in range(n_enc)])
             self._viz_dim = self.rgb_encoder[0].feature_dim * len(self.image_keys)
         env_dim = config.env_state_feature.shape[0] if self.use_env_state else 0
         self.cond_dim_per_step = state_dim + self._viz_dim + env_dim
@@ -370,4 +307,4 @@ class FlowMatchingPolicy(PreTrainedPolicy):
         return torch.cat(feats, dim=-1).flatten(start_dim=1)  # (B, n_obs * cond_dim_per_step)
 
 
-__all__ = ["FlowMatchingPolicy", "SmallConvRgbEncoder"]
+__all__ = ["FlowMatchingPolicy"]
