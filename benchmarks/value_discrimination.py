@@ -26,10 +26,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lerobot.utils.constants import SUCCESS
+
 from lerobot_flowmpc import compat
 from lerobot_flowmpc.cli_config import parse_cli
-
-SUCCESS = "next.success"
 
 
 @dataclass
