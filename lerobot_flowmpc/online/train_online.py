@@ -13,14 +13,13 @@ Example::
         --dataset.repo_id=local/pickcube --dataset.root=data/pickcube \\
         --env.type=maniskill --env.obs_mode=state --online_steps=2000 --output_dir=outputs/online
 
-Modules: ``config`` (the settings), ``checkpoint`` (checkpoints, the rollouts dataset), ``collect``
-(collection helpers), ``evaluation``, ``curve``, ``replay``; here ``OnlineTrainer``, whose methods are the
-loop's steps.
+Modules: ``config`` (the settings), ``setup`` (the dataset, policy, processors and optimizer of a run),
+``checkpoint`` (checkpoints, the rollouts dataset), ``collect`` (collection helpers), ``evaluation``,
+``curve``, ``replay``; here ``OnlineTrainer``, whose methods are the loop's steps.
 """
 
 
 import logging
-import math
 import time
 from functools import partial
 from pathlib import Path
@@ -31,16 +30,11 @@ import torch
 from tqdm import tqdm
 
 from lerobot.configs import parser
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.envs import close_envs, make_env, make_env_pre_post_processors
-from lerobot.policies import make_policy, make_pre_post_processors
+from lerobot.envs import close_envs, make_env
 from lerobot.utils.constants import ACTION, CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK, REWARD, SUCCESS
 from lerobot.utils.random_utils import set_seed
 
 from lerobot_flowmpc.compat import parse_failure, rollout
-from lerobot_flowmpc.datasets import ENV_META_FILE, check_env_matches
-from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
-from lerobot_flowmpc.envs.matching import policy_env_mismatch
 from lerobot_flowmpc.online.checkpoint import (
     load_online_checkpoint,
     prepare_run_dir,
@@ -56,6 +50,7 @@ from lerobot_flowmpc.online.config import OnlineTrainConfig, check_config_path
 from lerobot_flowmpc.online.curve import SuccessCurve
 from lerobot_flowmpc.online.evaluation import evaluate_planner
 from lerobot_flowmpc.online.replay import replay_from_dataset
+from lerobot_flowmpc.online.setup import build_optimizer, build_policy, check_policy_type, load_dataset
 from lerobot_flowmpc.policies.flowmpc.latent_cache import FM_LATENT, encode_frames, latent_metadata
 
 
@@ -66,19 +61,6 @@ def _crossed(now: int, prev: int, freq: int) -> bool:
 
 def _fmt_row(values: dict) -> str:
     return " | ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in values.items())
-
-
-def check_dataset_root(root: str | Path | None) -> None:
-    """SystemExit naming ``--dataset.root`` when it is given but holds no LeRobotDataset (LeRobot would
-    otherwise try the Hub and fail with a connection error that names no folder)."""
-    if root is None:
-        return
-    hint = ("pass the folder of a LeRobotDataset (written by flowmpc-collect or flowmpc-convert), or leave "
-            "--dataset.root out to download --dataset.repo_id from the Hub")
-    if not Path(root).is_dir():
-        raise SystemExit(f"--dataset.root={root} does not exist: {hint}")
-    if not (Path(root) / "meta" / "info.json").is_file():
-        raise SystemExit(f"--dataset.root={root} holds no LeRobotDataset (no meta/info.json): {hint}")
 
 
 class OnlineTrainer:
@@ -92,28 +74,21 @@ class OnlineTrainer:
         self.cfg = cfg
         self.output_dir = Path(cfg.output_dir)
         last_ckpt = prepare_run_dir(cfg)
-        if cfg.policy is None:
-            raise SystemExit(
-                "no policy: pass --policy.path=<FlowMPC checkpoint> or --policy.type=flowmpc ..."
-            )
-        if cfg.policy.type != "flowmpc":  # e.g. --policy.path of the FM checkpoint itself
-            raise SystemExit(
-                f"--policy is a {cfg.policy.type!r} policy, but online training trains a FlowMPC world "
-                "model: pass --policy.path=<flowmpc checkpoint>, or --policy.type=flowmpc "
-                f"--policy.fm_policy_path=<this {cfg.policy.type} checkpoint>"
-            )
+        check_policy_type(cfg)
         cfg.policy.push_to_hub = False if cfg.policy.repo_id is None else cfg.policy.push_to_hub
         set_seed(cfg.seed)
         torch.set_num_threads(max(1, torch.get_num_threads()))
 
-        self.dataset = self._load_dataset()
-        self._build_policy()
+        self.dataset = load_dataset(cfg)
+        self.policy, self.preprocessor, self.postprocessor, self.env_pre, self.env_post = build_policy(
+            cfg, self.dataset
+        )
         # FlowMPC with a camera FM: the replay holds each frame's FM latent, encoded once, not its images.
         self.image_keys = (list(self.policy.config.image_features) if getattr(self.policy, "viz_dim", 0)
                            else [])
         self.encode = partial(encode_frames, self.policy.fm, self.preprocessor) if self.image_keys else None
         self.keys = replay_keys(self.policy.config, self.dataset.meta.features, latent=bool(self.image_keys))
-        self._build_optimizer()
+        self.optimizer, self.scheduler, self.grad_clip = build_optimizer(cfg, self.policy)
         self.generators = {
             "sample": torch.Generator().manual_seed(cfg.seed),
             "noise": torch.Generator().manual_seed(cfg.seed + 1),
@@ -151,46 +126,6 @@ class OnlineTrainer:
         self.curve = SuccessCurve(self.output_dir, meta, cfg.resume, self.counters["env_steps"])
 
     # ---- set-up ------------------------------------------------------------------------------------
-    def _load_dataset(self) -> LeRobotDataset:
-        cfg = self.cfg
-        check_dataset_root(cfg.dataset.root)
-        dataset = LeRobotDataset(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision)
-        if isinstance(cfg.env, ManiSkillEnvConfig) and (Path(dataset.root) / ENV_META_FILE).is_file():
-            try:  # the replay mixes expert and online frames: both must come from the same env settings
-                check_env_matches(dataset.meta, cfg.env)
-            except ValueError as e:
-                raise SystemExit(f"--dataset and --env disagree: {e}") from None
-        return dataset
-
-    def _build_policy(self) -> None:
-        cfg = self.cfg
-        self.policy = make_policy(cfg=cfg.policy, ds_meta=self.dataset.meta)
-        config = self.policy.config
-        problem = policy_env_mismatch(config.input_features, config.output_features, cfg.env)
-        if problem:
-            raise SystemExit(f"--policy and --env disagree: {problem}")
-        device = str(self.policy.config.device)
-        if cfg.policy.pretrained_path is not None:
-            self.preprocessor, self.postprocessor = make_pre_post_processors(
-                policy_cfg=cfg.policy, pretrained_path=str(cfg.policy.pretrained_path),
-                preprocessor_overrides={"device_processor": {"device": device}},
-            )
-        else:
-            self.preprocessor, self.postprocessor = make_pre_post_processors(
-                policy_cfg=cfg.policy, dataset_stats=self.dataset.meta.stats
-            )
-        self.env_pre, self.env_post = make_env_pre_post_processors(env_cfg=cfg.env, policy_cfg=cfg.policy)
-
-    def _build_optimizer(self) -> None:
-        cfg, policy = self.cfg, self.policy
-        total_updates = int(math.ceil(cfg.utd_ratio * cfg.online_steps)) + cfg.warmup_updates
-        self.optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
-        sched_preset = policy.config.get_scheduler_preset()
-        self.scheduler = None
-        if cfg.use_lr_schedule and sched_preset is not None:
-            self.scheduler = sched_preset.build(self.optimizer, max(1, total_updates))
-        self.grad_clip = float(getattr(policy.config.get_optimizer_preset(), "grad_clip_norm", 0.0) or 0.0)
-
     def _resume(self, last_ckpt: Path) -> None:
         self.counters, self.optimizer, self.scheduler, self.replay = load_online_checkpoint(
             last_ckpt, self.optimizer, self.scheduler, self.generators
