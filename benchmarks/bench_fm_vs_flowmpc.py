@@ -6,7 +6,10 @@ against online env steps (20 episodes on seeds 300000+ every 1000 steps, FM's le
 evaluated on 400 held-out seeds (100000+):
 FM, FlowMPC, FlowMPC in ``rerank`` mode, and the ablations (first ``ablation_episodes`` of the same seeds):
 no FM proposals (``mppi``), no online data (the offline checkpoint), no constraint (trust region and gate
-off). ``results.md`` has the paired sign tests against FM; ``curve.png`` the online curve.
+off). ``results.md`` has the paired sign tests against FM; ``curve.png`` the online curve. ``--control=true``
+adds, on the same seeds, the FM through the planner (``--policy.trust_radius=0``: the FM's own chunks, the
+planner's random draws) and pairs every policy with it too: FlowMPC's difference to that row is the
+planner's own, without the FM's sampling noise.
 
 ``--expert=sac`` is the paper's data path: demonstrations from a SAC agent on the privileged state
 (``--expert_path``, or trained first with the demo's ``SAC_RECIPE``, 150k env steps) instead of the scripted

@@ -9,7 +9,7 @@ import pytest
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.demo import BENCH, FULL, TOY, DemoConfig, run_demo
 from lerobot_flowmpc.demo.config import BENCH_RGB, ToySize
-from lerobot_flowmpc.demo.pipeline import fm_camera_args
+from lerobot_flowmpc.demo.pipeline import CONTROL_LABEL, fm_camera_args
 from lerobot_flowmpc.demo.processes import merge_parts, seed_ranges
 from lerobot_flowmpc.eval.metrics import EpisodeResult, wilson_interval
 from lerobot_flowmpc.eval.rollouts import Variant, variant_result
@@ -59,7 +59,7 @@ def test_fm_camera_flags_parse_to_the_preset_encoder():
 @pytest.mark.slow
 def test_demo_toy_pipeline(tmp_path, capsys):
     out = tmp_path / "demo"
-    result = run_demo(out, TOY, quiet=True, ablations=True, eval_jobs=1)  # in-process evaluation
+    result = run_demo(out, TOY, quiet=True, ablations=True, control=True, eval_jobs=1)  # in-process eval
     printed = capsys.readouterr().out
     for stage in range(1, 6):
         assert f"=== [{stage}/5]" in printed  # progress through every stage
@@ -68,8 +68,9 @@ def test_demo_toy_pipeline(tmp_path, capsys):
     for ckpt in ("fm", "flowmpc_offline", "flowmpc_online"):
         assert (out / ckpt / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
     res = json.loads((out / "results.json").read_text())["results"]
-    assert list(res) == ["FM", "FlowMPC", "FlowMPC rerank", "mppi (no FM proposals)", "no online data",
-                         "no constraint"]
+    assert list(res) == ["FM", "FlowMPC", "FlowMPC rerank", CONTROL_LABEL, "mppi (no FM proposals)",
+                         "no online data", "no constraint"]
+    assert res[CONTROL_LABEL]["overrides"] == ["--trust_radius=0.0"]  # the FM's chunks through the planner
     assert res["no constraint"]["overrides"] == ["--trust_radius=null", "--trust_scale=null",
                                                  "--anchor_margin=null"]
     assert not list((out / "logs").glob("eval_*.log"))  # evaluated in this process
@@ -89,6 +90,7 @@ def test_demo_toy_pipeline(tmp_path, capsys):
     table = (out / "results.md").read_text()
     assert "| FM | 2 |" in table and "| FlowMPC | 2 |" in table and table in printed
     assert table.startswith("Env seeds 100000-100001") and "| vs FM | paired episodes | metric |" in table
+    assert f"| vs {CONTROL_LABEL} | paired episodes |" in table  # the planner against its control too
     summary = json.loads((out / "summary.json").read_text())
     stages = {"collect", "fm_train", "flowmpc_offline_train", "flowmpc_online", "eval"}
     assert set(summary["stage_seconds"]) == stages == set(summary["stage_cpu_seconds"])

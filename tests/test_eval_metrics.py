@@ -92,6 +92,27 @@ def test_aggregate_and_table_exact():
         aggregate([])
 
 
+def test_results_md_pairs_every_policy_with_each_baseline(tmp_path):
+    from lerobot_flowmpc.eval.metrics import episodes_to_json
+    from lerobot_flowmpc.eval.outputs import write_outputs
+
+    ends = {"FM": [1, 0, 0, 1], "control": [1, 1, 0, 0], "planner": [1, 1, 1, 0]}
+    results = {}
+    for label, end in ends.items():
+        eps = [EpisodeResult(s, anytime=bool(e), end=bool(e), sum_reward=float(e), length=5)
+               for s, e in enumerate(end)]
+        results[label] = {**aggregate(eps), "episodes": episodes_to_json(eps)}
+    write_outputs(tmp_path / "default", results, None, {})
+    write_outputs(tmp_path / "both", results, None, {}, baselines=["FM", "control"])
+    default = (tmp_path / "default" / "results.md").read_text()
+    both = (tmp_path / "both" / "results.md").read_text()
+    assert "| vs FM |" in default and "| vs control |" not in default
+    # planner vs FM: only it wins seeds 1, 2, only FM seed 3; vs control: only it wins seed 2
+    assert "| planner | 4 | end | 2 | 3 | 1 | 2 | 1 |" in both
+    assert "| planner | 4 | end | 2 | 3 | 0 | 1 | 1 |" in both
+    assert "| vs control |" in both and both.count("| control | 4 | end |") == 1  # control vs FM only
+
+
 def test_seed_count_mismatch():
     with pytest.raises(ValueError, match="seeds"):
         episodes_from_rollout(_rollout(), seeds=[1, 2])

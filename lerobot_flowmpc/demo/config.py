@@ -270,6 +270,8 @@ class DemoConfig:
     ablations: bool = False
     # With --flowmpc_mode=flowmpc, also evaluate the online checkpoint in rerank mode.
     rerank: bool = True
+    # With --flowmpc_mode=flowmpc, also evaluate the FM through the planner (trust_radius=0), same seeds.
+    control: bool = False
     # Do not echo the training commands' output (logs/ keeps it).
     quiet: bool = False
     # flowmpc-eval processes at once, each policy's seeds split over them (0: one per core; 1: in-process).

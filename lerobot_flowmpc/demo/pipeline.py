@@ -54,6 +54,8 @@ SAC_RECIPE = (
     "--env.control_mode=pd_ee_delta_pos", "--n_envs=2", "--hidden_dims=[256,256]", "--batch_size=128",
     "--utd_ratio=1.0", "--buffer_size=500000", "--eval.n_episodes=10", "--eval.batch_size=2",
 )
+# The planner's control row (``control``): the FM's chunks executed through the planner, trust_radius = 0.
+CONTROL_LABEL = "FM through the planner (trust_radius=0)"
 # Seeds: demonstrations seed .. seed + episodes - 1, online collection 10000+, online evaluation 300000+,
 # the reported evaluation 100000+.
 ONLINE_SEED, ONLINE_EVAL_SEED, EVAL_SEED = 10_000, 300_000, 100_000
@@ -113,6 +115,7 @@ def run_demo(
     flowmpc_mode: str = "flowmpc",
     ablations: bool = False,
     rerank: bool = True,
+    control: bool = False,
     expert: str = "scripted",
     expert_path: Path | None = None,
     world_model: str = "state",
@@ -122,7 +125,10 @@ def run_demo(
 ) -> dict:
     """Run all stages into ``output_dir`` (must be new); returns the evaluation results.
 
-    With ``flowmpc_mode="flowmpc"`` and ``rerank`` the online checkpoint is also evaluated in ``rerank`` mode.
+    With ``flowmpc_mode="flowmpc"`` and ``rerank`` the online checkpoint is also evaluated in ``rerank`` mode;
+    with ``control``, also with ``trust_radius=0``: every candidate clamped onto the FM's own chunk, so it
+    executes the FM's chunks while drawing the planner's random numbers (the FM through the planner), and
+    the planner's own effect is its paired difference to that row, without the FM's sampling noise.
     ``world_model`` / ``horizon``: the FlowMPC world model (``state`` with H = 1, the paper's PickCube choice,
     or ``latent``, TD-MPC2-style, with H = 3 for PickSingleYCB).
     ``ablations`` adds, on the first ``size.ablation_episodes`` of the same seeds: ``mppi`` (no FM proposals,
@@ -236,6 +242,8 @@ def run_demo(
                 evaluate.Variant("FlowMPC", str(online_dir / CKPT))]
     if flowmpc_mode == "flowmpc" and rerank:  # the paper's planner and the chunk reranker, one checkpoint
         variants.append(evaluate.Variant("FlowMPC rerank", str(online_dir / CKPT), ["--mode=rerank"]))
+    if flowmpc_mode == "flowmpc" and control:
+        variants.append(evaluate.Variant(CONTROL_LABEL, str(online_dir / CKPT), ["--trust_radius=0.0"]))
     ablation_variants = []
     if ablations:
         online, offline = str(online_dir / CKPT), str(wm_dir / CKPT)
@@ -262,7 +270,8 @@ def run_demo(
     meta = {"env": evaluate.config_metadata(env_cfg), "n_episodes": size.eval_episodes,
             "seeds": [EVAL_SEED, EVAL_SEED + size.eval_episodes - 1], "confidence": 0.95,
             "interval": "wilson"}
-    evaluate.write_outputs(eval_dir, results, None, meta)
+    baselines = ["FM", CONTROL_LABEL] if CONTROL_LABEL in results else None  # the control's own pairs
+    evaluate.write_outputs(eval_dir, results, None, meta, baselines)
     out = {"results": results, "output_dir": str(eval_dir)}
     stage_done("eval", t)
     for name in ("results.md", "results.json", "comparison.png"):

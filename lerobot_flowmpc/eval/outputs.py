@@ -34,9 +34,11 @@ def _strip(result: dict) -> dict:
 
 
 def write_outputs(
-    output_dir: Path, results: dict[str, dict], curves: dict[str, list[dict]] | None, meta: dict
+    output_dir: Path, results: dict[str, dict], curves: dict[str, list[dict]] | None, meta: dict,
+    baselines: list[str] | None = None,
 ) -> None:
-    """Write results.json/.md and plots into a temp folder, then rename it to ``output_dir``."""
+    """Write results.json/.md and plots into a temp folder, then rename it to ``output_dir``; results.md
+    pairs every policy with each of ``baselines`` (default: the first policy)."""
     output_dir = check_new_output_dir(output_dir)
     with atomic_dir(output_dir) as tmp:
         seeds = meta.get("seeds")
@@ -48,7 +50,7 @@ def write_outputs(
             md.append(markdown_table(results))
             if len(results) > 1:
                 md.append("\nPaired on the same seeds (exact two-sided sign test on discordant episodes):\n")
-                md.append(paired_table(results, next(iter(results))))
+                md.extend(paired_table(results, b) for b in baselines or [next(iter(results))])
             plot_comparison(results, tmp / "comparison.png")
         if curves:
             md.append("\nOver training checkpoints:\n")
