@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.envs import make_env_pre_post_processors
 from lerobot.policies import make_policy, make_pre_post_processors
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.processor import PolicyProcessorPipeline
 
 from lerobot_flowmpc.datasets import ENV_META_FILE, check_env_matches
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
@@ -57,10 +59,19 @@ def load_dataset(cfg: OnlineTrainConfig) -> LeRobotDataset:
     return dataset
 
 
-def build_policy(cfg: OnlineTrainConfig, dataset: LeRobotDataset) -> tuple[Any, Any, Any, Any, Any]:
-    """(policy, preprocessor, postprocessor, env preprocessor, env postprocessor): ``make_policy`` and the
-    processors as ``lerobot-train`` builds them (a checkpoint's own, or new ones from the dataset's stats);
-    SystemExit when the policy's features do not fit ``--env``."""
+class PolicyParts(NamedTuple):
+    """The policy of an online run and the four processors around it."""
+
+    policy: PreTrainedPolicy
+    preprocessor: PolicyProcessorPipeline  # env observation (LeRobot keys) -> normalized policy batch
+    postprocessor: PolicyProcessorPipeline  # policy action -> unnormalized env action
+    env_preprocessor: PolicyProcessorPipeline  # the env's own processors (make_env_pre_post_processors)
+    env_postprocessor: PolicyProcessorPipeline
+
+
+def build_policy(cfg: OnlineTrainConfig, dataset: LeRobotDataset) -> PolicyParts:
+    """``make_policy`` and the processors as ``lerobot-train`` builds them (a checkpoint's own, or new ones
+    from the dataset's stats); SystemExit when the policy's features do not fit ``--env``."""
     policy = make_policy(cfg=cfg.policy, ds_meta=dataset.meta)
     config = policy.config
     problem = policy_env_mismatch(config.input_features, config.output_features, cfg.env)
@@ -74,7 +85,7 @@ def build_policy(cfg: OnlineTrainConfig, dataset: LeRobotDataset) -> tuple[Any, 
     else:
         pre, post = make_pre_post_processors(policy_cfg=cfg.policy, dataset_stats=dataset.meta.stats)
     env_pre, env_post = make_env_pre_post_processors(env_cfg=cfg.env, policy_cfg=cfg.policy)
-    return policy, pre, post, env_pre, env_post
+    return PolicyParts(policy, pre, post, env_pre, env_post)
 
 
 def build_optimizer(cfg: OnlineTrainConfig, policy) -> tuple[Any, Any | None, float]:
