@@ -36,6 +36,9 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
          "encoder sees; fix --size.fm_crop (0: no crop)"),
         (["--size.fm_resize=32"], "error: FullSize: size.fm_crop=56 is larger than the 32-pixel frames the "
          "encoder sees; fix --size.fm_crop (0: no crop)"),
+        (["--flowmpc_mode=rerank", "--control=true"], "error: DemoConfig: --control=true is the paper's "
+         "planner with trust_radius=0, but flowmpc_mode='rerank': add --flowmpc_mode=flowmpc or drop "
+         "--control"),
         (["--size.fm_pool=avg"], "error: FullSize: size.fm_pool='avg': choose one of ('spatial_softmax', "
          "'flatten'); fix --size.fm_pool"),
     ]:

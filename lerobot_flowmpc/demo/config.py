@@ -288,6 +288,9 @@ class DemoConfig:
             raise ValueError("--expert_path is only used with --expert=sac: add --expert=sac or drop it")
         if self.horizon < 1:
             raise ValueError(f"horizon={self.horizon}: must be >= 1; fix --horizon")
+        if self.control and self.flowmpc_mode != "flowmpc":
+            raise ValueError(f"--control=true is the paper's planner with trust_radius=0, but flowmpc_mode="
+                             f"{self.flowmpc_mode!r}: add --flowmpc_mode=flowmpc or drop --control")
         if self.eval_jobs < 0:
             raise ValueError(f"eval_jobs={self.eval_jobs}: must be >= 0; fix --eval_jobs")
 
