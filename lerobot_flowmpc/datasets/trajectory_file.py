@@ -108,7 +108,7 @@ def env_config_from_trajectory(
     if obs_mode == "rgb" and not has_cams:
         raise ConversionError(
             f"Cameras were asked for (obs_mode='rgb') but the file was recorded with obs_mode={file_mode!r} "
-            "(no camera images); use --obs_mode=state or replay it with images "
+            "(no camera images); use --env.obs_mode=state or replay it with images "
             "(replay_trajectory --obs-mode rgb)."
         )
     sensor = (env_info.get("env_kwargs") or {}).get("sensor_configs") or {}
@@ -222,10 +222,10 @@ class Trajectory:
         paths = [f"sensor_data/{cam}/rgb" for cam in cfg.cameras]
         if paths and isinstance(obs, h5py.Dataset):
             raise ConversionError(
-                f"{name}/obs is a state-only vector but cameras were asked for; use --obs_mode=state."
+                f"{name}/obs is a state-only vector but cameras were asked for; use --env.obs_mode=state."
             )
         for p in paths:
-            _require(obs, p, name, "the file has no camera images for it; use --obs_mode=state.")
+            _require(obs, p, name, "the file has no camera images for it; use --env.obs_mode=state.")
         if isinstance(obs, h5py.Dataset):  # obs_mode="state": flat privileged vector (T+1, D)
             if obs.ndim != 2 or obs.shape[1] != cfg.state_dim:
                 raise ConversionError(

@@ -117,7 +117,9 @@ class ManiSkillEnvConfig(EnvConfig):
     privileged_state: bool = False
     # Std of the Gaussian noise ManiSkill adds to the initial robot joint positions.
     robot_init_qpos_noise: float = 0.02
+    # {env feature: PolicyFeature}, built from the fields above in __post_init__ (LeRobot's EnvConfig).
     features: dict[str, PolicyFeature] = field(default_factory=dict)
+    # {env feature: LeRobot observation key}, set with `features`.
     features_map: dict[str, str] = field(default_factory=dict)
 
     @compat.reports_errors

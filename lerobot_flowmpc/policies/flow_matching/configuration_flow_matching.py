@@ -98,11 +98,13 @@ class FlowMatchingConfig(PreTrainedConfig):
     # --- Flow matching ---
     # Training time distribution: "uniform" on [0, 1] or "beta" (t = Beta(a, b) * scale + offset, pi0-style).
     time_sampling: str = "uniform"
-    # Beta(alpha, beta) parameters of the "beta" time sampling (alpha > beta puts more weight near noise).
+    # Beta(alpha, beta) alpha of the "beta" time sampling (alpha > beta puts more weight near noise).
     time_beta_alpha: float = 1.5
+    # Beta(alpha, beta) beta of the "beta" time sampling.
     time_beta_beta: float = 1.0
-    # Affine map of the Beta sample onto [offset, offset + scale] (keeps t away from exactly 0).
+    # Scale of the affine map of the Beta sample onto [offset, offset + scale].
     time_beta_scale: float = 0.999
+    # Offset of that map (keeps t away from exactly 0).
     time_beta_offset: float = 0.001
     # Euler steps from t=1 to t=0 at inference.
     num_inference_steps: int = 10

@@ -153,7 +153,7 @@ class FlowMPCConfig(PreTrainedConfig):
     explore_std: float = 0.1
     # Seed of the policy's planner/FM-sampling generator (reseeded by ``policy.seed``).
     seed: int = 0
-
+    # Normalization mode per feature type, applied by LeRobot's normalizer processor steps.
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.MEAN_STD,
