@@ -85,6 +85,10 @@ def test_env_and_policy_configs_report_through_draccus(capsys):
          "fix --policy.num_elites / --policy.num_samples"),
         ({"mode": "plan"}, "FlowMPCConfig: mode='plan': must be one of ('flowmpc', 'mppi', 'fm_only', "
          "'rerank'); fix --policy.mode"),
+        # the planner's own rules (planner.planner_rules), as PlannerConfig checks them
+        ({"temperature": 0.0}, "FlowMPCConfig: temperature=0.0: must be > 0; fix --policy.temperature"),
+        ({"min_std": 0.5, "max_std": 0.1}, "FlowMPCConfig: min_std=0.5, max_std=0.1: need 0 < min_std <= "
+         "max_std; fix --policy.min_std / --policy.max_std"),
     ],
 )
 def test_flowmpc_config_errors_name_the_fields_their_values_and_the_flags(bad, message):

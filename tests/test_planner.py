@@ -120,6 +120,15 @@ def test_bad_config_raises():
         plan(wm, torch.zeros(1, 2), None, None, PlannerConfig(num_samples=8, num_elites=16))
     with pytest.raises(ValueError, match="proposals exceed"):
         plan(wm, torch.zeros(1, 2), torch.zeros(1, 9, 3, 2), None, PlannerConfig(num_samples=8, num_elites=4))
+    for bad, message in [
+        ({"temperature": 0.0}, "temperature=0.0: must be > 0"),
+        ({"min_std": 0.5, "max_std": 0.1}, "min_std=0.5, max_std=0.1: need 0 < min_std <= max_std"),
+        ({"num_elites": 0}, "num_elites=0, num_samples=512: need 1 <= num_elites <= num_samples"),
+        ({"iterations": 0}, "num_samples=512, iterations=0: must be >= 1"),
+    ]:
+        with pytest.raises(ValueError) as err:
+            plan(wm, torch.zeros(1, 2), None, None, PlannerConfig(**bad))
+        assert str(err.value) == f"PlannerConfig: {message}"
 
 
 def test_proposal_init_refines_around_the_best_proposal():
@@ -366,5 +375,6 @@ def test_hold_reward_keeps_the_fm_action_where_it_already_earns_reward():
                             action_selection="best")
         action, _ = plan(wm, torch.zeros(2, 2), proposals, None, cfg, torch.Generator().manual_seed(0))
         torch.testing.assert_close(action, expected, atol=1e-7, rtol=0)
-    with pytest.raises(ValueError, match="hold_reward must be in"):
+    with pytest.raises(ValueError) as err:
         plan(wm, torch.zeros(2, 2), proposals, None, PlannerConfig(hold_reward=1.5))
+    assert str(err.value) == "PlannerConfig: hold_reward=1.5: must be in [0, 1] or null (off)"

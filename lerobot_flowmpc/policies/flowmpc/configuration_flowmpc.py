@@ -9,7 +9,7 @@ gives the PickSingleYCB setting (latent world model, H=3, hidden 384). Values th
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -19,7 +19,7 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot_flowmpc import compat
 from lerobot_flowmpc.paths import missing_path_message
 
-from .planner import ACTION_SELECTIONS, SAMPLING_INITS, VALUE_FORMS, PlannerConfig, plan_length
+from .planner import PlannerConfig, plan_length, planner_rules
 
 WORLD_MODELS = ("state", "latent")
 MODES = ("flowmpc", "mppi", "fm_only", "rerank")
@@ -183,47 +183,13 @@ class FlowMPCConfig(PreTrainedConfig):
         checks = [
             (self.world_model in WORLD_MODELS, ("world_model",), f"must be one of {WORLD_MODELS}"),
             (self.mode in MODES, ("mode",), f"must be one of {MODES}"),
-            (
-                self.action_selection in ACTION_SELECTIONS,
-                ("action_selection",),
-                f"must be one of {ACTION_SELECTIONS}",
-            ),
-            (self.sampling_init in SAMPLING_INITS, ("sampling_init",), f"must be one of {SAMPLING_INITS}"),
-            (self.value_form in VALUE_FORMS, ("value_form",), f"must be one of {VALUE_FORMS}"),
-            (self.residual_std >= 0.0, ("residual_std",), "must be >= 0"),
-            (self.uncertainty_coef >= 0.0, ("uncertainty_coef",), "must be >= 0"),
-            (
-                self.trust_radius is None or self.trust_radius >= 0.0,
-                ("trust_radius",),
-                "must be >= 0 or null (off)",
-            ),
-            (
-                self.trust_scale is None or self.trust_scale >= 0.0,
-                ("trust_scale",),
-                "must be >= 0 or null (off)",
-            ),
-            (
-                self.anchor_margin is None or self.anchor_margin >= 0.0,
-                ("anchor_margin",),
-                "must be >= 0 or null (off)",
-            ),
-            (
-                self.hold_reward is None or 0.0 <= self.hold_reward <= 1.0,
-                ("hold_reward",),
-                "must be in [0, 1] or null (off)",
-            ),
-            (self.state_clip >= 0.0, ("state_clip",), "must be >= 0 (0 disables clipping)"),
+            *planner_rules(self),  # the planner's own settings, checked as PlannerConfig checks them
             (self.explore_std >= 0.0, ("explore_std",), "must be >= 0"),
             (self.rerank_horizon >= 0, ("rerank_horizon",), "must be >= 0 (0: the FM's n_action_steps)"),
             (
                 self.mode != "rerank" or self.num_fm_samples >= 1,
                 ("mode", "num_fm_samples"),
                 "rerank needs num_fm_samples >= 1",
-            ),
-            (
-                self.horizon >= (0 if self.value_form == "paper" else 1),
-                ("horizon", "value_form"),
-                "horizon must be >= 0 with value_form='paper' (H+1 actions planned), >= 1 with 'tdmpc2'",
             ),
             (
                 self.world_model == "state" or self.horizon >= 1,
@@ -240,19 +206,11 @@ class FlowMPCConfig(PreTrainedConfig):
             (0.0 < self.gamma <= 1.0, ("gamma",), "must be in (0, 1]"),
             (0.0 < self.tau <= 1.0, ("tau",), "must be in (0, 1]"),
             (0.0 < self.rho <= 1.0, ("rho",), "must be in (0, 1]"),
-            (self.num_samples >= 1 and self.iterations >= 1, ("num_samples", "iterations"), "must be >= 1"),
             (
                 0 <= self.num_fm_samples <= self.num_samples,
                 ("num_fm_samples", "num_samples"),
                 "need 0 <= num_fm_samples <= num_samples",
             ),
-            (
-                1 <= self.num_elites <= self.num_samples,
-                ("num_elites", "num_samples"),
-                "need 1 <= num_elites <= num_samples",
-            ),
-            (0.0 < self.min_std <= self.max_std, ("min_std", "max_std"), "need 0 < min_std <= max_std"),
-            (self.temperature > 0.0, ("temperature",), "must be > 0"),
         ]
         for holds, names, rule in checks:
             if not holds:
@@ -292,27 +250,11 @@ class FlowMPCConfig(PreTrainedConfig):
         return 0 if self.mode == "mppi" else self.num_fm_samples
 
     def planner_config(self) -> PlannerConfig:
-        return PlannerConfig(
-            horizon=self.horizon,
-            num_samples=self.num_samples,
-            iterations=self.iterations,
-            num_elites=self.num_elites,
-            temperature=self.temperature,
-            min_std=self.min_std,
-            max_std=self.max_std,
-            action_selection=self.action_selection,
-            planning_discount=self.planning_discount,
-            sampling_init=self.sampling_init,
-            value_form=self.value_form,
-            uncertainty_coef=self.uncertainty_coef,
-            residual_std=self.residual_std,
-            trust_radius=self.trust_radius,
-            trust_scale=self.trust_scale,
-            anchor_margin=self.anchor_margin,
-            hold_reward=self.hold_reward,
-            # Predicted states are clipped like the real ones (state model; SimNorm latents are bounded).
-            state_clip=self.state_clip if self.world_model == "state" else 0.0,
-        )
+        """The planner's settings: this config's fields of the same names."""
+        settings = {f.name: getattr(self, f.name) for f in fields(PlannerConfig)}
+        # Predicted states are clipped like the real ones (state model; SimNorm latents are bounded).
+        settings["state_clip"] = self.state_clip if self.world_model == "state" else 0.0
+        return PlannerConfig(**settings)
 
     @property
     def plan_length(self) -> int:

@@ -103,32 +103,58 @@ def plan_length(cfg: PlannerConfig) -> int:
     return cfg.horizon + 1 if cfg.value_form == "paper" else cfg.horizon
 
 
+def planner_rules(cfg) -> list[tuple[bool, tuple[str, ...], str]]:
+    """(holds, fields it is about, what must hold) for every planner setting of ``cfg``: a PlannerConfig, or
+    any config carrying its field names (FlowMPCConfig checks these with its own)."""
+    return [
+        (cfg.sampling_init in SAMPLING_INITS, ("sampling_init",), f"must be one of {SAMPLING_INITS}"),
+        (cfg.value_form in VALUE_FORMS, ("value_form",), f"must be one of {VALUE_FORMS}"),
+        (
+            cfg.action_selection in ACTION_SELECTIONS,
+            ("action_selection",),
+            f"must be one of {ACTION_SELECTIONS}",
+        ),
+        (
+            cfg.horizon >= (0 if cfg.value_form == "paper" else 1),
+            ("horizon", "value_form"),
+            "horizon must be >= 0 with value_form='paper' (H+1 actions planned), >= 1 with 'tdmpc2'",
+        ),
+        (cfg.num_samples >= 1 and cfg.iterations >= 1, ("num_samples", "iterations"), "must be >= 1"),
+        (
+            1 <= cfg.num_elites <= cfg.num_samples,
+            ("num_elites", "num_samples"),
+            "need 1 <= num_elites <= num_samples",
+        ),
+        (0.0 < cfg.min_std <= cfg.max_std, ("min_std", "max_std"), "need 0 < min_std <= max_std"),
+        (cfg.temperature > 0.0, ("temperature",), "must be > 0"),
+        (cfg.residual_std >= 0.0, ("residual_std",), "must be >= 0"),
+        (cfg.uncertainty_coef >= 0.0, ("uncertainty_coef",), "must be >= 0"),
+        (cfg.state_clip >= 0.0, ("state_clip",), "must be >= 0 (0 disables clipping)"),
+        (
+            cfg.trust_radius is None or cfg.trust_radius >= 0.0,
+            ("trust_radius",),
+            "must be >= 0 or null (off)",
+        ),
+        (cfg.trust_scale is None or cfg.trust_scale >= 0.0, ("trust_scale",), "must be >= 0 or null (off)"),
+        (
+            cfg.anchor_margin is None or cfg.anchor_margin >= 0.0,
+            ("anchor_margin",),
+            "must be >= 0 or null (off)",
+        ),
+        (
+            cfg.hold_reward is None or 0.0 <= cfg.hold_reward <= 1.0,
+            ("hold_reward",),
+            "must be in [0, 1] or null (off)",
+        ),
+    ]
+
+
 def check_planner_config(cfg: PlannerConfig) -> None:
-    """Raise a one-line ValueError naming the bad planner setting."""
-    for name, value, allowed in (
-        ("sampling_init", cfg.sampling_init, SAMPLING_INITS),
-        ("value_form", cfg.value_form, VALUE_FORMS),
-        ("action_selection", cfg.action_selection, ACTION_SELECTIONS),
-    ):
-        if value not in allowed:
-            raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
-    if cfg.horizon < (0 if cfg.value_form == "paper" else 1):
-        raise ValueError(f"horizon must be >= 0 (paper J) or >= 1 (tdmpc2), got {cfg.horizon}")
-    if cfg.num_elites > cfg.num_samples:
-        raise ValueError(f"num_elites={cfg.num_elites} exceeds num_samples={cfg.num_samples}")
-    if cfg.anchor_margin is not None and cfg.anchor_margin < 0:
-        raise ValueError(f"anchor_margin must be >= 0 or None (off), got {cfg.anchor_margin}")
-    if cfg.trust_scale is not None and cfg.trust_scale < 0:
-        raise ValueError(f"trust_scale must be >= 0 or None (off), got {cfg.trust_scale}")
-    if cfg.hold_reward is not None and not 0.0 <= cfg.hold_reward <= 1.0:
-        raise ValueError(f"hold_reward must be in [0, 1] or None (off), got {cfg.hold_reward}")
-    if cfg.trust_radius is not None and cfg.trust_radius < 0:
-        raise ValueError(f"trust_radius must be >= 0 or None (off), got {cfg.trust_radius}")
-    if cfg.uncertainty_coef < 0 or cfg.residual_std < 0 or cfg.state_clip < 0:
-        raise ValueError(
-            f"uncertainty_coef, residual_std and state_clip must be >= 0, got {cfg.uncertainty_coef}, "
-            f"{cfg.residual_std}, {cfg.state_clip}"
-        )
+    """Raise a one-line ValueError naming the bad planner setting and its value."""
+    for holds, names, rule in planner_rules(cfg):
+        if not holds:
+            got = ", ".join(f"{n}={getattr(cfg, n)!r}" for n in names)
+            raise ValueError(f"PlannerConfig: {got}: {rule}")
 
 
 def _randn(shape: tuple[int, ...], generator: Generators, like: Tensor) -> Tensor:
