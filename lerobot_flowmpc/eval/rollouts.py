@@ -4,7 +4,8 @@ Rollouts go through LeRobot's own ``lerobot.scripts.lerobot_eval.rollout`` (no s
 ``success``/``done`` tensors give both anytime and end success (see ``metrics.episodes_from_rollout``).
 Every variant runs on the same env seeds ``seed, seed + 1, ...``.
 
-- ``Variant``: a checkpoint plus config overrides; ``load_policy`` builds it as ``lerobot-eval`` does;
+- ``Variant``: a checkpoint plus config overrides; ``load_policy`` builds it as ``lerobot-eval`` does
+  (``policies.parts.PolicyParts``);
   ``check_variants``: every checkpoint loads and fits the env, checked before the first episode.
 - ``evaluate_policy``: episodes of one loaded policy; ``evaluate_variants``: each variant on the same seeds;
   ``variant_result``: one variant's entry of its result.
@@ -24,9 +25,9 @@ import torch
 from tqdm import tqdm
 
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.envs import close_envs, make_env, make_env_pre_post_processors
+from lerobot.envs import close_envs, make_env
 from lerobot.envs.configs import EnvConfig
-from lerobot.policies import make_policy, make_pre_post_processors
+from lerobot.policies import make_policy
 from lerobot.utils.constants import CHECKPOINTS_DIR, PRETRAINED_MODEL_DIR
 from lerobot.utils.random_utils import set_seed
 
@@ -36,6 +37,7 @@ from lerobot_flowmpc.compat import rollout
 from lerobot_flowmpc.envs.matching import policy_env_mismatch
 from lerobot_flowmpc.eval.metrics import EpisodeResult, aggregate, episodes_from_rollout, episodes_to_json
 from lerobot_flowmpc.paths import missing_path_message
+from lerobot_flowmpc.policies.parts import PolicyParts, policy_parts
 
 
 @dataclass
@@ -82,23 +84,15 @@ def check_variants(variants: list[Variant], env_cfg: EnvConfig) -> None:
             raise SystemExit(f"{variant.label} ({variant.path}) does not fit the env: {problem}")
 
 
-def load_policy(variant: Variant, env_cfg: EnvConfig, device: str | None = None):
-    """Policy + pre/post processors of ``variant``, exactly as ``lerobot-eval`` builds them."""
+def load_policy(variant: Variant, env_cfg: EnvConfig, device: str | None = None) -> PolicyParts:
+    """Policy + processors of ``variant``, exactly as ``lerobot-eval`` builds them."""
     policy_cfg = load_policy_config(variant)
     if device is not None:
         policy_cfg.device = device
     policy = make_policy(cfg=policy_cfg, env_cfg=env_cfg)
     policy.eval()
-    preprocessor, postprocessor = make_pre_post_processors(
-        policy_cfg=policy_cfg,
-        pretrained_path=str(policy_cfg.pretrained_path),
-        preprocessor_overrides={
-            "device_processor": {"device": str(policy.config.device)},
-            "rename_observations_processor": {"rename_map": {}},
-        },
-    )
-    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy_cfg)
-    return policy, preprocessor, postprocessor, env_pre, env_post
+    return policy_parts(policy, policy_cfg, env_cfg,
+                        preprocessor_overrides={"rename_observations_processor": {"rename_map": {}}})
 
 
 def evaluate_policy(

@@ -8,18 +8,16 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.envs import make_env_pre_post_processors
-from lerobot.policies import make_policy, make_pre_post_processors
-from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.processor import PolicyProcessorPipeline
+from lerobot.policies import make_policy
 
 from lerobot_flowmpc.datasets import ENV_META_FILE, check_env_matches
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.envs.matching import policy_env_mismatch
 from lerobot_flowmpc.online.config import OnlineTrainConfig
+from lerobot_flowmpc.policies.parts import PolicyParts, policy_parts
 
 
 def check_dataset_root(root: str | Path | None) -> None:
@@ -59,16 +57,6 @@ def load_dataset(cfg: OnlineTrainConfig) -> LeRobotDataset:
     return dataset
 
 
-class PolicyParts(NamedTuple):
-    """The policy of an online run and the four processors around it."""
-
-    policy: PreTrainedPolicy
-    preprocessor: PolicyProcessorPipeline  # env observation (LeRobot keys) -> normalized policy batch
-    postprocessor: PolicyProcessorPipeline  # policy action -> unnormalized env action
-    env_preprocessor: PolicyProcessorPipeline  # the env's own processors (make_env_pre_post_processors)
-    env_postprocessor: PolicyProcessorPipeline
-
-
 def build_policy(cfg: OnlineTrainConfig, dataset: LeRobotDataset) -> PolicyParts:
     """``make_policy`` and the processors as ``lerobot-train`` builds them (a checkpoint's own, or new ones
     from the dataset's stats); SystemExit when the policy's features do not fit ``--env``."""
@@ -77,15 +65,7 @@ def build_policy(cfg: OnlineTrainConfig, dataset: LeRobotDataset) -> PolicyParts
     problem = policy_env_mismatch(config.input_features, config.output_features, cfg.env)
     if problem:
         raise SystemExit(f"--policy and --env disagree: {problem}")
-    if cfg.policy.pretrained_path is not None:
-        pre, post = make_pre_post_processors(
-            policy_cfg=cfg.policy, pretrained_path=str(cfg.policy.pretrained_path),
-            preprocessor_overrides={"device_processor": {"device": str(config.device)}},
-        )
-    else:
-        pre, post = make_pre_post_processors(policy_cfg=cfg.policy, dataset_stats=dataset.meta.stats)
-    env_pre, env_post = make_env_pre_post_processors(env_cfg=cfg.env, policy_cfg=cfg.policy)
-    return PolicyParts(policy, pre, post, env_pre, env_post)
+    return policy_parts(policy, cfg.policy, cfg.env, dataset_stats=dataset.meta.stats)
 
 
 def build_optimizer(cfg: OnlineTrainConfig, policy) -> tuple[Any, Any | None, float]:
