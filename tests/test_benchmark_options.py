@@ -90,6 +90,7 @@ def _load(script: str):
     path = _BENCHMARKS / script
     spec = importlib.util.spec_from_file_location(path.stem, path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[path.stem] = module  # as an import does: dataclasses resolve string annotations through it
     before = list(sys.path)
     try:
         spec.loader.exec_module(module)
