@@ -29,6 +29,7 @@ from pathlib import Path
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.compat import reports_errors
 from lerobot_flowmpc.envs.configuration_maniskill import OBS_MODES
+from lerobot_flowmpc.paths import check_new_output_dir
 
 POLICIES = ("flow_matching", "diffusion")
 LOG_LINE = re.compile(r"step:(\d+)\S* .*updt_s:([\d.]+) data_s:([\d.]+)")
@@ -150,8 +151,7 @@ def table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> list[dict]:
     cfg = parse_cli(ThroughputConfig, argv)
-    if cfg.output_dir.exists() and any(cfg.output_dir.iterdir()):
-        raise SystemExit(f"output folder {cfg.output_dir} exists and is not empty: pass a new --output_dir")
+    check_new_output_dir(cfg.output_dir)
     roots = {"state": cfg.state_root, "rgb": cfg.rgb_root}
     for obs_mode in cfg.obs_modes:
         if roots[obs_mode] is None:

@@ -45,6 +45,11 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
         with pytest.raises(SystemExit) as err:
             parse_cli(DemoConfig, argv)
         assert err.value.code == 1 and capsys.readouterr().err.splitlines() == [message]
+    (tmp_path / "used").mkdir()
+    (tmp_path / "used" / "results.md").write_text("kept")
+    with pytest.raises(SystemExit, match="exists and is not empty: pass a new --output_dir"):
+        run_demo(tmp_path / "used", TOY, quiet=True)
+    assert [f.name for f in (tmp_path / "used").iterdir()] == ["results.md"]  # nothing written, nothing lost
 
 
 def test_fm_camera_flags_parse_to_the_preset_encoder():

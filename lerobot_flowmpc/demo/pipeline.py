@@ -35,6 +35,7 @@ from pathlib import Path
 
 from lerobot_flowmpc.demo.config import DemoSize
 from lerobot_flowmpc.demo.processes import evaluate_in_processes, run_stage
+from lerobot_flowmpc.paths import check_new_output_dir
 
 CKPT = Path("checkpoints") / "last" / "pretrained_model"
 
@@ -144,9 +145,7 @@ def run_demo(
     from lerobot_flowmpc.eval import evaluate
 
     quiet_writer_logs()  # one progress bar for the collection, not one per saved episode
-    output_dir = Path(output_dir)
-    if output_dir.exists() and any(output_dir.iterdir()):
-        raise SystemExit(f"output folder {output_dir} exists and is not empty: pass a new --output_dir")
+    output_dir = check_new_output_dir(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     logs = output_dir / "logs"
     logs.mkdir()
