@@ -12,6 +12,11 @@ from lerobot_flowmpc.policies.flowmpc.planner import (
 from lerobot_flowmpc.policies.flowmpc.world_model import StateWorldModel
 
 
+def G() -> torch.Generator:
+    """A seeded generator for calls whose random draws the test does not look at."""
+    return torch.Generator().manual_seed(0)
+
+
 class QuadraticToy:
     """z' = z + a, reward logit = -||z + a - goal||^2, Q = pi = 0: the best plan reaches goal, then stays."""
 
@@ -117,9 +122,12 @@ def test_same_generator_seed_reproduces_and_actions_in_bounds():
 def test_bad_config_raises():
     wm = QuadraticToy(torch.zeros(2))
     with pytest.raises(ValueError, match="num_elites"):
-        plan(wm, torch.zeros(1, 2), None, None, PlannerConfig(num_samples=8, num_elites=16))
+        plan(wm, torch.zeros(1, 2), None, None, PlannerConfig(num_samples=8, num_elites=16), G())
+    with pytest.raises(ValueError, match="plan draws its samples from the generator it is given, got None"):
+        plan(wm, torch.zeros(1, 2), None, None, PlannerConfig(), None)  # no silent global random state
     with pytest.raises(ValueError, match="proposals exceed"):
-        plan(wm, torch.zeros(1, 2), torch.zeros(1, 9, 3, 2), None, PlannerConfig(num_samples=8, num_elites=4))
+        plan(wm, torch.zeros(1, 2), torch.zeros(1, 9, 3, 2), None, PlannerConfig(num_samples=8, num_elites=4),
+             G())
     for bad, message in [
         ({"temperature": 0.0}, "temperature=0.0: must be > 0"),
         ({"min_std": 0.5, "max_std": 0.1}, "min_std=0.5, max_std=0.1: need 0 < min_std <= max_std"),
@@ -127,7 +135,7 @@ def test_bad_config_raises():
         ({"iterations": 0}, "num_samples=512, iterations=0: must be >= 1"),
     ]:
         with pytest.raises(ValueError) as err:
-            plan(wm, torch.zeros(1, 2), None, None, PlannerConfig(**bad))
+            plan(wm, torch.zeros(1, 2), None, None, PlannerConfig(**bad), G())
         assert str(err.value) == f"PlannerConfig: {message}"
 
 
@@ -179,6 +187,7 @@ def test_proposal_init_with_zero_std_returns_the_best_proposal():
             proposals,
             None,
             PlannerConfig(num_samples=8, num_elites=4, sampling_init="fm"),
+            G(),
         )
 
 
@@ -226,15 +235,17 @@ def test_paper_score_sums_h_plus_1_rewards_and_takes_the_min_head():
 
 def test_plan_length_follows_the_score_form():
     wm = QuadraticToy(torch.zeros(2))
-    _, mean = plan(wm, torch.zeros(3, 2), None, None, PlannerConfig(horizon=1, num_samples=8, num_elites=2))
+    short = PlannerConfig(horizon=1, num_samples=8, num_elites=2)
+    _, mean = plan(wm, torch.zeros(3, 2), None, None, short, G())
     assert mean.shape == (3, 2, 2)  # (B, H+1, A)
     cfg = PlannerConfig(horizon=1, num_samples=8, num_elites=2, value_form="tdmpc2")
-    assert plan(wm, torch.zeros(3, 2), None, None, cfg)[1].shape == (3, 1, 2)
+    assert plan(wm, torch.zeros(3, 2), None, None, cfg, G())[1].shape == (3, 1, 2)
     with pytest.raises(ValueError, match="shorter than the 2 planned"):
         plan(wm, torch.zeros(1, 2), torch.zeros(1, 2, 1, 2), None, PlannerConfig(horizon=1, num_samples=8,
-                                                                                  num_elites=2))
+                                                                                  num_elites=2), G())
     with pytest.raises(ValueError, match="value_form"):
-        plan(wm, torch.zeros(1, 2), None, None, PlannerConfig(num_samples=8, num_elites=2, value_form="x"))
+        plan(wm, torch.zeros(1, 2), None, None, PlannerConfig(num_samples=8, num_elites=2, value_form="x"),
+             G())
 
 
 class FarToy(QuadraticToy):
@@ -376,5 +387,5 @@ def test_hold_reward_keeps_the_fm_action_where_it_already_earns_reward():
         action, _ = plan(wm, torch.zeros(2, 2), proposals, None, cfg, torch.Generator().manual_seed(0))
         torch.testing.assert_close(action, expected, atol=1e-7, rtol=0)
     with pytest.raises(ValueError) as err:
-        plan(wm, torch.zeros(2, 2), proposals, None, PlannerConfig(hold_reward=1.5))
+        plan(wm, torch.zeros(2, 2), proposals, None, PlannerConfig(hold_reward=1.5), G())
     assert str(err.value) == "PlannerConfig: hold_reward=1.5: must be in [0, 1] or null (off)"

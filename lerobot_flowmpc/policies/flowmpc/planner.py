@@ -53,7 +53,7 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
-Generators = torch.Generator | Sequence[torch.Generator] | None
+Generators = torch.Generator | Sequence[torch.Generator]  # one for the batch, or one per env
 
 
 class PlannerWorldModel(Protocol):
@@ -159,7 +159,7 @@ def check_planner_config(cfg: PlannerConfig) -> None:
 
 def _randn(shape: tuple[int, ...], generator: Generators, like: Tensor) -> Tensor:
     """Standard normal (B, *shape) drawn from one generator or one generator per env."""
-    if generator is None or isinstance(generator, torch.Generator):
+    if isinstance(generator, torch.Generator):
         b = like.shape[0]
         return torch.randn((b, *shape), generator=generator, device=like.device, dtype=like.dtype)
     return torch.stack(
@@ -169,7 +169,7 @@ def _randn(shape: tuple[int, ...], generator: Generators, like: Tensor) -> Tenso
 
 def _categorical(probs: Tensor, generator: Generators) -> Tensor:
     """One index per row of probs (B, E) -> (B,)."""
-    if generator is None or isinstance(generator, torch.Generator):
+    if isinstance(generator, torch.Generator):
         return torch.multinomial(probs, 1, generator=generator).squeeze(1)
     return torch.cat(
         [torch.multinomial(p[None], 1, generator=g)[0] for p, g in zip(probs, generator, strict=True)]
@@ -229,7 +229,7 @@ def plan(
     proposals: Tensor | None,
     prev_mean: Tensor | None,
     cfg: PlannerConfig,
-    generator: Generators = None,
+    generator: Generators,
     explore: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """One MPPI planning step for B environments.
@@ -242,6 +242,9 @@ def plan(
     Returns (action (B, A) in [-1, 1], new_mean (B, L, A)).
     """
     check_planner_config(cfg)
+    if generator is None:
+        raise ValueError("plan draws its samples from the generator it is given, got None: pass "
+                         "torch.Generator(device=x.device).manual_seed(seed), or one per environment")
     b, length = x.shape[0], plan_length(cfg)
     k_pi = 0 if proposals is None else proposals.shape[1]
     if k_pi > cfg.num_samples:
