@@ -16,6 +16,7 @@ import torch
 
 from lerobot.envs.utils import env_to_policy_features, preprocess_observation
 
+from lerobot_flowmpc.compat import ROLLOUT_EPISODE_LENGTH_ATTR
 from lerobot_flowmpc.envs.configuration_maniskill import PROPRIO_KEYS, ManiSkillEnvConfig
 from lerobot_flowmpc.envs.contact_flags import ResetContactFlags, reset_contact_flags
 from lerobot_flowmpc.envs.maniskill import (
@@ -111,7 +112,7 @@ def test_privileged_state_equals_maniskill_state_obs_and_layout(rgb_env, state_e
 
 def test_vector_env_answers_what_lerobot_eval_asks(rgb_env, rgb_cfg):
     obs, _ = rgb_env.reset(seed=SEEDS)
-    assert tuple(rgb_env.call("_max_episode_steps")) == (50, 50)
+    assert tuple(rgb_env.call(ROLLOUT_EPISODE_LENGTH_ATTR)) == (50, 50)
     assert rgb_env.unwrapped.metadata["render_fps"] == 20
     assert rgb_env.call("task_description")[0] == rgb_cfg.task_description
     frame = rgb_env.envs[0].render()
@@ -171,7 +172,7 @@ def test_gpu_adapter_logic_on_a_cpu_batched_env():
     try:
         obs, info = env.reset(seed=[7])
         assert obs["agent_pos"].shape == (1, 42) and obs["agent_pos"].dtype == np.float32
-        assert env.call("_max_episode_steps") == (5,) and env.metadata["render_fps"] == 20
+        assert env.call(ROLLOUT_EPISODE_LENGTH_ATTR) == (5,) and env.metadata["render_fps"] == 20
         assert env.call("render")[0].shape == (cfg.camera_height, cfg.camera_width, 3)
         up = np.array([[0.0, 0.0, 1.0, 1.0]], np.float32)
         for _ in range(5):
