@@ -35,7 +35,12 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from lerobot_flowmpc.datasets.env_metadata import env_metadata, write_env_metadata
 from lerobot_flowmpc.datasets.features import REWARD, lerobot_frame
 from lerobot_flowmpc.datasets.writer_options import WriterOptions
-from lerobot_flowmpc.datasets.writing import abandon_dataset, atomic_output_dir, create_dataset
+from lerobot_flowmpc.datasets.writing import (
+    abandon_dataset,
+    atomic_output_dir,
+    check_new_dataset_root,
+    create_dataset,
+)
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 
 logger = logging.getLogger(__name__)
@@ -194,10 +199,7 @@ def collect_demos(
             f"max_attempts ({max_attempts}) must be >= num_episodes ({num_episodes}): raise --max_attempts "
             "or lower --n_episodes."
         )
-    root = Path(root)
-    if root.exists():
-        raise FileExistsError(f"Output folder {root} already exists; pick another --dataset.root "
-                              "or remove it first.")
+    root = check_new_dataset_root(root)
     from lerobot_flowmpc.envs.maniskill import ManiSkillLeRobotEnv
 
     policy = make_expert(expert, env_cfg, expert_path)

@@ -46,7 +46,12 @@ from lerobot_flowmpc.datasets.trajectory_file import (
     load_trajectory_json,
 )
 from lerobot_flowmpc.datasets.writer_options import WriterOptions
-from lerobot_flowmpc.datasets.writing import abandon_dataset, atomic_output_dir, create_dataset
+from lerobot_flowmpc.datasets.writing import (
+    abandon_dataset,
+    atomic_output_dir,
+    check_new_dataset_root,
+    create_dataset,
+)
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.envs.maniskill import map_observation
 
@@ -119,9 +124,7 @@ def convert_maniskill(
             f"max_episodes must be >= 1, got {max_episodes!r}: pass a positive --n_episodes, or leave it "
             "out to convert every episode."
         )
-    if root.exists():
-        raise FileExistsError(f"Output folder {root} already exists; pick another --dataset.root "
-                              "or remove it first.")
+    root = check_new_dataset_root(root)
     if not h5_path.is_file():
         raise ConversionError(f"Trajectory file {h5_path} not found; pass the path of a ManiSkill .h5 file.")
     meta = load_trajectory_json(h5_path)

@@ -76,6 +76,16 @@ def create_dataset(
     )
 
 
+def check_new_dataset_root(root: str | Path) -> Path:
+    """`root` as a Path; `FileExistsError` naming --dataset.root when it exists (checked before any work,
+    and again by `atomic_output_dir` when the dataset is written)."""
+    root = Path(root)
+    if root.exists():
+        raise FileExistsError(f"Output folder {root} already exists; pick another --dataset.root or "
+                              "remove it first.")
+    return root
+
+
 @contextlib.contextmanager
 def atomic_output_dir(final: str | Path) -> Iterator[Path]:
     """Yield a not-yet-existing temp path next to `final`; rename it to `final` on success,
@@ -83,11 +93,7 @@ def atomic_output_dir(final: str | Path) -> Iterator[Path]:
 
     Raises `FileExistsError` up front when `final` exists (never overwrites or merges).
     """
-    final = Path(final)
-    if final.exists():
-        raise FileExistsError(
-            f"Output folder {final} already exists; pick another --dataset.root or remove it first."
-        )
+    final = check_new_dataset_root(final)
     # LeRobot creates the dataset root itself (it must not exist yet).
     with atomic_dir(final, create=False) as tmp:
         yield tmp
