@@ -50,6 +50,11 @@ class FlowMatchingConfig(PreTrainedConfig):
     drop_n_last_frames: int = 0
     # Also condition on observation.environment_state (privileged state) when the dataset has it.
     use_env_state: bool = False
+    # Weight of an auxiliary training loss: a linear head regresses the dataset's privileged
+    # observation.environment_state (min-max normalized) from z_viz; never an input. 0: off.
+    aux_env_state_coef: float = 0.0
+    # Width of that regressed state; set from the dataset when training starts (0: no auxiliary head).
+    aux_env_state_dim: int = 0
     # Camera names the deployment env provides (e.g. ["base_camera"]); when set, training fails early if the
     # dataset's cameras differ. None accepts whatever cameras the dataset has.
     camera_names: list[str] | None = None
@@ -128,6 +133,12 @@ class FlowMatchingConfig(PreTrainedConfig):
         super().__post_init__()
         if self.n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {self.n_obs_steps}.")
+        if self.aux_env_state_coef < 0 or self.aux_env_state_dim < 0:
+            raise ValueError(f"aux_env_state_coef={self.aux_env_state_coef} and aux_env_state_dim="
+                             f"{self.aux_env_state_dim} must be >= 0 (0: no auxiliary loss).")
+        if self.aux_env_state_coef > 0 and self.use_env_state:
+            raise ValueError("aux_env_state_coef > 0 regresses the environment state that use_env_state=true "
+                             "reads as an input: drop --policy.aux_env_state_coef or --policy.use_env_state.")
         if self.horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {self.horizon}.")
         if not 1 <= self.n_action_steps <= self.horizon:

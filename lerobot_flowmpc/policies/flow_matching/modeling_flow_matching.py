@@ -99,8 +99,32 @@ class FlowMatchingPolicy(PreTrainedPolicy):
         self.unet = DiffusionConditionalUnet1d(
             _unet_view(config), global_cond_dim=self.cond_dim_per_step * config.n_obs_steps
         )
+        self._init_aux_head(config, kwargs.get("dataset_stats"))  # last: the other weights' init is unchanged
         self._queues: dict[str, deque] = {}
         self.reset()
+
+    def _init_aux_head(self, config: FlowMatchingConfig, dataset_stats: dict | None) -> None:
+        """The auxiliary head of ``aux_env_state_coef``: z_viz -> min-max normalized environment state. Made
+        from a dataset, the environment state leaves the inputs (a training target only: deployment never
+        needs it) and its min/max become buffers; from a checkpoint, the saved width, the buffers loaded."""
+        self.aux_head = None
+        if config.aux_env_state_coef > 0 and config.aux_env_state_dim == 0:
+            env = config.env_state_feature
+            if env is None or not self.image_keys:
+                raise ValueError(
+                    f"aux_env_state_coef={config.aux_env_state_coef} regresses {OBS_ENV_STATE!r} from the "
+                    "visual latent: train on a camera dataset collected with --env.privileged_state=true, or "
+                    "set --policy.aux_env_state_coef=0"
+                )
+            config.aux_env_state_dim = env.shape[0]
+        if config.aux_env_state_dim == 0:
+            return
+        config.input_features.pop(OBS_ENV_STATE, None)
+        stats, dim = (dataset_stats or {}).get(OBS_ENV_STATE, {}), config.aux_env_state_dim
+        for name in ("min", "max"):  # zeros until a checkpoint's are loaded when no dataset is given
+            value = torch.as_tensor(stats.get(name, torch.zeros(dim)), dtype=torch.float32)
+            self.register_buffer(f"aux_{name}", value.reshape(dim))
+        self.aux_head = nn.Linear(self._viz_dim, config.aux_env_state_dim)
 
     # ------------------------------------------------------------------ LeRobot API
     def get_optim_params(self):
@@ -150,7 +174,8 @@ class FlowMatchingPolicy(PreTrainedPolicy):
                 f"action chunk has {actions.shape[1]} steps but horizon={self.config.horizon}; the dataset "
                 "delta indices must come from this config."
             )
-        global_cond = self._global_cond(batch)  # (B, n_obs_steps * cond_dim_per_step)
+        z_viz = self.encode_observations(batch) if self.image_keys else None  # (B, T, viz_dim)
+        global_cond = self._global_cond(batch, z_viz=z_viz)  # (B, n_obs_steps * cond_dim_per_step)
         bsz = actions.shape[0]
         noise = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
         t = self._sample_time(bsz, actions.device, generator).to(actions.dtype)  # (B,)
@@ -165,11 +190,34 @@ class FlowMatchingPolicy(PreTrainedPolicy):
             mask = torch.ones_like(err[..., :1])  # (B, horizon, 1)
         valid = mask.sum(dim=(1, 2)) * err.shape[-1]  # (B,)
         per_sample = (err * mask).sum(dim=(1, 2)) / valid.clamp_min(1)  # (B,)
+        aux = self._aux_loss(batch, z_viz)  # (B,) or None
+        coef = self.config.aux_env_state_coef
+        if aux is not None:
+            per_sample = per_sample + coef * aux
         checks.check_finite_loss(per_sample, batch, self.name)  # before backward: no NaN weights get saved
         if reduction == "none":
             return per_sample, {}
-        loss = (err * mask).sum() / valid.sum().clamp_min(1)
-        return loss, {"fm_loss": loss.item()}
+        fm_loss = (err * mask).sum() / valid.sum().clamp_min(1)
+        if aux is None:
+            return fm_loss, {"fm_loss": fm_loss.item()}
+        return fm_loss + coef * aux.mean(), {"fm_loss": fm_loss.item(), "aux_loss": aux.mean().item()}
+
+    def _aux_loss(self, batch: dict[str, Tensor], z_viz: Tensor | None) -> Tensor | None:
+        """Per-sample squared error (B,) of the auxiliary head over the window's frames; None without it."""
+        if self.aux_head is None or self.config.aux_env_state_coef == 0:
+            return None
+        if OBS_ENV_STATE not in batch:
+            raise ValueError(
+                f"aux_env_state_coef > 0 but the training batch lacks {OBS_ENV_STATE!r}: train on a dataset "
+                "collected with --env.privileged_state=true, or set --policy.aux_env_state_coef=0"
+            )
+        target = batch[OBS_ENV_STATE]  # (B, T, D_e) or (B, D_e)
+        if target.ndim == 2:
+            target = target.unsqueeze(1)  # (B, 1, D_e)
+        span = (self.aux_max - self.aux_min).clamp_min(1e-8)  # (D_e,)
+        target = 2 * (target - self.aux_min) / span - 1  # to [-1, 1], LeRobot's MIN_MAX
+        pred = self.aux_head(z_viz[:, -target.shape[1]:])  # (B, T, D_e)
+        return (pred - target).pow(2).mean(dim=(1, 2))  # (B,)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
