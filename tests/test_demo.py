@@ -39,6 +39,8 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
         (["--flowmpc_mode=rerank", "--control=true"], "error: DemoConfig: --control=true is the paper's "
          "planner with trust_radius=0, but flowmpc_mode='rerank': add --flowmpc_mode=flowmpc or drop "
          "--control"),
+        (["--size.fm_aux_coef=1.0"], "error: DemoConfig: size.fm_aux_coef=1.0 regresses the privileged state "
+         "from the camera latent: add --obs_mode=rgb or drop --size.fm_aux_coef"),
         (["--size.fm_pool=avg"], "error: FullSize: size.fm_pool='avg': choose one of ('spatial_softmax', "
          "'flatten'); fix --size.fm_pool"),
     ]:
@@ -54,13 +56,15 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
 
 def test_fm_camera_flags_parse_to_the_preset_encoder():
     """The flags the pipeline gives lerobot-train build the camera encoder each preset names."""
-    for size, crop in ((FULL, (56, 56)), (BENCH_RGB, None)):  # bench_rgb: no crop ("null")
+    aux = dataclasses.replace(BENCH_RGB, fm_aux_coef=0.5)
+    for size, crop in ((FULL, (56, 56)), (BENCH_RGB, None), (aux, None)):  # bench_rgb: no crop ("null")
         args = [a.replace("--policy.", "--") for a in fm_camera_args(size)]
         cfg = draccus.parse(FlowMatchingConfig, args=args)
         resize = (size.fm_resize, size.fm_resize) if size.fm_resize else None
         assert (cfg.vision_backbone, cfg.crop_shape, cfg.resize_shape, cfg.small_conv_channels,
-                cfg.small_conv_pool, cfg.small_conv_out_relu) == (
-            "small_conv", crop, resize, size.fm_conv_channels, size.fm_pool, size.fm_out_relu)
+                cfg.small_conv_pool, cfg.small_conv_out_relu, cfg.aux_env_state_coef) == (
+            "small_conv", crop, resize, size.fm_conv_channels, size.fm_pool, size.fm_out_relu,
+            size.fm_aux_coef)
     assert FULL.fm_out_relu and not BENCH_RGB.fm_out_relu  # both values reach the encoder
 
 

@@ -29,10 +29,11 @@ TINY_POLICY = [
 ]
 
 
-def collect(root: Path, obs_mode: str, episodes: int = 2, length: int = 8) -> None:
+def collect(root: Path, obs_mode: str, episodes: int = 2, length: int = 8, privileged: bool = False) -> None:
     """Tiny PickCube dataset recorded by the project's collection code (scripted expert)."""
     env_cfg = ManiSkillEnvConfig(
-        obs_mode=obs_mode, camera_width=IMG, camera_height=IMG, episode_length=length, sim_backend="cpu"
+        obs_mode=obs_mode, camera_width=IMG, camera_height=IMG, episode_length=length, sim_backend="cpu",
+        privileged_state=privileged,
     )
     collect_demos(env_cfg, root, episodes, repo_id="local/fm_tiny", expert="scripted", seed=0, progress=False)
 
@@ -108,6 +109,24 @@ def test_lerobot_train_resume_and_eval(tmp_path, obs_mode):
     metrics = info["per_task"][0]["metrics"]
     assert (metrics["successes"], metrics["sum_rewards"]) == ([False], [0.0])
     assert (info["overall"]["n_episodes"], info["overall"]["pc_success"]) == (1, 0.0)
+
+
+@pytest.mark.slow
+def test_the_auxiliary_loss_trains_on_the_privileged_state_and_evaluates_without_it(tmp_path):
+    root = tmp_path / "data"
+    collect(root, "rgb", privileged=True)
+    out = tmp_path / "train"
+    proc = train(root, out, 2, "--policy.aux_env_state_coef=0.5")
+    check(proc)
+    rows = re.findall(r" step:\d+ .* loss:(\S+) .* fm_loss:(\S+) aux_loss:(\S+)", proc.stdout + proc.stderr)
+    assert len(rows) == 2, rows  # the logged loss is the FM's plus half the head's (3 decimals each)
+    assert all(abs(float(loss) - float(fm) - 0.5 * float(aux)) <= 2e-3 for loss, fm, aux in rows), rows
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    config = json.loads((ckpt / "config.json").read_text())
+    assert config["aux_env_state_dim"] == 42  # PickCube's flat privileged state
+    assert set(config["input_features"]) == {"observation.state", "observation.images.base_camera"}
+    info = evaluate(ckpt, tmp_path / "eval", "rgb")  # an env without the privileged state
+    assert info["overall"]["n_episodes"] == 1
 
 
 def test_feature_mismatch_fails_before_training(tmp_path):

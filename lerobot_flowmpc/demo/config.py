@@ -61,6 +61,8 @@ class DemoSize(draccus.ChoiceRegistry):
     fm_pool: str = "spatial_softmax"
     # ReLU on the FM's small_conv latent (as in LeRobot's diffusion encoder); false: none.
     fm_out_relu: bool = True
+    # Weight of the FM's auxiliary loss regressing the demos' privileged state from z_viz (rgb); 0: off.
+    fm_aux_coef: float = 0.0
     # Store camera frames as h264 video (smaller files); false: PNG images, exactly what the env rendered.
     video: bool = True
     # Offline world-model steps.
@@ -293,6 +295,9 @@ class DemoConfig:
                              f"{self.flowmpc_mode!r}: add --flowmpc_mode=flowmpc or drop --control")
         if self.eval_jobs < 0:
             raise ValueError(f"eval_jobs={self.eval_jobs}: must be >= 0; fix --eval_jobs")
+        if self.size.fm_aux_coef > 0 and self.obs_mode != "rgb":
+            raise ValueError(f"size.fm_aux_coef={self.size.fm_aux_coef} regresses the privileged state from "
+                             "the camera latent: add --obs_mode=rgb or drop --size.fm_aux_coef")
 
 
 __all__ = ["BENCH", "BENCH_RGB", "FULL", "TOY", "BenchSize", "DemoConfig", "DemoSize", "FullSize",

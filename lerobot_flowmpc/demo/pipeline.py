@@ -99,7 +99,8 @@ def fm_camera_args(size: DemoSize) -> list[str]:
             f"--policy.resize_shape={resize}",
             f"--policy.small_conv_channels=[{','.join(map(str, size.fm_conv_channels))}]",
             f"--policy.small_conv_pool={size.fm_pool}",
-            f"--policy.small_conv_out_relu={str(size.fm_out_relu).lower()}"]
+            f"--policy.small_conv_out_relu={str(size.fm_out_relu).lower()}",
+            *([f"--policy.aux_env_state_coef={size.fm_aux_coef}"] if size.fm_aux_coef > 0 else [])]
 
 
 def _env_args(task: str, obs_mode: str, size: DemoSize) -> list[str]:
@@ -174,7 +175,8 @@ def run_demo(
     t = time.perf_counter()
     env_cfg = ManiSkillEnvConfig(task=task, obs_mode=obs_mode, episode_length=size.episode_length,
                                  sim_backend="cpu", camera_width=size.camera_size,
-                                 camera_height=size.camera_size)
+                                 camera_height=size.camera_size,
+                                 privileged_state=size.fm_aux_coef > 0)  # the FM's auxiliary target only
     res = collect_demos(env_cfg, data_root, size.episodes, repo_id=repo_id, expert=expert,
                         expert_path=expert_path, seed=seed, use_videos=size.video)
     print(f"{res.num_episodes} episodes, {res.num_frames} frames, expert end-success {res.success_rate:.0%}, "
