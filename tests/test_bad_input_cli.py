@@ -25,6 +25,7 @@ from lerobot_flowmpc.policies.checks import (
     check_checkpoint_fits,
     check_finite_batch,
     check_finite_loss,
+    check_reward_range,
 )
 
 ARTIFACTS = Path(__file__).parent / "artifacts"
@@ -294,6 +295,32 @@ def test_a_policy_built_on_a_dataset_with_nan_actions_names_the_episode(tmp_path
     with pytest.raises(ValueError) as info:
         make_policy(fm_config(), ds_meta=ds.meta)
     assert str(info.value) == NAN_DATASET_ERROR.format(root=tmp_path / "nan_ds")
+
+
+def test_a_world_model_on_rewards_outside_0_1_names_the_reward_modes_it_can_learn():
+    """ManiSkill's "dense" PickCube reward reaches 5; the reward head is a BCE on a probability."""
+    from types import SimpleNamespace
+
+    from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
+
+    cfg = FlowMPCConfig.from_pretrained(ARTIFACTS / "flowmpc")
+    features = {k: {} for k in (STATE, ACT, "next.reward", "next.done")}
+
+    def meta(low, high):
+        stats = {"next.reward": {"min": [low], "max": [high], "mean": [0.5], "std": [0.1]}}
+        return SimpleNamespace(features=features, stats=stats, repo_id="local/dense", root="data")
+
+    with pytest.raises(ValueError) as info:
+        FlowMPCPolicy(cfg, dataset_meta=meta(0.0, 5.0))  # before any weight is loaded
+    assert str(info.value) == (
+        "flowmpc: the dataset local/dense has next.reward in [0, 5], but the world model's reward head "
+        "(BCE) needs rewards in [0, 1]: record it with --env.reward_mode=sparse or "
+        "--env.reward_mode=normalized_dense"
+    )
+    with pytest.raises(ValueError, match=r"next.reward in \[-0.5, 1\]"):
+        check_reward_range(meta(-0.5, 1.0), "flowmpc")
+    for low, high in ((0.0, 1.0), (0.03, 0.71)):  # binary and normalized_dense rewards pass
+        check_reward_range(meta(low, high), "flowmpc")
 
 
 @pytest.mark.slow

@@ -4,6 +4,8 @@ import dataclasses
 import json
 
 import draccus
+import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from lerobot_flowmpc.cli_config import parse_cli
@@ -41,6 +43,8 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
          "--control"),
         (["--size.fm_aux_coef=1.0"], "error: DemoConfig: size.fm_aux_coef=1.0 regresses the privileged state "
          "from the camera latent: add --obs_mode=rgb or drop --size.fm_aux_coef"),
+        (["--reward_mode=dense"], "error: DemoConfig: reward_mode='dense': choose one of ('sparse', "
+         "'normalized_dense'); fix --reward_mode"),
         (["--size.fm_pool=avg"], "error: FullSize: size.fm_pool='avg': choose one of ('spatial_softmax', "
          "'flatten'); fix --size.fm_pool"),
     ]:
@@ -113,8 +117,9 @@ def test_demo_toy_pipeline(tmp_path, capsys):
 def test_demo_toy_pipeline_with_a_sac_expert_and_the_latent_world_model(tmp_path, capsys):
     out = tmp_path / "demo"
     size = dataclasses.replace(TOY, eval_batch=1)  # two seed ranges of one episode per policy
-    result = run_demo(out, size, quiet=True, expert="sac", world_model="latent", horizon=2,
-                      eval_jobs=2)  # flowmpc-eval processes (the toy pipeline above: in-process)
+    # eval_jobs=2: flowmpc-eval processes (the toy pipeline above evaluates in-process)
+    result = run_demo(out, size, quiet=True, expert="sac", world_model="latent", horizon=2, eval_jobs=2,
+                      reward_mode="normalized_dense")  # ManiSkill's shaped reward
     printed = capsys.readouterr().out
     for stage in range(1, 7):
         assert f"=== [{stage}/6]" in printed  # the SAC expert is trained first
@@ -123,8 +128,15 @@ def test_demo_toy_pipeline_with_a_sac_expert_and_the_latent_world_model(tmp_path
     assert max(m["env_steps"] for m in sac_metrics if "env_steps" in m) == TOY.sac_steps
     info = json.loads((out / "data" / "meta" / "info.json").read_text())
     assert info["total_episodes"] == TOY.episodes
+    env_meta = json.loads((out / "data" / "meta" / "maniskill_env.json").read_text())
+    assert env_meta["reward_mode"] == "normalized_dense"  # the online phase checked its env against it
+    rewards = np.concatenate([pq.read_table(f, columns=["next.reward"]).column(0).to_numpy()
+                              for f in sorted((out / "data" / "data").rglob("*.parquet"))])
+    assert len(rewards) == TOY.episodes * TOY.episode_length and 0.0 <= rewards.min() <= rewards.max() <= 1.0
+    assert ((rewards > 0) & (rewards < 1)).any()  # shaped, not binary
     summary = json.loads((out / "summary.json").read_text())
     assert (summary["expert"], summary["expert_path"]) == ("sac", str(out / "sac"))
+    assert summary["reward_mode"] == "normalized_dense"
     online_cfg = json.loads((out / "flowmpc_online" / "checkpoints" / "last" / "pretrained_model" /
                              "config.json").read_text())
     assert (online_cfg["world_model"], online_cfg["horizon"]) == ("latent", 2)  # the paper's YCB variant

@@ -26,7 +26,8 @@ def run_config(cfg: DemoConfig) -> dict:
     return run_demo(output_dir, cfg.size, obs_mode=cfg.obs_mode, seed=cfg.seed, quiet=cfg.quiet,
                     flowmpc_mode=cfg.flowmpc_mode, ablations=cfg.ablations, rerank=cfg.rerank,
                     control=cfg.control, expert=cfg.expert, expert_path=cfg.expert_path,
-                    world_model=cfg.world_model, horizon=cfg.horizon, task=cfg.task, eval_jobs=cfg.eval_jobs)
+                    world_model=cfg.world_model, horizon=cfg.horizon, task=cfg.task, eval_jobs=cfg.eval_jobs,
+                    reward_mode=cfg.reward_mode)
 
 
 def main(argv: Sequence[str] | None = None) -> dict:

@@ -23,6 +23,8 @@ from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import WORLD_MODELS
 
 # The planner modes the demo trains and evaluates with (a subset of configuration_flowmpc.MODES).
 FLOWMPC_MODES = ("flowmpc", "rerank")
+# The ManiSkill rewards the world model can learn (its reward head is a BCE on values in [0, 1]).
+DEMO_REWARD_MODES = ("sparse", "normalized_dense")
 
 
 @dataclass(frozen=True)
@@ -258,6 +260,9 @@ class DemoConfig:
     obs_mode: str = "state"
     # Seed of demonstrations and training.
     seed: int = 0
+    # Reward of the demonstrations and the online phase: sparse (binary success, the paper's) or
+    # normalized_dense (ManiSkill's shaped reward in [0, 1], 1 at success; not the paper's).
+    reward_mode: str = "sparse"
     # Demonstrator: scripted (privileged) or sac (the paper's; trained first unless --expert_path is given).
     expert: str = "scripted"
     # Trained SAC run folder (flowmpc-train-sac --output_dir) for --expert=sac.
@@ -282,7 +287,7 @@ class DemoConfig:
     @reports_errors
     def __post_init__(self) -> None:
         choices = (("obs_mode", OBS_MODES), ("expert", EXPERTS), ("flowmpc_mode", FLOWMPC_MODES),
-                   ("world_model", WORLD_MODELS))
+                   ("world_model", WORLD_MODELS), ("reward_mode", DEMO_REWARD_MODES))
         for name, allowed in choices:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {allowed}; fix --{name}")

@@ -124,6 +124,7 @@ def run_demo(
     horizon: int = 1,
     task: str = "PickCube-v1",
     eval_jobs: int = 0,
+    reward_mode: str = "sparse",
 ) -> dict:
     """Run all stages into ``output_dir`` (must be new); returns the evaluation results.
 
@@ -138,7 +139,9 @@ def run_demo(
     and gate (no constraint). ``expert="sac"`` collects the demonstrations with the SAC checkpoint at
     ``expert_path``, or trains one first (``SAC_RECIPE``, ``size.sac_steps`` env steps) into ``sac/``.
     ``eval_jobs``: ``flowmpc-eval`` processes at once, each policy's seeds split into that many ranges (0: one
-    per CPU core; 1: one policy after the other in this process)."""
+    per CPU core; 1: one policy after the other in this process). ``reward_mode``: the demonstrations' and
+    the online phase's ManiSkill reward, which the world model learns (``sparse``: binary, the paper's;
+    ``normalized_dense``: ManiSkill's shaped reward in [0, 1]); the evaluation measures success either way."""
     import lerobot_flowmpc  # noqa: F401
     from lerobot_flowmpc.datasets.collect import collect_demos
     from lerobot_flowmpc.datasets.writing import quiet_writer_logs
@@ -175,7 +178,7 @@ def run_demo(
     t = time.perf_counter()
     env_cfg = ManiSkillEnvConfig(task=task, obs_mode=obs_mode, episode_length=size.episode_length,
                                  sim_backend="cpu", camera_width=size.camera_size,
-                                 camera_height=size.camera_size,
+                                 camera_height=size.camera_size, reward_mode=reward_mode,
                                  privileged_state=size.fm_aux_coef > 0)  # the FM's auxiliary target only
     res = collect_demos(env_cfg, data_root, size.episodes, repo_id=repo_id, expert=expert,
                         expert_path=expert_path, seed=seed, use_videos=size.video)
@@ -226,7 +229,8 @@ def run_demo(
     t = time.perf_counter()
     online_dir = output_dir / "flowmpc_online"
     run_stage([py, "-m", "lerobot_flowmpc.online.train_online", f"--policy.path={wm_dir / CKPT}", *data_args,
-               *_env_args(task, obs_mode, size), *cam, f"--online_steps={size.online_steps}",
+               *_env_args(task, obs_mode, size), *cam, f"--env.reward_mode={reward_mode}",
+               f"--online_steps={size.online_steps}",
                f"--warmup_updates={size.online_warmup}", f"--batch_size={size.online_batch}",
                f"--n_envs={size.online_envs}",
                f"--save_freq={size.online_steps}", f"--eval_freq={size.online_eval_freq}",
@@ -281,7 +285,7 @@ def run_demo(
         shutil.copy2(online_dir / "curve.png", output_dir / "curve.png")
     total = time.perf_counter() - t0
     summary = {"size": asdict(size), "task": task, "obs_mode": obs_mode, "seed": seed,
-               "flowmpc_mode": flowmpc_mode,
+               "flowmpc_mode": flowmpc_mode, "reward_mode": reward_mode,
                "world_model": world_model, "horizon": horizon, "eval_jobs": eval_jobs,
                "expert": expert, "expert_path": None if expert_path is None else str(expert_path),
                "stage_seconds": stage_s,

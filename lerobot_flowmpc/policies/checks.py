@@ -1,8 +1,9 @@
 """Checks both policies run on what they are given, each failing with one line that names the problem and the
 fix: a dataset whose statistics are NaN/inf (naming the episodes that hold such values; checked when the
-policy is built, before the first step), a training batch with NaN/inf values, a loss that turned non-finite
-(raised before the optimizer step, so no checkpoint with NaN weights is ever written), and a checkpoint
-loaded for features of other shapes (e.g. `lerobot-eval` on an env with another control mode)."""
+policy is built, before the first step), rewards outside [0, 1] for the world model's reward head, a
+training batch with NaN/inf values, a loss that turned non-finite (raised before the optimizer step, so no
+checkpoint with NaN weights is ever written), and a checkpoint loaded for features of other shapes (e.g.
+`lerobot-eval` on an env with another control mode)."""
 
 from __future__ import annotations
 
@@ -67,6 +68,21 @@ def check_dataset_stats(dataset_meta, policy: str) -> None:
             f"{policy}: the dataset {dataset_meta.repo_id} at {dataset_meta.root} holds NaN/inf in {bad} "
             f"(episodes {episodes}), so its normalization statistics are NaN: re-create the dataset without "
             "them (the project's converter and collector refuse such values)"
+        )
+
+
+def check_reward_range(dataset_meta, policy: str) -> None:
+    """Raise `ValueError` when the dataset's `next.reward` leaves [0, 1]: the world model's reward head is a
+    BCE on the reward as a probability (binary, or ManiSkill's normalized_dense), which other values break."""
+    if dataset_meta is None or REWARD not in (getattr(dataset_meta, "stats", None) or {}):
+        return
+    stats = dataset_meta.stats[REWARD]
+    low, high = float(np.min(stats["min"])), float(np.max(stats["max"]))
+    if low < 0.0 or high > 1.0:
+        raise ValueError(
+            f"{policy}: the dataset {dataset_meta.repo_id} has {REWARD} in [{low:g}, {high:g}], but the "
+            "world model's reward head (BCE) needs rewards in [0, 1]: record it with "
+            "--env.reward_mode=sparse or --env.reward_mode=normalized_dense"
         )
 
 

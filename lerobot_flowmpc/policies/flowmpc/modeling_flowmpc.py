@@ -64,6 +64,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
         if dataset_meta is not None:
             check_dataset_features(dataset_meta.features)
             checks.check_dataset_stats(dataset_meta, self.name)
+            checks.check_reward_range(dataset_meta, self.name)
         fm_cls = _flow_matching_policy_class()
         fm_cfg = fm_config_from_dict(config.fm_config, device=config.device)
         if _from_checkpoint:

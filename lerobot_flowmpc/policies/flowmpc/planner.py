@@ -8,7 +8,8 @@ Choices (documented here, as the paper leaves them open):
   pi_BC(x_{t+H+1})): H+1 actions a_t..a_{t+H} are planned and Q is the minimum over the ensemble (the
   pessimistic estimate the TD targets use). ``"tdmpc2"`` is TD-MPC2's J = sum_{h<H} r_hat_h + mean_i
   Q_i(z_H, pi(z_H)) over H actions (the earlier form of this code).
-- r_hat_h = sigmoid(reward logit): the reward is binary, so the sigmoid is its expected value.
+- r_hat_h = sigmoid(reward logit): the reward is in [0, 1] (binary, the paper's, or ManiSkill's
+  normalized_dense) and trained with BCE, so the sigmoid is its expected value.
 - ``uncertainty_coef`` lambda subtracts lambda * std_i Q_i(x_{t+H+1}, pi_BC) (ensemble disagreement, as
   SAILOR's uncertainty cost and TD-M(PC)^2's remedy for overestimated out-of-distribution actions).
 - ``state_clip`` clips predicted model states to [-c, c] at every step of the rollout, as the policy clips
@@ -191,7 +192,7 @@ def evaluate_trajectories(
     w = 1.0
     for h in range(actions.shape[2]):
         a = actions[:, :, h]  # (B, K, A)
-        value = value + w * torch.sigmoid(world_model.reward(z, a))  # expected binary reward
+        value = value + w * torch.sigmoid(world_model.reward(z, a))  # expected reward in [0, 1]
         z = world_model.next(z, a)  # (B, K, Z)
         if cfg.state_clip > 0:
             z = z.clamp(-cfg.state_clip, cfg.state_clip)

@@ -9,7 +9,8 @@ Two variants share one interface used by the planner:
 - ``LatentWorldModel``: TD-MPC2-style encoder x -> z (SimNorm latent), dynamics unrolled over H steps,
   consistency loss to target-encoded next latents, per-step weights rho^t.
 
-Actions are normalized to [-1, 1]. Rewards are binary; the reward head outputs a logit.
+Actions are normalized to [-1, 1]. Rewards are in [0, 1] (binary in the paper; ManiSkill's normalized_dense
+works too); the reward head outputs a logit trained with BCE.
 """
 
 from __future__ import annotations
@@ -167,7 +168,7 @@ class _WorldModelBase(nn.Module):
     ) -> tuple[Tensor, dict[str, float]]:
         """World-model losses on a slice of T transitions.
 
-        x (B, T+1, Dx) model states, action (B, T, A), reward (B, T) binary, done (B, T) bool (no bootstrap
+        x (B, T+1, Dx) model states, action (B, T, A), reward (B, T) in [0, 1], done (B, T) bool (no bootstrap
         after t), valid (B, T) bool (transition t exists), next_valid (B, T) bool (x_{t+1} is real data).
         Where x_{t+1} is missing the dynamics loss is masked and the TD target stops bootstrapping.
         value_valid (B, T) bool: transitions in the Q loss (default ``valid``; leaving out those without
