@@ -28,9 +28,9 @@ flattening the feature map, 8000 online env steps (no success curve unless ``--s
 200 evaluation episodes per policy. The evaluation stage splits each policy's seeds into one range per core,
 one ``flowmpc-eval`` process each (``--eval_jobs``).
 
-``--reward_mode=normalized_dense`` has the world model learn ManiSkill's shaped reward in [0, 1] (reach, grasp,
-place; 1 at success) instead of the paper's binary success, in the demonstrations and the online phase; the
-evaluation still measures success.
+``--reward_mode=normalized_dense`` has the world model learn ManiSkill's shaped reward in [0, 1] (reach,
+grasp, place; 1 at success) instead of the paper's binary success, in the demonstrations and the online
+phase; the evaluation still measures success.
 
 Options as the demo's (``DemoConfig``), with this benchmark's defaults: ``--size.type=bench``,
 ``--ablations=true``, ``--quiet=true``.
