@@ -31,7 +31,6 @@ out. About 15-25 min of training per policy and a few minutes of evaluation per 
 
 import json
 import os
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field, fields
@@ -40,6 +39,7 @@ from pathlib import Path
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.compat import reports_errors
 from lerobot_flowmpc.demo.pipeline import cpu_seconds
+from lerobot_flowmpc.demo.processes import run_stage
 
 CKPT = Path("checkpoints") / "last" / "pretrained_model"
 ENV_STATE = "observation.environment_state"
@@ -151,18 +151,10 @@ class FmVsDiffusionConfig:
 
 
 def _run(cmd: list[str], log_path: Path) -> tuple[float, float]:
-    """Run ``cmd`` with its output in ``log_path``; returns (wall s, CPU s). Exits on failure."""
-    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
-    shown = cmd[1:] if cmd[0] == sys.executable else cmd
-    print("$ " + " ".join(shown), flush=True)
+    """``run_stage`` (output in ``log_path``, its tail on failure), timed: returns (wall s, CPU s)."""
     t, c = time.perf_counter(), cpu_seconds()
-    with open(log_path, "w") as log:
-        rc = subprocess.run(cmd, check=False, stdout=log, stderr=subprocess.STDOUT, env=env).returncode
+    run_stage(cmd, log_path, quiet=True)
     wall, cpu = time.perf_counter() - t, cpu_seconds() - c
-    if rc != 0:
-        tail = log_path.read_text().splitlines()[-30:]
-        sys.stdout.write("\n".join(tail) + "\n")
-        raise SystemExit(f"failed (exit {rc}): {' '.join(shown[:3])} ... see {log_path}")
     print(f"  done in {wall:.0f}s wall, {cpu:.0f} CPU-s", flush=True)
     return wall, cpu
 

@@ -172,3 +172,15 @@ def test_table_rows():
     assert lines[2] == ("| FM | 100 | 41/100 [0.32, 0.51] | 47/100 [0.38, 0.57] | reused checkpoint | "
                         "2.0 min / 1.0 CPU-min |")
     assert lines[3].endswith("| 15.0 min / 10.0 CPU-min | 10.0 min / 5.0 CPU-min |")
+
+
+def test_a_stage_is_run_through_the_demo_runner_timed_and_logged(tmp_path, capsys):
+    log = tmp_path / "ok.log"
+    wall, cpu = bench._run([sys.executable, "-c", "print('stage', 'output')"], log)
+    assert log.read_text() == "stage output\n"
+    assert wall > 0 and cpu >= 0
+    out = capsys.readouterr().out
+    assert out.startswith("$ -c print(") and "stage output" not in out  # quiet: the log keeps it
+    with pytest.raises(SystemExit, match=r"stage failed \(exit 3\).*see .*bad\.log"):
+        bench._run([sys.executable, "-c", "print('last', 'words'); exit(3)"], tmp_path / "bad.log")
+    assert "last words" in capsys.readouterr().out  # the failing stage's tail is shown
