@@ -22,16 +22,11 @@ Needs `diffusers` for the diffusion rows (``pip install "lerobot[diffusion]"``);
 ``--help`` lists the options (``FlowMatchingBenchConfig``).
 """
 
-import sys
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import torch
 
 from lerobot.configs import FeatureType, PolicyFeature
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_planner import timeit  # noqa: E402  (the planner benchmark's timing helper)
 
 from lerobot_flowmpc import compat
 from lerobot_flowmpc.cli_config import parse_cli
@@ -39,6 +34,7 @@ from lerobot_flowmpc.compat import reports_errors
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
 from lerobot_flowmpc.policies.flow_matching.rgb_encoder import SmallConvRgbEncoder
+from lerobot_flowmpc.timing import timeit
 
 STATE, ACT, CAM = "observation.state", "action", "observation.images.base_camera"
 
@@ -142,7 +138,7 @@ def make_batch(args, g: torch.Generator) -> dict[str, torch.Tensor]:
 
 
 def timed(fn, iters: int, device: str) -> float:
-    """Median seconds per call after one warm-up call (``bench_planner.timeit``)."""
+    """Median seconds per call after one warm-up call (``lerobot_flowmpc.timing.timeit``)."""
     return timeit(fn, torch.device(device), iters, warmup=1)
 
 

@@ -13,22 +13,20 @@ the layer sizes, achieved GFLOP/s and its fraction of the measured fp32 matmul p
 """
 
 import json
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from torch import nn
 
 from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.compat import reports_errors
-from lerobot_flowmpc.layers import EnsembleLinear
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
 from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
 from lerobot_flowmpc.policies.flowmpc.planner import PlannerConfig, plan
 from lerobot_flowmpc.policies.flowmpc.world_model import LatentWorldModel, StateWorldModel
+from lerobot_flowmpc.timing import matmul_peak, plan_flops, timeit
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESETS = ("paper", "cpu")
@@ -61,58 +59,6 @@ class PlannerBenchConfig:
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
             raise ValueError(f"preset={self.preset!r}: choose one of {PRESETS}; fix --preset")
-
-
-def linear_macs(module: nn.Module) -> int:
-    """Multiply-accumulates of one forward pass of one sample through every Linear / Q-ensemble layer."""
-    total = 0
-    for m in module.modules():
-        if isinstance(m, nn.Linear):
-            total += m.in_features * m.out_features
-        elif isinstance(m, EnsembleLinear):
-            total += m.weight.numel()  # num * d_in * d_out
-    return total
-
-
-def plan_flops(wm, cfg: PlannerConfig) -> int:
-    """FLOPs (2 x MACs) of one planning call per env: encode once, then per iteration K samples x H steps of
-    (reward + dynamics) and the terminal pi + Q ensemble."""
-    enc = linear_macs(wm._encoder) if hasattr(wm, "_encoder") else 0
-    step = linear_macs(wm._reward) + linear_macs(wm._dynamics)
-    term = linear_macs(wm._pi) + linear_macs(wm._q)
-    return 2 * (enc + cfg.iterations * cfg.num_samples * (cfg.horizon * step + term))
-
-
-def matmul_peak(device: torch.device, n: int = 1024, reps: int = 20) -> float:
-    """Measured fp32 GFLOP/s of an n x n matmul."""
-    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
-    for _ in range(3):
-        a @ b
-    sync(device)
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        a @ b
-    sync(device)
-    return 2 * n**3 * reps / (time.perf_counter() - t0) / 1e9
-
-
-def sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-
-
-def timeit(fn, device, reps: int, warmup: int = 2) -> float:
-    """Median seconds per call."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(reps):
-        sync(device)
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        times.append(time.perf_counter() - t0)
-    return sorted(times)[len(times) // 2]
 
 
 def main(argv: list[str] | None = None) -> None:

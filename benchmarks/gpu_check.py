@@ -14,7 +14,6 @@ seconds. ``--help`` lists the options (``GpuCheckConfig``).
 
 import json
 import platform
-import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -24,18 +23,16 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_planner import plan_flops, timeit  # noqa: E402  (the planner benchmark's timing helpers)
-
-from lerobot_flowmpc.cli_config import parse_cli  # noqa: E402
-from lerobot_flowmpc.compat import reports_errors  # noqa: E402
-from lerobot_flowmpc.paths import check_new_output_dir  # noqa: E402
-from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import (  # noqa: E402
+from lerobot_flowmpc.cli_config import parse_cli
+from lerobot_flowmpc.compat import reports_errors
+from lerobot_flowmpc.paths import check_new_output_dir
+from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import (
     FlowMatchingConfig,
 )
-from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy  # noqa: E402
-from lerobot_flowmpc.policies.flowmpc.planner import PlannerConfig, plan  # noqa: E402
-from lerobot_flowmpc.policies.flowmpc.world_model import LatentWorldModel, StateWorldModel  # noqa: E402
+from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
+from lerobot_flowmpc.policies.flowmpc.planner import PlannerConfig, plan
+from lerobot_flowmpc.policies.flowmpc.world_model import LatentWorldModel, StateWorldModel
+from lerobot_flowmpc.timing import plan_flops, timeit
 
 CAM = "observation.images.base_camera"
 

@@ -19,7 +19,6 @@ def gpu_check():
     spec.loader.exec_module(module)
     yield module
     del sys.modules["gpu_check"]
-    sys.path.remove(str(_PATH.parent))  # added by the module to import bench_planner
 
 
 def test_tiny_check_writes_json_and_table(gpu_check, tmp_path):
