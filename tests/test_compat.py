@@ -3,6 +3,7 @@ import) and every shim finding, in the installed libraries, what it reaches into
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -206,6 +207,23 @@ def test_policy_config_from_cli(monkeypatch, fm_checkpoint):
                                       f"--policy.num_inference_steps={steps}"])
     cfg = compat.policy_config_from_cli()
     assert (cfg.type, cfg.num_inference_steps, cfg.pretrained_path) == ("flow_matching", steps, Path(path))
+
+
+def test_fresh_parser_state_forgets_a_config_files_policy_path_and_restores_it(monkeypatch, tmp_path):
+    from lerobot.configs import parser
+
+    config = tmp_path / "run.json"
+    config.write_text(json.dumps({"policy": {"path": "earlier/policy", "num_inference_steps": 3}}))
+    monkeypatch.setattr(sys, "argv", ["prog"])
+    with compat.fresh_parser_state():
+        parser.extract_path_fields_from_config(str(config), ["policy"])  # what lerobot-train does with it
+        assert (parser.get_path_arg("policy"), parser.get_yaml_overrides("policy")) == (
+            "earlier/policy", ["--num_inference_steps=3"])
+        with compat.fresh_parser_state():
+            assert (parser.get_path_arg("policy"), parser.get_yaml_overrides("policy")) == (None, [])
+            assert compat.policy_config_from_cli() is None
+        assert parser.get_path_arg("policy") == "earlier/policy"  # restored
+    assert parser.get_path_arg("policy") is None
 
 
 def test_set_rollout_episode_length():

@@ -12,6 +12,7 @@ from lerobot.configs import parser
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
+from lerobot_flowmpc import compat
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.eval.config import normalize_argv, parse_eval_cli
 from lerobot_flowmpc.online.config import OnlineTrainConfig
@@ -38,9 +39,9 @@ def paper_setting(name: str) -> tuple | None:
 def fresh_parser_state(monkeypatch, tmp_path):
     """lerobot's parser keeps `policy.path` values read from config files in module globals; isolate them.
     Relative output dirs in the files resolve under tmp_path (a real run would refuse existing ones)."""
-    monkeypatch.setattr(parser, "_config_path_args", {})
-    monkeypatch.setattr(parser, "_config_yaml_overrides", {})
     monkeypatch.chdir(tmp_path)
+    with compat.fresh_parser_state():
+        yield
 
 
 def check_flowmpc_paper(pol, name: str) -> None:

@@ -16,7 +16,8 @@ here, behind named functions, so that an upgrade that moves one of them fails he
   `DiffusionModel._prepare_global_conditioning`, for the FM-vs-diffusion benchmarks); `read_policy_config`,
   `policy_config_to_dict`, `policy_config_from_dict`, `config_dict_features`, `config_dict_normalization`
   (policy configs as LeRobot saves them); `policy_config_from_cli()` (the `--policy.path` config with
-  overrides, from LeRobot's CLI parser state).
+  overrides, from LeRobot's CLI parser state); `fresh_parser_state()` (that state cleared for one parse and
+  restored after it).
 - `envs`: `rollout(...)` (LeRobot's `lerobot.scripts.lerobot_eval.rollout`), `set_rollout_episode_length`
   (the private attribute `rollout` reads), `maniskill_state_dict(env)` (ManiSkill's private
   `BaseEnv._get_obs_state_dict`).
@@ -48,6 +49,7 @@ from lerobot_flowmpc.compat.policies import (
     config_dict_features,
     config_dict_normalization,
     diffusion_global_conditioning,
+    fresh_parser_state,
     normalizer_stats,
     policy_config_from_cli,
     policy_config_from_dict,
@@ -89,6 +91,7 @@ __all__ = [
     "config_dict_normalization",
     "diffusion_global_conditioning",
     "episode_write_shortcuts",
+    "fresh_parser_state",
     "import_maniskill_tasks",
     "installed_version",
     "maniskill_state_dict",

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -92,3 +94,23 @@ def policy_config_from_cli(field_name: str = "policy") -> Any:
     cfg = PreTrainedConfig.from_pretrained(path, cli_overrides=overrides)
     cfg.pretrained_path = Path(path)
     return cfg
+
+
+# LeRobot's parser keeps what a `--config_path` file said of `--<field>.path` in these module globals.
+PARSER_FILE_STATE = ("_config_path_args", "_config_yaml_overrides")
+
+
+@contextmanager
+def fresh_parser_state() -> Iterator[None]:
+    """LeRobot's CLI parser without what an earlier `--config_path` file left in it (so several configs can be
+    parsed in one process, as the tests do); the earlier state is back afterwards."""
+    from lerobot.configs import parser
+
+    saved = {name: getattr(parser, name) for name in PARSER_FILE_STATE}
+    try:
+        for name in PARSER_FILE_STATE:
+            setattr(parser, name, {})
+        yield
+    finally:
+        for name, value in saved.items():
+            setattr(parser, name, value)

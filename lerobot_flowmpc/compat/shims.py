@@ -77,8 +77,11 @@ def _check_normalizer() -> str | None:
 def _check_parser() -> str | None:
     from lerobot.configs import parser
 
+    from lerobot_flowmpc.compat.policies import PARSER_FILE_STATE
+
     missing = [f for f in ("get_path_arg", "get_yaml_overrides", "get_cli_overrides")
                if not hasattr(parser, f)]
+    missing += [f for f in PARSER_FILE_STATE if not isinstance(getattr(parser, f, None), dict)]
     return f"lerobot.configs.parser lacks {missing}" if missing else None
 
 
@@ -124,7 +127,7 @@ SHIM_CHECKS: tuple[tuple[str, str, Callable[[], str | None]], ...] = (
     ("uses_streaming_encoder", "lerobot", _check_streaming_encoder),
     ("normalizer_stats", "lerobot", _check_normalizer),
     ("diffusion_global_conditioning", "lerobot", _check_diffusion),
-    ("policy_config_from_cli", "lerobot", _check_parser),
+    ("policy_config_from_cli", "lerobot", _check_parser),  # and fresh_parser_state
     ("rollout", "lerobot", _check_rollout),
     ("maniskill_state_dict", "mani-skill", _check_maniskill),
     ("column_cache", "lerobot", lambda: __import__("lerobot_flowmpc.compat.column_cache",
