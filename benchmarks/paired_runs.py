@@ -5,7 +5,12 @@ the demo or its benchmarks) against one baseline, on the env seeds both ran (exa
         --label=[state,latent] --baseline=state/FM
 
 A run is a folder holding ``results.json`` (or the file itself); its policies are named
-``<run label>/<policy label>``.
+``<run label>/<policy label>``. ``--pooled=true`` pools runs of the same policies (trainings with other
+seeds): ``--baseline`` is then a policy label every run has, each other label is paired with it inside each
+run, and the pairs of all runs make one sign test:
+
+    python benchmarks/paired_runs.py --runs=[outputs/bench_rgb_seed1,outputs/bench_rgb_seed2] \\
+        --label=[seed1,seed2] --baseline=FM --pooled=true
 """
 
 from dataclasses import dataclass, field
@@ -13,7 +18,7 @@ from pathlib import Path
 
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.compat import reports_errors
-from lerobot_flowmpc.eval.metrics import markdown_table, paired_table
+from lerobot_flowmpc.eval.metrics import markdown_table, paired_table, pooled_paired_table
 
 
 @dataclass
@@ -26,36 +31,47 @@ class PairedRunsConfig:
     label: list[str] = field(default_factory=list)
     # The policy every other one is compared with, "<run label>/<policy label>" (default: the first policy).
     baseline: str | None = None
+    # Pool the runs: --baseline is a policy label every run has; each label is paired with it inside each run.
+    pooled: bool = False
 
     @reports_errors
     def __post_init__(self) -> None:
         if not self.runs or len(self.label) != len(self.runs):
             raise ValueError(f"got {len(self.runs)} --runs and {len(self.label)} --label: give one name per "
                              "run")
+        if len(set(self.label)) != len(self.label):
+            raise ValueError(f"label={self.label}: a name is given twice; give each run its own --label")
 
 
-def load(runs: list[Path], names: list[str]) -> dict[str, dict]:
-    """``{"<run label>/<policy label>": result}`` over every run, in order."""
+def load(runs: list[Path], names: list[str]) -> dict[str, dict[str, dict]]:
+    """``{run label: {policy label: result}}`` over every run, in order."""
     import json
 
-    results = {}
+    loaded = {}
     for run, name in zip(runs, names, strict=True):
         path = run / "results.json" if run.is_dir() else run
         if not path.is_file():
             raise SystemExit(f"no results.json at {run}: pass an evaluation output folder or its "
                              "results.json")
-        for label, res in json.loads(path.read_text())["results"].items():
-            results[f"{name}/{label}"] = res
-    return results
+        loaded[name] = json.loads(path.read_text())["results"]
+    return loaded
 
 
 def main(argv: list[str] | None = None) -> str:
     cfg = parse_cli(PairedRunsConfig, argv)
-    results = load(cfg.runs, cfg.label)
-    baseline = cfg.baseline or next(iter(results))
-    if baseline not in results:
-        raise SystemExit(f"--baseline={baseline!r} is none of {sorted(results)}")
-    text = markdown_table(results) + "\nPaired on the common seeds:\n\n" + paired_table(results, baseline)
+    runs = load(cfg.runs, cfg.label)
+    if cfg.pooled:
+        try:
+            text = pooled_paired_table(runs, cfg.baseline or next(iter(runs[cfg.label[0]])))
+        except ValueError as err:
+            raise SystemExit(str(err)) from None
+    else:
+        results = {f"{name}/{label}": res for name, policies in runs.items()
+                   for label, res in policies.items()}
+        baseline = cfg.baseline or next(iter(results))
+        if baseline not in results:
+            raise SystemExit(f"--baseline={baseline!r} is none of {sorted(results)}")
+        text = markdown_table(results) + "\nPaired on the common seeds:\n\n" + paired_table(results, baseline)
     print(text)
     return text
 

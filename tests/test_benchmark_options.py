@@ -146,18 +146,30 @@ def test_paired_runs_pairs_policies_of_two_runs_on_their_common_seeds(tmp_path, 
 
     module = _load("paired_runs.py")
 
-    def run(name, label, ends):
+    def run(name, ends_by_label):
         from lerobot_flowmpc.eval.metrics import EpisodeResult, aggregate, episodes_to_json
 
         (tmp_path / name).mkdir()
-        episodes = [EpisodeResult(seed=100 + i, anytime=e, end=e, sum_reward=0.0, length=50)
-                    for i, e in enumerate(ends)]
-        result = {**aggregate(episodes), "episodes": episodes_to_json(episodes)}
-        (tmp_path / name / "results.json").write_text(json.dumps({"results": {label: result}}))
+        results = {}
+        for label, ends in ends_by_label.items():
+            episodes = [EpisodeResult(seed=100 + i, anytime=e, end=e, sum_reward=0.0, length=50)
+                        for i, e in enumerate(ends)]
+            results[label] = {**aggregate(episodes), "episodes": episodes_to_json(episodes)}
+        (tmp_path / name / "results.json").write_text(json.dumps({"results": results}))
 
-    run("a", "FM", [True, False, False, True])
-    run("b", "FlowMPC", [True, True, True])  # seeds 100-102: the common ones
+    run("a", {"FM": [True, False, False, True]})
+    run("b", {"FlowMPC": [True, True, True]})  # seeds 100-102: the common ones
     text = module.main([f"--runs=[{tmp_path / 'a'},{tmp_path / 'b'}]", "--label=[s,l]", "--baseline=s/FM"])
     assert "| l/FlowMPC | 3 | end | 1 | 3 | 0 | 2 | 0.5 |" in text
     with pytest.raises(SystemExit, match="is none of"):
         module.main([f"--runs=[{tmp_path / 'a'}]", "--label=[s]", "--baseline=s/ACT"])
+
+    # Two trainings of the same policies, pooled: the pairs of each run, one sign test over all of them.
+    run("seed1", {"FM": [True, False, False, True, False], "FlowMPC": [True, True, False, True, True]})
+    run("seed2", {"FM": [False, False, True, True], "FlowMPC": [True, True, True, False]})  # 2 won, 1 lost
+    runs = f"--runs=[{tmp_path / 'seed1'},{tmp_path / 'seed2'}]"
+    text = module.main([runs, "--label=[one,two]", "--baseline=FM", "--pooled=true"])
+    # 9 pairs; FM 2 + 2 = 4, FlowMPC 4 + 3 = 7; only FM 0 + 1, only FlowMPC 2 + 2; p = 2 * (1 + 5) / 2**5
+    assert "| FlowMPC | 2 | 9 | end | 4 | 7 | 1 | 4 | 0.375 |" in text
+    with pytest.raises(SystemExit, match=r"run 'one' has no policy 'ACT' \(it has \['FM', 'FlowMPC'\]\)"):
+        module.main([runs, "--label=[one,two]", "--baseline=ACT", "--pooled=true"])

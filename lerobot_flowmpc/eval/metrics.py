@@ -156,22 +156,55 @@ def paired_sign_test(a: Sequence[bool], b: Sequence[bool]) -> dict:
 
 def paired_table(results: dict[str, dict], baseline: str) -> str:
     """Markdown table of every other variant against ``baseline`` on the seeds both ran (paired sign test)."""
-    base = {e["seed"]: e for e in results[baseline]["episodes"]}
     lines = [
         f"| vs {baseline} | paired episodes | metric | {baseline} | this | only {baseline} | only this "
         "| sign-test p |",
         "|---|---:|---|---:|---:|---:|---:|---:|",
     ]
     for label, res in results.items():
-        common = [e for e in res["episodes"] if e["seed"] in base] if label != baseline else []
-        if not common:
-            continue
-        for metric in ("end", "anytime"):
-            ours = [e[metric] for e in common]
-            theirs = [base[e["seed"]][metric] for e in common]
+        for metric in ("end", "anytime") if label != baseline else ():
+            theirs, ours = _paired_outcomes(results[baseline], res, metric)
+            if not ours:  # no seed in common
+                break
             t = paired_sign_test(theirs, ours)
             lines.append(
-                f"| {label} | {len(common)} | {metric} | {sum(theirs)} | {sum(ours)} | {t['only_a']} "
+                f"| {label} | {len(ours)} | {metric} | {sum(theirs)} | {sum(ours)} | {t['only_a']} "
                 f"| {t['only_b']} | {t['p_value']:.3g} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def _paired_outcomes(base: dict, other: dict, metric: str) -> tuple[list[bool], list[bool]]:
+    """(baseline's, other's) ``metric`` on the seeds both results ran, in the other's order."""
+    by_seed = {e["seed"]: e for e in base["episodes"]}
+    common = [e for e in other["episodes"] if e["seed"] in by_seed]
+    return [by_seed[e["seed"]][metric] for e in common], [e[metric] for e in common]
+
+
+def pooled_paired_table(runs: dict[str, dict[str, dict]], baseline: str) -> str:
+    """Markdown table of every policy label against ``baseline`` inside each run (``{run: {label: result}}``,
+    e.g. trainings with other seeds), the pairs of all runs that have both pooled into one sign test."""
+    for run, results in runs.items():
+        if baseline not in results:
+            raise ValueError(f"run {run!r} has no policy {baseline!r} (it has {sorted(results)}); "
+                             "pass a --baseline every run has")
+    labels = list(dict.fromkeys(label for results in runs.values() for label in results if label != baseline))
+    lines = [
+        f"| vs {baseline}, pooled | runs | paired episodes | metric | {baseline} | this | only {baseline} "
+        "| only this | sign-test p |",
+        "|---|---:|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    for label in labels:
+        having = [results for results in runs.values() if label in results]
+        for metric in ("end", "anytime"):
+            theirs, ours = [], []
+            for results in having:
+                a, b = _paired_outcomes(results[baseline], results[label], metric)
+                theirs += a
+                ours += b
+            t = paired_sign_test(theirs, ours)
+            lines.append(
+                f"| {label} | {len(having)} | {len(ours)} | {metric} | {sum(theirs)} | {sum(ours)} "
+                f"| {t['only_a']} | {t['only_b']} | {t['p_value']:.3g} |"
             )
     return "\n".join(lines) + "\n"
