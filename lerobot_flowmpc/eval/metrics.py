@@ -162,7 +162,9 @@ def paired_table(results: dict[str, dict], baseline: str) -> str:
         "|---|---:|---|---:|---:|---:|---:|---:|",
     ]
     for label, res in results.items():
-        for metric in ("end", "anytime") if label != baseline else ():
+        if label == baseline:
+            continue
+        for metric in ("end", "anytime"):
             theirs, ours = _paired_outcomes(results[baseline], res, metric)
             if not ours:  # no seed in common
                 break
