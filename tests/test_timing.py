@@ -27,7 +27,7 @@ def test_plan_flops_is_encode_once_plus_iterations_times_samples_times_the_step(
     assert plan_flops(wm, cfg) == 2 * 2 * 16 * (3 * (reward + dynamics) + pi + q) == 94208
 
 
-def test_timeit_returns_the_median_call_after_untimed_warmup_calls():
+def test_timeit_returns_the_median_call_after_untimed_warmup_calls(monkeypatch):
     calls = []
     seconds = iter([0.0, 0.0, 5.0, 1.0, 2.0])  # warm-up calls get the first two: never timed
     clock = {"t": 0.0}
@@ -36,14 +36,9 @@ def test_timeit_returns_the_median_call_after_untimed_warmup_calls():
         calls.append(1)
         clock["t"] += next(seconds)
 
-    import lerobot_flowmpc.timing as timing
-
-    real = timing.time.perf_counter
-    timing.time.perf_counter = lambda: clock["t"]
-    try:
-        assert timeit(fn, CPU, reps=3, warmup=2) == 2.0  # median of 5, 1, 2
-    finally:
-        timing.time.perf_counter = real
+    monkeypatch.setattr("lerobot_flowmpc.timing.time.perf_counter", lambda: clock["t"])
+    assert timeit(fn, CPU, reps=3, warmup=2) == 2.0  # median of 5, 1, 2
+    monkeypatch.undo()
     assert len(calls) == 5
     with pytest.raises(ValueError, match="reps=0"):
         timeit(fn, CPU, reps=0)
