@@ -1,5 +1,6 @@
-"""Network building blocks shared by the SAC expert and the FlowMPC world model: ``mlp`` and its batched
-ensemble ``MLPEnsemble`` (the SAC critics, the world model's Q heads)."""
+"""Network building blocks shared by the SAC expert, the FlowMPC world model and the FM policy: ``mlp``, its
+batched ensemble ``MLPEnsemble`` (the SAC critics, the world model's Q heads) and ``lerp_parameters_`` (the
+moving averages of target networks and of the FM's weights)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,16 @@ def _check_hidden(builder: str, hidden_dims: Sequence[int]) -> None:
     if len(hidden_dims) < 1:
         raise ValueError(f"{builder} needs at least one hidden layer, got hidden_dims={list(hidden_dims)}; "
                          "pass num_layers >= 1 (or a non-empty hidden_dims)")
+
+
+@torch.no_grad()
+def lerp_parameters_(target: nn.Module, source: nn.Module, weight: float) -> None:
+    """In place, per parameter: theta_target <- (1 - weight) * theta_target + weight * theta_source.
+
+    ``target`` and ``source`` must have the same architecture (e.g. one a ``copy.deepcopy`` of the other).
+    """
+    for p, p_t in zip(source.parameters(), target.parameters(), strict=True):
+        p_t.lerp_(p, weight)
 
 
 def mlp(

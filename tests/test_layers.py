@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from lerobot_flowmpc.experts.sac import SACAgent, SACConfig
-from lerobot_flowmpc.layers import MLPEnsemble, mlp
+from lerobot_flowmpc.layers import MLPEnsemble, lerp_parameters_, mlp
 from lerobot_flowmpc.policies.flowmpc.world_model import LatentWorldModel, SimNorm, StateWorldModel
 
 KW = dict(num_q=2, gamma=0.9, tau=0.1, rho=0.5)
@@ -91,3 +91,17 @@ def test_checkpoint_keys_of_both_models_are_unchanged():
     assert list(latent.state_dict()) == [*heads, *_linear_ln("_encoder", [0, 1, 3]),
                                          *_linear_ln("_encoder_target", [0, 1, 3]),
                                          *_linear_ln("_dynamics", [0, 1, 3])]
+
+
+def _constant_linear(value: float) -> nn.Linear:
+    layer = nn.Linear(2, 1)
+    nn.init.constant_(layer.weight, value)
+    nn.init.constant_(layer.bias, value)
+    return layer
+
+
+def test_lerp_parameters_moves_each_parameter_by_the_weight():
+    target, source = _constant_linear(1.0), _constant_linear(5.0)
+    lerp_parameters_(target, source, 0.25)
+    assert target.weight.tolist() == [[2.0, 2.0]] and target.bias.tolist() == [2.0]  # 1 + 0.25 * (5 - 1)
+    assert source.weight.tolist() == [[5.0, 5.0]]

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
-from lerobot_flowmpc.layers import MLPEnsemble, mlp
+from lerobot_flowmpc.layers import MLPEnsemble, lerp_parameters_, mlp
 
 
 class SimNorm(nn.Module):
@@ -121,8 +121,7 @@ class _WorldModelBase(nn.Module):
     def update(self) -> None:
         """EMA of the target networks: theta_targ <- (1 - tau) theta_targ + tau theta."""
         for online, target in self._target_pairs():
-            for p, p_t in zip(online.parameters(), target.parameters(), strict=True):
-                p_t.lerp_(p, self.tau)
+            lerp_parameters_(target, online, self.tau)
 
     def _target_pairs(self) -> list[tuple[nn.Module, nn.Module]]:
         return [(self._q, self._q_target)]
