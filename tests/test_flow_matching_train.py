@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from safetensors.torch import load_file
 
 from lerobot_flowmpc.datasets.collect import collect_demos
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
@@ -76,6 +77,12 @@ def training_step(out: Path) -> int:
     return json.loads(state.read_text())["step"]
 
 
+def ema_updates(ckpt: Path) -> int | None:
+    """The EMA's update count saved in a checkpoint; None without an EMA."""
+    weights = load_file(ckpt / "model.safetensors")
+    return int(weights["ema.num_updates"]) if "ema.num_updates" in weights else None
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("obs_mode", ["state", "rgb"])
 def test_lerobot_train_resume_and_eval(tmp_path, obs_mode):
@@ -83,7 +90,8 @@ def test_lerobot_train_resume_and_eval(tmp_path, obs_mode):
     root = tmp_path / "data"
     collect(root, obs_mode)
     out = tmp_path / "train"
-    proc = train(root, out, 2)
+    ema = ["--policy.ema_decay=0.5"] if obs_mode == "state" else []  # the EMA path once, without cameras
+    proc = train(root, out, 2, *ema)
     check(proc)
     # one log row per step; the policy's fm_loss (its info dict) is the loss lerobot-train optimised
     rows = re.findall(r" step:(\d+) .* loss:(\S+) .* fm_loss:(\S+)", proc.stdout + proc.stderr)
@@ -93,6 +101,7 @@ def test_lerobot_train_resume_and_eval(tmp_path, obs_mode):
     assert config["type"] == "flow_matching"
     assert ("observation.images.base_camera" in config["input_features"]) == with_camera
     assert training_step(out) == 2
+    assert ema_updates(ckpt) == (2 if ema else None)  # lerobot-train called policy.update() after each step
 
     if obs_mode == "state":  # resume once (the code path does not depend on the cameras)
         proc = run(
@@ -101,6 +110,7 @@ def test_lerobot_train_resume_and_eval(tmp_path, obs_mode):
         )
         check(proc)
         assert training_step(out) == 3
+        assert ema_updates(out / "checkpoints" / "000003" / "pretrained_model") == 3  # the warm-up goes on
         assert (out / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors").is_file()
 
     info = evaluate(ckpt, tmp_path / "eval", obs_mode)

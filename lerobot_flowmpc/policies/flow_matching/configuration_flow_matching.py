@@ -127,6 +127,8 @@ class FlowMatchingConfig(PreTrainedConfig):
     optimizer_weight_decay: float = 1e-6
     # Linear warmup steps of the cosine schedule (cosine decays to 0 at the last training step).
     scheduler_warmup_steps: int = 500
+    # EMA decay of the weights sampling uses, updated after each optimizer step (e.g. 0.999); 0: no EMA.
+    ema_decay: float = 0.0
 
     @compat.reports_errors
     def __post_init__(self) -> None:
@@ -139,6 +141,8 @@ class FlowMatchingConfig(PreTrainedConfig):
         if self.aux_env_state_coef > 0 and self.use_env_state:
             raise ValueError("aux_env_state_coef > 0 regresses the environment state that use_env_state=true "
                              "reads as an input: drop --policy.aux_env_state_coef or --policy.use_env_state.")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1) (0: no EMA; e.g. 0.999), got {self.ema_decay}.")
         if self.horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {self.horizon}.")
         if not 1 <= self.n_action_steps <= self.horizon:

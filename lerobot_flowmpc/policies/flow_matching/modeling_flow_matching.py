@@ -30,7 +30,9 @@ from lerobot.policies.utils import get_dtype_from_parameters, populate_queues
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from .. import checks
+from .chunks import fit_obs_steps, repeat_last_valid
 from .configuration_flow_matching import FlowMatchingConfig
+from .ema import WeightsEMA
 from .rgb_encoder import make_rgb_encoder
 
 ACTION_IS_PAD = "action_is_pad"
@@ -47,29 +49,6 @@ def _unet_view(config: FlowMatchingConfig) -> SimpleNamespace:
         use_film_scale_modulation=config.use_film_scale_modulation,
         gradient_checkpointing=config.gradient_checkpointing,
     )
-
-
-def _fit_obs_steps(x: Tensor, n_obs_steps: int) -> Tensor:
-    """(B, T, ...) -> (B, n_obs_steps, ...): keep the last frames, or repeat the first frame if T is short.
-
-    Repeating the oldest frame is what the rollout queues do at the start of an episode.
-    """
-    steps = x.shape[1]
-    if steps >= n_obs_steps:
-        return x[:, steps - n_obs_steps :]
-    pad = x[:, :1].expand(-1, n_obs_steps - steps, *x.shape[2:])  # (B, n_obs_steps - T, ...)
-    return torch.cat([pad, x], dim=1)  # (B, n_obs_steps, ...)
-
-
-def _repeat_last_valid(actions: Tensor, is_pad: Tensor) -> Tensor:
-    """Replace padded steps of (B, horizon, A) chunks by the last valid step before them (copy padding).
-
-    The U-Net mixes time steps, so padded values in x_t would leak into the loss of valid steps; with copy
-    padding the loss depends on valid actions only (LeRobot's datasets already pad by copying).
-    """
-    steps = torch.arange(actions.shape[1], device=actions.device).expand_as(is_pad)  # (B, horizon)
-    last_valid = torch.where(is_pad, torch.zeros_like(steps), steps).cummax(dim=1).values  # (B, horizon)
-    return actions.gather(1, last_valid.unsqueeze(-1).expand_as(actions))  # (B, horizon, A)
 
 
 class FlowMatchingPolicy(PreTrainedPolicy):
@@ -100,6 +79,7 @@ class FlowMatchingPolicy(PreTrainedPolicy):
             _unet_view(config), global_cond_dim=self.cond_dim_per_step * config.n_obs_steps
         )
         self._init_aux_head(config, kwargs.get("dataset_stats"))  # last: the other weights' init is unchanged
+        self.ema = WeightsEMA(self._averaged(), config.ema_decay) if config.ema_decay > 0 else None
         self._queues: dict[str, deque] = {}
         self.reset()
 
@@ -128,7 +108,12 @@ class FlowMatchingPolicy(PreTrainedPolicy):
 
     # ------------------------------------------------------------------ LeRobot API
     def get_optim_params(self):
-        return self.parameters()
+        return [p for p in self.parameters() if p.requires_grad]  # not the EMA copies
+
+    def update(self) -> None:
+        """One EMA step of the sampling weights (``ema_decay > 0``); lerobot-train calls it every step."""
+        if self.ema is not None:
+            self.ema.update(self._averaged())
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
@@ -168,7 +153,7 @@ class FlowMatchingPolicy(PreTrainedPolicy):
         actions = batch[ACTION]  # (B, horizon, A)
         is_pad = batch.get(ACTION_IS_PAD)
         if is_pad is not None:
-            actions = _repeat_last_valid(actions, is_pad.bool())  # padded values never reach the network
+            actions = repeat_last_valid(actions, is_pad.bool())  # padded values never reach the network
         if actions.shape[1] != self.config.horizon:
             raise ValueError(
                 f"action chunk has {actions.shape[1]} steps but horizon={self.config.horizon}; the dataset "
@@ -261,11 +246,12 @@ class FlowMatchingPolicy(PreTrainedPolicy):
             images = images.unsqueeze(1)  # (B, N, C, H, W) -> (B, 1, N, C, H, W)
         bsz, steps, n_cam = images.shape[:3]
         flat = images.flatten(0, 1)  # (B*T, N, C, H, W)
+        encoders = self._net("rgb_encoder")
         if self.config.use_separate_rgb_encoder_per_camera:
-            feats = [enc(flat[:, i]) for i, enc in enumerate(self.rgb_encoder)]  # N x (B*T, F)
+            feats = [enc(flat[:, i]) for i, enc in enumerate(encoders)]  # N x (B*T, F)
             z = torch.cat(feats, dim=-1)  # (B*T, N*F)
         else:
-            z = self.rgb_encoder[0](flat.flatten(0, 1))  # (B*T*N, F)
+            z = encoders[0](flat.flatten(0, 1))  # (B*T*N, F)
             z = z.reshape(bsz * steps, -1)  # (B*T, N*F)
         return z.reshape(bsz, steps, -1)  # (B, T, viz_dim)
 
@@ -307,7 +293,15 @@ class FlowMatchingPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------ internals
     def velocity(self, x_t: Tensor, t: Tensor, global_cond: Tensor) -> Tensor:
         """v_theta(x_t, t | obs): x_t (B, horizon, A), t (B,) in [0, 1], global_cond (B, G)."""
-        return self.unet(x_t, t * self.config.time_embed_scale, global_cond=global_cond)
+        return self._net("unet")(x_t, t * self.config.time_embed_scale, global_cond=global_cond)
+
+    def _averaged(self) -> dict[str, nn.Module]:
+        """The networks sampling runs through, averaged when ``ema_decay > 0`` (not the auxiliary head)."""
+        return {"unet": self.unet, **({"rgb_encoder": self.rgb_encoder} if self.image_keys else {})}
+
+    def _net(self, name: str) -> nn.Module:
+        """Network ``name`` to run: its EMA in eval mode when the policy keeps one, else the trained one."""
+        return self.ema[name] if self.ema is not None and not self.training else getattr(self, name)
 
     def _sample_time(self, bsz: int, device: torch.device, generator: torch.Generator | None) -> Tensor:
         cfg = self.config
@@ -338,20 +332,20 @@ class FlowMatchingPolicy(PreTrainedPolicy):
         state = batch[OBS_STATE]
         if state.ndim == 2:
             state = state.unsqueeze(1)  # (B, D_s) -> (B, 1, D_s)
-        feats = [_fit_obs_steps(state, n_obs)]  # (B, n_obs, D_s)
+        feats = [fit_obs_steps(state, n_obs)]  # (B, n_obs, D_s)
         if self.image_keys:
             if z_viz is None:
                 z_viz = self.encode_observations(batch)  # (B, T, viz_dim)
             if z_viz.shape[-1] != self._viz_dim:
                 raise ValueError(f"z_viz has width {z_viz.shape[-1]}, expected viz_dim={self._viz_dim}.")
-            feats.append(_fit_obs_steps(z_viz, n_obs))  # (B, n_obs, viz_dim)
+            feats.append(fit_obs_steps(z_viz, n_obs))  # (B, n_obs, viz_dim)
         if self.use_env_state:
             if OBS_ENV_STATE not in batch:
                 raise ValueError(f"use_env_state=True but the observation lacks {OBS_ENV_STATE!r}.")
             env = batch[OBS_ENV_STATE]
             if env.ndim == 2:
                 env = env.unsqueeze(1)  # (B, D_e) -> (B, 1, D_e)
-            feats.append(_fit_obs_steps(env, n_obs))  # (B, n_obs, D_e)
+            feats.append(fit_obs_steps(env, n_obs))  # (B, n_obs, D_e)
         return torch.cat(feats, dim=-1).flatten(start_dim=1)  # (B, n_obs * cond_dim_per_step)
 
 
