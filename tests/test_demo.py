@@ -11,7 +11,7 @@ import pytest
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.demo import BENCH, FULL, TOY, DemoConfig, run_demo
 from lerobot_flowmpc.demo.config import BENCH_RGB, ToySize
-from lerobot_flowmpc.demo.pipeline import CONTROL_LABEL, fm_camera_args
+from lerobot_flowmpc.demo.pipeline import CONTROL_LABEL, fm_camera_args, fm_policy_args
 from lerobot_flowmpc.demo.processes import merge_parts, seed_ranges
 from lerobot_flowmpc.eval.metrics import EpisodeResult, wilson_interval
 from lerobot_flowmpc.eval.rollouts import Variant, variant_result
@@ -45,6 +45,8 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
          "from the camera latent: add --obs_mode=rgb or drop --size.fm_aux_coef"),
         (["--reward_mode=dense"], "error: DemoConfig: reward_mode='dense': choose one of ('sparse', "
          "'normalized_dense'); fix --reward_mode"),
+        (["--size.fm_ema_decay=1.0"], "error: FullSize: size.fm_ema_decay=1.0: must be below 1 (e.g. 0.999; "
+         "0: no EMA); fix --size.fm_ema_decay"),
         (["--size.fm_pool=avg"], "error: FullSize: size.fm_pool='avg': choose one of ('spatial_softmax', "
          "'flatten'); fix --size.fm_pool"),
     ]:
@@ -70,6 +72,18 @@ def test_fm_camera_flags_parse_to_the_preset_encoder():
             "small_conv", crop, resize, size.fm_conv_channels, size.fm_pool, size.fm_out_relu,
             size.fm_aux_coef)
     assert FULL.fm_out_relu and not BENCH_RGB.fm_out_relu  # both values reach the encoder
+
+
+def test_fm_policy_flags_parse_to_the_preset_fm():
+    """Every FM flag the pipeline gives lerobot-train reaches the FM's config, the EMA decay included."""
+    ema = dataclasses.replace(FULL, fm_ema_decay=0.999)
+    for size, obs_mode in ((FULL, "state"), (ema, "state"), (ema, "rgb")):
+        args = [a.replace("--policy.", "--") for a in fm_policy_args(size, obs_mode) if "type=" not in a]
+        cfg = draccus.parse(FlowMatchingConfig, args=args)
+        assert (cfg.horizon, cfg.n_action_steps, cfg.down_dims, cfg.num_inference_steps, cfg.optimizer_lr,
+                cfg.ema_decay) == (size.fm_horizon, size.fm_n_action_steps, size.fm_down_dims,
+                                   size.fm_inference_steps, size.fm_lr, size.fm_ema_decay)
+        assert (cfg.vision_backbone == "small_conv") == (obs_mode == "rgb")
 
 
 @pytest.mark.slow

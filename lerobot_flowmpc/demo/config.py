@@ -65,6 +65,8 @@ class DemoSize(draccus.ChoiceRegistry):
     fm_out_relu: bool = True
     # Weight of the FM's auxiliary loss regressing the demos' privileged state from z_viz (rgb); 0: off.
     fm_aux_coef: float = 0.0
+    # EMA decay of the FM's sampling weights (its --policy.ema_decay, e.g. 0.999); 0: no EMA.
+    fm_ema_decay: float = 0.0
     # Store camera frames as h264 video (smaller files); false: PNG images, exactly what the env rendered.
     video: bool = True
     # Offline world-model steps.
@@ -121,6 +123,9 @@ class DemoSize(draccus.ChoiceRegistry):
         if self.fm_crop > seen:
             raise ValueError(f"size.fm_crop={self.fm_crop} is larger than the {seen}-pixel frames the "
                              "encoder sees; fix --size.fm_crop (0: no crop)")
+        if self.fm_ema_decay >= 1:
+            raise ValueError(f"size.fm_ema_decay={self.fm_ema_decay}: must be below 1 (e.g. 0.999; 0: no "
+                             "EMA); fix --size.fm_ema_decay")
         if self.fm_pool not in SMALL_CONV_POOLS:
             raise ValueError(f"size.fm_pool={self.fm_pool!r}: choose one of {SMALL_CONV_POOLS}; fix "
                              "--size.fm_pool")

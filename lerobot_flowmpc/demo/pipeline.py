@@ -91,6 +91,20 @@ def _sac_cmd(task: str, size: DemoSize, seed: int, out: Path) -> list[str]:
             f"--output_dir={out}"]
 
 
+def fm_policy_args(size: DemoSize, obs_mode: str) -> list[str]:
+    """The FM's ``--policy.*`` flags of lerobot-train (the camera encoder's too for obs_mode=rgb)."""
+    dims = ",".join(map(str, size.fm_down_dims))
+    args = [
+        "--policy.type=flow_matching", "--policy.device=cpu", "--policy.push_to_hub=false",
+        f"--policy.horizon={size.fm_horizon}", f"--policy.n_action_steps={size.fm_n_action_steps}",
+        f"--policy.down_dims=[{dims}]", "--policy.time_embed_dim=64",
+        f"--policy.num_inference_steps={size.fm_inference_steps}",
+        f"--policy.optimizer_lr={size.fm_lr}", f"--policy.scheduler_warmup_steps={min(100, size.fm_steps)}",
+        f"--policy.ema_decay={size.fm_ema_decay}",
+    ]
+    return args + (fm_camera_args(size) if obs_mode == "rgb" else [])
+
+
 def fm_camera_args(size: DemoSize) -> list[str]:
     """The FM's camera-encoder flags of lerobot-train for obs_mode=rgb."""
     crop = f"[{size.fm_crop},{size.fm_crop}]" if size.fm_crop else "null"
@@ -192,18 +206,9 @@ def run_demo(
     _banner(i + 1, n, f"Flow Matching policy: lerobot-train ({size.fm_steps} steps)", t0)
     t = time.perf_counter()
     fm_dir = output_dir / "fm"
-    dims = ",".join(map(str, size.fm_down_dims))
-    fm_policy = [
-        "--policy.type=flow_matching", "--policy.device=cpu", "--policy.push_to_hub=false",
-        f"--policy.horizon={size.fm_horizon}", f"--policy.n_action_steps={size.fm_n_action_steps}",
-        f"--policy.down_dims=[{dims}]", "--policy.time_embed_dim=64",
-        f"--policy.num_inference_steps={size.fm_inference_steps}",
-        f"--policy.optimizer_lr={size.fm_lr}", f"--policy.scheduler_warmup_steps={min(100, size.fm_steps)}",
-    ]
-    if obs_mode == "rgb":
-        fm_policy += fm_camera_args(size)
-    run_stage(_train_cmd(fm_policy + data_args, size.fm_steps, size.fm_batch, size.num_workers, seed, fm_dir),
-              logs / "fm_train.log", quiet)
+    fm_cmd = _train_cmd(fm_policy_args(size, obs_mode) + data_args, size.fm_steps, size.fm_batch,
+                        size.num_workers, seed, fm_dir)
+    run_stage(fm_cmd, logs / "fm_train.log", quiet)
     stage_done("fm_train", t)
 
     _banner(i + 2, n, f"FlowMPC world model, offline: lerobot-train ({size.wm_steps} steps)", t0)
