@@ -106,6 +106,21 @@ def test_save_load_keeps_the_averages_and_the_update_count_exactly(tmp_path):
         policy.sample_action_chunks(batch, 2, generator=torch.Generator().manual_seed(0)), rtol=0, atol=0)
 
 
+def test_a_checkpoint_without_an_ema_loaded_with_one_starts_it_from_its_weights(tmp_path):
+    plain, batch = make_policy(True), make_batch(True)
+    _train(plain, 2)
+    plain.save_pretrained(tmp_path / "ckpt")
+    loaded = FlowMatchingPolicy.from_pretrained(tmp_path / "ckpt", config=make_config(True, ema_decay=0.9))
+    assert int(loaded.ema.num_updates) == 0
+    for name, module in loaded.ema.copies.items():  # the loaded weights, not the random ones of __init__
+        for key, value in getattr(plain, name).state_dict().items():
+            torch.testing.assert_close(module.state_dict()[key], value, rtol=0, atol=0)
+    plain.eval()
+    torch.testing.assert_close(
+        loaded.sample_action_chunks(batch, 2, generator=torch.Generator().manual_seed(0)),
+        plain.sample_action_chunks(batch, 2, generator=torch.Generator().manual_seed(0)), rtol=0, atol=0)
+
+
 def test_ema_decay_outside_0_1_is_a_one_line_error():
     with pytest.raises(ValueError, match=r"ema_decay must be in \[0, 1\) \(0: no EMA; e.g. 0.999\), got 1.0"):
         make_config(True, ema_decay=1.0)

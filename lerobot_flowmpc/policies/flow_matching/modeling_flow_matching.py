@@ -117,9 +117,14 @@ class FlowMatchingPolicy(PreTrainedPolicy):
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
-        """LeRobot's loader, after a one-line error if ``config`` gives a feature another shape."""
+        """LeRobot's loader, after a one-line error if ``config`` gives a feature another shape. With
+        ``ema_decay > 0`` on a checkpoint saved without an EMA, the EMA starts from the loaded weights."""
         checks.check_checkpoint_fits(pretrained_name_or_path, config)
-        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        policy = super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        path = pretrained_name_or_path
+        if policy.ema is not None and config is not None and not checks.has_saved_ema(path):
+            policy.ema = WeightsEMA(policy._averaged(), policy.config.ema_decay)  # not the initial weights
+        return policy
 
     def reset(self) -> None:
         """Clear the observation and action queues; call on env reset."""
