@@ -4,17 +4,11 @@ runs the trained weights and sampling the averaged ones, save/load, the trained 
 import pytest
 import torch
 from test_flow_matching import make_batch, make_config, make_policy
+from test_layers import constant_linear
 from torch import nn
 
 from lerobot_flowmpc.policies.flow_matching.ema import WeightsEMA
 from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
-
-
-def constant_linear(value: float) -> nn.Linear:
-    layer = nn.Linear(2, 1)
-    nn.init.constant_(layer.weight, value)
-    nn.init.constant_(layer.bias, value)
-    return layer
 
 
 def test_ema_follows_the_warm_up_then_the_decay_exactly():

@@ -93,7 +93,8 @@ def test_checkpoint_keys_of_both_models_are_unchanged():
                                          *_linear_ln("_dynamics", [0, 1, 3])]
 
 
-def _constant_linear(value: float) -> nn.Linear:
+def constant_linear(value: float) -> nn.Linear:
+    """nn.Linear(2, 1) with every weight and bias equal to ``value``."""
     layer = nn.Linear(2, 1)
     nn.init.constant_(layer.weight, value)
     nn.init.constant_(layer.bias, value)
@@ -101,7 +102,7 @@ def _constant_linear(value: float) -> nn.Linear:
 
 
 def test_lerp_parameters_moves_each_parameter_by_the_weight():
-    target, source = _constant_linear(1.0), _constant_linear(5.0)
+    target, source = constant_linear(1.0), constant_linear(5.0)
     lerp_parameters_(target, source, 0.25)
     assert target.weight.tolist() == [[2.0, 2.0]] and target.bias.tolist() == [2.0]  # 1 + 0.25 * (5 - 1)
     assert source.weight.tolist() == [[5.0, 5.0]]
