@@ -363,3 +363,32 @@ def test_trust_radius_zero_executes_the_fm_chunks_as_the_fm_does(fm_dirs):
         torch.testing.assert_close(actions[t], draws[start][:, 0, t - start], atol=0, rtol=0)
     policy.reset()
     assert policy._anchor is None and policy._anchor_step == 0
+
+
+def test_flowmpc_encodes_and_saves_through_the_fms_ema(fm_checkpoint, tmp_path):
+    """On an FM with an EMA, FlowMPC's z_viz (training mode included: the FM stays in eval mode) is the EMA
+    encoder's, the latent cache's hash names that encoder, and FlowMPC's checkpoint keeps the EMA exactly."""
+    from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
+    from lerobot_flowmpc.policies.flowmpc.latent_cache import encoder_hash
+
+    fm_dir = tmp_path / "fm"
+    shutil.copytree(fm_checkpoint(state_dim=D_S, with_camera=True, ema_decay=0.9), fm_dir)
+    fm = FlowMatchingPolicy.from_pretrained(fm_dir)
+    plain_hash = encoder_hash(fm)  # the EMA still equals the trained weights
+    with torch.no_grad():
+        for p in fm.ema["rgb_encoder"].parameters():
+            p.add_(0.1)  # the average now elsewhere than the trained encoder
+    fm.save_pretrained(fm_dir)
+    policy = FlowMPCPolicy(small_cfg(fm_dir)).train()
+    frames = {STATE: torch.rand(2, 1, D_S), CAM: torch.randn(2, 1, 3, IMG, IMG)}
+    z = policy.encode_viz(frames)  # (2, 1, viz_dim)
+    fm.eval()
+    torch.testing.assert_close(z, fm.encode_observations(frames), rtol=0, atol=0)
+    fm.ema = None  # the same policy sampling with its trained weights
+    assert not torch.allclose(z, fm.encode_observations(frames))
+    assert encoder_hash(policy.fm) != plain_hash == encoder_hash(fm)  # a trained encoder's cache is refused
+    policy.save_pretrained(tmp_path / "flowmpc")
+    loaded = FlowMPCPolicy.from_pretrained(tmp_path / "flowmpc")
+    assert any(k.startswith("fm.ema.") for k in loaded.state_dict())
+    for name, value in policy.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[name], value, rtol=0, atol=0)

@@ -27,14 +27,17 @@ LATENT_META_FILE = "meta/fm_latent.json"
 
 
 def encoder_hash(fm: nn.Module) -> str:
-    """sha256 (first 16 hex digits) of an FM policy's visual encoder: its weights and the image pipeline
-    settings (camera keys, resize, crop) that shape the latent."""
+    """sha256 (first 16 hex digits) of an FM policy's visual encoder: the weights eval-mode encoding runs (the
+    EMA's when the FM keeps one) and the image pipeline settings (camera keys, resize, crop) that shape the
+    latent."""
     cfg = fm.config
     h = hashlib.sha256()
     settings = (list(fm.image_keys), cfg.resize_shape, cfg.crop_shape,
                 cfg.use_separate_rgb_encoder_per_camera)
     h.update(repr(settings).encode())
-    encoder = getattr(fm, "rgb_encoder", None)
+    encoder, ema = getattr(fm, "rgb_encoder", None), getattr(fm, "ema", None)
+    if ema is not None and "rgb_encoder" in ema.copies:
+        encoder = ema["rgb_encoder"]  # the same state-dict keys: hashes of FMs without an EMA are unchanged
     for name, t in sorted((encoder.state_dict() if encoder is not None else {}).items()):
         h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
         h.update(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
