@@ -22,6 +22,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 STATE_DIM, STEPS = 6, 4
 FM_ARGS = [
     "--policy.type=flow_matching",
+    "--policy.ema_decay=0.9",  # the EMA copies must agree across ranks too (the per-rank digests)
     "--policy.horizon=4",
     "--policy.n_action_steps=2",
     "--policy.down_dims=[16,32]",

@@ -29,8 +29,9 @@ def test_ema_refuses_other_networks_and_decays_outside_0_1():
     ema = WeightsEMA({"net": constant_linear(0.0)}, decay=0.9)
     with pytest.raises(ValueError, match=r"EMA of \['net'\] updated from \['other'\]"):
         ema.update({"other": constant_linear(0.0)})
-    with pytest.raises(ValueError, match="EMA decay must be in"):
-        WeightsEMA({"net": constant_linear(0.0)}, decay=1.0)
+    for decay in (1.0, 0.0, -0.5):
+        with pytest.raises(ValueError, match=rf"EMA decay must be in \(0, 1\), got {decay}"):
+            WeightsEMA({"net": constant_linear(0.0)}, decay=decay)
 
 
 def _train(policy: FlowMatchingPolicy, steps: int) -> None:
@@ -92,6 +93,10 @@ def test_save_load_keeps_the_averages_and_the_update_count_exactly(tmp_path):
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = FlowMatchingPolicy.from_pretrained(tmp_path / "ckpt")
     assert loaded.config.ema_decay == 0.99 and int(loaded.ema.num_updates) == 2
+    given = FlowMatchingPolicy.from_pretrained(tmp_path / "ckpt", config=make_config(False, ema_decay=0.99))
+    assert int(given.ema.num_updates) == 2  # a config given (lerobot-eval, FlowMPC) keeps the saved EMA
+    for name, value in policy.state_dict().items():
+        torch.testing.assert_close(given.state_dict()[name], value, rtol=0, atol=0)
     for name, value in policy.state_dict().items():
         torch.testing.assert_close(loaded.state_dict()[name], value, rtol=0, atol=0)
     policy.eval()

@@ -137,11 +137,6 @@ def _hint(key: str, shape: tuple[int, ...]) -> str:
     return "its training data's --env.obs_mode / camera size / privileged_state"
 
 
-def has_saved_ema(pretrained_name_or_path: str | Path) -> bool:
-    """Whether a flow_matching checkpoint holds an EMA of its weights (its config.json's ema_decay > 0)."""
-    return getattr(compat.read_policy_config(pretrained_name_or_path), "ema_decay", 0.0) > 0
-
-
 def check_checkpoint_fits(pretrained_name_or_path: str | Path, config) -> None:
     """Raise `ValueError` when `config` (built for this run: `lerobot-eval` sets its action feature from the
     env) gives a feature another shape than the checkpoint's own config.json."""

@@ -8,6 +8,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from lerobot_flowmpc.layers import lerp_parameters_
+
 from .config import SACConfig
 from .networks import CriticEnsemble, RunningMeanStd, TanhGaussianActor
 
@@ -78,9 +80,7 @@ class SACAgent(nn.Module):
                        entropy=float(-logp.mean().detach()))
 
         if self.num_updates % cfg.target_update_every == 0:
-            with torch.no_grad():
-                for p_t, p in zip(self.critic_target.parameters(), self.critic.parameters(), strict=True):
-                    p_t.lerp_(p, cfg.tau)  # EMA: p_t <- p_t + tau * (p - p_t)
+            lerp_parameters_(self.critic_target, self.critic, cfg.tau)  # EMA: p_t <- p_t + tau * (p - p_t)
         return out
 
     def optimizer_tensors(self) -> dict[str, Tensor]:

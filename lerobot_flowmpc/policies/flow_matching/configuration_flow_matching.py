@@ -127,7 +127,7 @@ class FlowMatchingConfig(PreTrainedConfig):
     optimizer_weight_decay: float = 1e-6
     # Linear warmup steps of the cosine schedule (cosine decays to 0 at the last training step).
     scheduler_warmup_steps: int = 500
-    # EMA decay of the weights sampling uses, updated after each optimizer step (e.g. 0.999); 0: no EMA.
+    # EMA decay of the weights eval mode (sampling) runs, updated every optimizer step (e.g. 0.999); 0: off
     ema_decay: float = 0.0
 
     @compat.reports_errors

@@ -6,7 +6,13 @@ import copy
 import torch
 from torch import nn
 
+from lerobot_flowmpc import compat
 from lerobot_flowmpc.layers import lerp_parameters_
+
+
+def has_saved_ema(pretrained_name_or_path) -> bool:
+    """Whether a flow_matching checkpoint holds an EMA of its weights (its config.json's ema_decay > 0)."""
+    return getattr(compat.read_policy_config(pretrained_name_or_path), "ema_decay", 0.0) > 0
 
 
 class WeightsEMA(nn.Module):
@@ -25,7 +31,8 @@ class WeightsEMA(nn.Module):
             raise ValueError(f"EMA decay must be in (0, 1), got {decay}.")
         self.decay = decay
         self.copies = nn.ModuleDict({k: copy.deepcopy(m).requires_grad_(False) for k, m in modules.items()})
-        self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
+        device = next(next(iter(modules.values())).parameters()).device
+        self.register_buffer("num_updates", torch.zeros((), dtype=torch.long, device=device))
 
     def current_decay(self) -> float:
         """d_n of the next update."""

@@ -16,6 +16,7 @@ The global conditioning vector concatenates, for each of the ``n_obs_steps`` fra
 per-frame visual latent z_viz (``encode_observations``) and, optionally, the environment state.
 """
 
+import logging
 from collections import deque
 from types import SimpleNamespace
 
@@ -32,7 +33,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 from .. import checks
 from .chunks import fit_obs_steps, repeat_last_valid
 from .configuration_flow_matching import FlowMatchingConfig
-from .ema import WeightsEMA
+from .ema import WeightsEMA, has_saved_ema
 from .rgb_encoder import make_rgb_encoder
 
 ACTION_IS_PAD = "action_is_pad"
@@ -121,8 +122,9 @@ class FlowMatchingPolicy(PreTrainedPolicy):
         ``ema_decay > 0`` on a checkpoint saved without an EMA, the EMA starts from the loaded weights."""
         checks.check_checkpoint_fits(pretrained_name_or_path, config)
         policy = super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
-        path = pretrained_name_or_path
-        if policy.ema is not None and config is not None and not checks.has_saved_ema(path):
+        if policy.ema is not None and config is not None and not has_saved_ema(pretrained_name_or_path):
+            logging.info("flow_matching: %s has no EMA; it starts from the loaded weights",
+                         pretrained_name_or_path)
             policy.ema = WeightsEMA(policy._averaged(), policy.config.ema_decay)  # not the initial weights
         return policy
 
