@@ -23,7 +23,7 @@ expert, then the same FM, world model, online phase and evaluation.
 
 ``--obs_mode=rgb --size.type=bench_rgb`` is the paper's observation setting (camera + proprioception, no
 object pose; FlowMPC's model state x = [s, z_viz] with the frozen FM's visual latent): ManiSkill's 128x128
-camera stored as PNG, 200 demos, FM 64 x 4000 without random crop, its encoder resizing to 64x64 and
+camera stored as PNG, 200 demos, FM 64 x 8000 without random crop, its encoder resizing to 64x64 and
 flattening the feature map, 8000 online env steps (no success curve unless ``--size.online_eval_freq=2000``),
 200 evaluation episodes per policy. The evaluation stage splits each policy's seeds into one range per core,
 one ``flowmpc-eval`` process each (``--eval_jobs``).

@@ -21,7 +21,7 @@ from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import F
 def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
     assert parse_cli(DemoConfig, []).size == FULL and FULL.online_steps == 1500 and BENCH.online_steps == 8000
     rgb = parse_cli(DemoConfig, ["--obs_mode=rgb", "--size.type=bench_rgb"]).size
-    assert rgb == BENCH_RGB and (rgb.online_steps, rgb.online_eval_freq) == (8000, -1)  # no curve: ~2 h
+    assert rgb == BENCH_RGB and (rgb.fm_steps, rgb.online_steps, rgb.online_eval_freq) == (8000, 8000, -1)
     cfg = parse_cli(DemoConfig, ["--size.type=toy", "--size.fm_steps=5", "--size.fm_down_dims=[8,16]",
                                  "--expert=sac", f"--expert_path={tmp_path}"])
     assert cfg.size == ToySize(fm_steps=5, fm_down_dims=(8, 16)) and cfg.size.episodes == TOY.episodes

@@ -218,14 +218,15 @@ class RgbBenchSize(DemoSize):
     """``benchmarks/bench_fm_vs_flowmpc.py --obs_mode=rgb --size.type=bench_rgb``: the camera pipeline with
     ManiSkill's 128x128 camera, PNG frames and no crop (the camera is fixed, so where the cube is in the frame
     is where it is on the table), an FM encoder that resizes to 64x64 and flattens its feature map (a spatial
-    softmax one collapsed to a constant latent, docs/results.md), more demonstrations and FM updates than the
-    state one, its 8000 online env steps without the success curve (chosen on validation seeds over 2000 and
-    4000, docs/results.md), 200 evaluation episodes per policy."""
+    softmax one collapsed to a constant latent, docs/results.md), more demonstrations than the state one, 8000
+    FM updates (two trainings above their 4000-update ones on validation seeds, docs/results.md, fourteenth
+    run), its 8000 online env steps without the success curve (chosen on validation seeds over 2000 and 4000),
+    200 evaluation episodes per policy."""
 
     # Expert demonstrations (every episode kept, failed ones too, as in the paper).
     episodes: int = 200
     # FM gradient steps.
-    fm_steps: int = 4000
+    fm_steps: int = 8000
     # FM batch size.
     fm_batch: int = 64
     # Side in pixels of the square observation camera (obs_mode=rgb; ManiSkill's default is 128).
