@@ -11,6 +11,13 @@ run, and the pairs of all runs make one sign test:
 
     python benchmarks/paired_runs.py --runs=[outputs/bench_rgb_seed1,outputs/bench_rgb_seed2] \\
         --label=[seed1,seed2] --baseline=FM --pooled=true
+
+Runs given the same label are one run: the policies of all of them, and a policy evaluated in several of them
+(``flowmpc-eval`` over seed ranges, one process each) has the episodes of every part, which must not share a
+seed:
+
+    python benchmarks/paired_runs.py --runs=[eval_fm_a,eval_fm_b,eval_mpc_a,eval_mpc_b] \\
+        --label=[seed2,seed2,seed2,seed2] --baseline=seed2/FM
 """
 
 from dataclasses import dataclass, field
@@ -27,7 +34,7 @@ class PairedRunsConfig:
 
     # Evaluation runs: folders holding results.json, or the files.
     runs: list[Path] = field(default_factory=list)
-    # A short name per run, used as the prefix of its policies' labels.
+    # A short name per run, used as the prefix of its policies' labels; runs with the same name are joined.
     label: list[str] = field(default_factory=list)
     # The policy every other one is compared with, "<run label>/<policy label>" (default: the first policy).
     baseline: str | None = None
@@ -39,22 +46,39 @@ class PairedRunsConfig:
         if not self.runs or len(self.label) != len(self.runs):
             raise ValueError(f"got {len(self.runs)} --runs and {len(self.label)} --label: give one name per "
                              "run")
-        if len(set(self.label)) != len(self.label):
-            raise ValueError(f"label={self.label}: a name is given twice; give each run its own --label")
 
 
 def load(runs: list[Path], names: list[str]) -> dict[str, dict[str, dict]]:
-    """``{run label: {policy label: result}}`` over every run, in order."""
+    """``{run label: {policy label: result}}`` over every run, in order; runs with the same label joined."""
     import json
 
-    loaded = {}
+    parts: dict[str, dict[str, list[tuple[Path, dict]]]] = {}  # run label -> policy label -> its parts
     for run, name in zip(runs, names, strict=True):
         path = run / "results.json" if run.is_dir() else run
         if not path.is_file():
             raise SystemExit(f"no results.json at {run}: pass an evaluation output folder or its "
                              "results.json")
-        loaded[name] = json.loads(path.read_text())["results"]
-    return loaded
+        for label, result in json.loads(path.read_text())["results"].items():
+            parts.setdefault(name, {}).setdefault(label, []).append((run, result))
+    return {name: {label: join(name, label, found) for label, found in policies.items()}
+            for name, policies in parts.items()}
+
+
+def join(name: str, label: str, parts: list[tuple[Path, dict]]) -> dict:
+    """One policy's result from its parts (results of disjoint seed ranges), episodes in the parts' order."""
+    if len(parts) == 1:
+        return parts[0][1]
+    from lerobot_flowmpc.eval.metrics import EpisodeResult, aggregate
+
+    seen: dict[int, Path] = {}
+    for run, result in parts:
+        for seed in (e["seed"] for e in result["episodes"]):
+            if seed in seen:
+                raise SystemExit(f"{name}/{label}: seed {seed} is in both {seen[seed]} and {run}; give runs "
+                                 "of other seeds (or other policies) the same --label only")
+            seen[seed] = run
+    episodes = [EpisodeResult(**e) for _, result in parts for e in result["episodes"]]
+    return {**aggregate(episodes), "episodes": [e for _, result in parts for e in result["episodes"]]}
 
 
 def main(argv: list[str] | None = None) -> str:

@@ -141,21 +141,26 @@ def test_throughput_reads_lerobots_own_step_timings_after_the_warmup():
         module.timings(log, warmup=30)
 
 
-def test_paired_runs_pairs_policies_of_two_runs_on_their_common_seeds(tmp_path, capsys):
+def _write_results(folder: Path, ends_by_label: dict[str, list[bool]], first_seed: int = 100) -> None:
+    """A results.json in new ``folder``: per policy label, episodes of seeds first_seed.. with those ends."""
     import json
 
+    from lerobot_flowmpc.eval.metrics import EpisodeResult, aggregate, episodes_to_json
+
+    folder.mkdir()
+    results = {}
+    for label, ends in ends_by_label.items():
+        episodes = [EpisodeResult(seed=seed, anytime=e, end=e, sum_reward=float(seed), length=50)
+                    for seed, e in enumerate(ends, start=first_seed)]
+        results[label] = {**aggregate(episodes), "episodes": episodes_to_json(episodes)}
+    (folder / "results.json").write_text(json.dumps({"results": results}))
+
+
+def test_paired_runs_pairs_policies_of_two_runs_on_their_common_seeds(tmp_path, capsys):
     module = _load("paired_runs.py")
 
     def run(name, ends_by_label):
-        from lerobot_flowmpc.eval.metrics import EpisodeResult, aggregate, episodes_to_json
-
-        (tmp_path / name).mkdir()
-        results = {}
-        for label, ends in ends_by_label.items():
-            episodes = [EpisodeResult(seed=100 + i, anytime=e, end=e, sum_reward=0.0, length=50)
-                        for i, e in enumerate(ends)]
-            results[label] = {**aggregate(episodes), "episodes": episodes_to_json(episodes)}
-        (tmp_path / name / "results.json").write_text(json.dumps({"results": results}))
+        _write_results(tmp_path / name, ends_by_label)
 
     run("a", {"FM": [True, False, False, True]})
     run("b", {"FlowMPC": [True, True, True]})  # seeds 100-102: the common ones
@@ -173,3 +178,22 @@ def test_paired_runs_pairs_policies_of_two_runs_on_their_common_seeds(tmp_path, 
     assert "| FlowMPC | 2 | 9 | end | 4 | 7 | 1 | 4 | 0.375 |" in text
     with pytest.raises(SystemExit, match=r"run 'one' has no policy 'ACT' \(it has \['FM', 'FlowMPC'\]\)"):
         module.main([runs, "--label=[one,two]", "--baseline=ACT", "--pooled=true"])
+
+
+def test_paired_runs_joins_runs_of_one_label_as_the_whole_evaluation(tmp_path):
+    """An evaluation split over two seed ranges, passed as two runs with one label, gives the tables of the
+    whole evaluation; two parts with a seed in common are refused."""
+    module = _load("paired_runs.py")
+    fm, mpc = [True, False, False, True, True, False], [True, True, False, True, False, True]
+    _write_results(tmp_path / "whole", {"FM": fm, "FlowMPC": mpc})
+    _write_results(tmp_path / "fm_a", {"FM": fm[:4]})
+    _write_results(tmp_path / "fm_b", {"FM": fm[4:]}, first_seed=104)
+    _write_results(tmp_path / "mpc_a", {"FlowMPC": mpc[:3]})
+    _write_results(tmp_path / "mpc_b", {"FlowMPC": mpc[3:]}, first_seed=103)
+    whole = module.main([f"--runs=[{tmp_path / 'whole'}]", "--label=[r]", "--baseline=r/FM"])
+    parts = ",".join(str(tmp_path / p) for p in ("fm_a", "mpc_a", "fm_b", "mpc_b"))
+    joined = module.main([f"--runs=[{parts}]", "--label=[r,r,r,r]", "--baseline=r/FM"])
+    assert joined == whole
+    assert "| r/FlowMPC | 6 | end | 3 | 4 | 1 | 2 | 1 |" in joined
+    with pytest.raises(SystemExit, match=r"r/FM: seed 104 is in both .*fm_b and .*whole; give runs of other"):
+        module.main([f"--runs=[{tmp_path / 'fm_b'},{tmp_path / 'whole'}]", "--label=[r,r]"])
