@@ -70,15 +70,15 @@ def join(name: str, label: str, parts: list[tuple[Path, dict]]) -> dict:
         return parts[0][1]
     from lerobot_flowmpc.eval.metrics import EpisodeResult, aggregate
 
+    found = [(run, e) for run, result in parts for e in result["episodes"]]  # (part, episode) in order
     seen: dict[int, Path] = {}
-    for run, result in parts:
-        for seed in (e["seed"] for e in result["episodes"]):
-            if seed in seen:
-                raise SystemExit(f"{name}/{label}: seed {seed} is in both {seen[seed]} and {run}; give runs "
-                                 "of other seeds (or other policies) the same --label only")
-            seen[seed] = run
-    episodes = [EpisodeResult(**e) for _, result in parts for e in result["episodes"]]
-    return {**aggregate(episodes), "episodes": [e for _, result in parts for e in result["episodes"]]}
+    for run, episode in found:
+        if episode["seed"] in seen:
+            raise SystemExit(f"{name}/{label}: seed {episode['seed']} is in both {seen[episode['seed']]} and "
+                             f"{run}; give runs of other seeds (or other policies) the same --label only")
+        seen[episode["seed"]] = run
+    episodes = [e for _, e in found]
+    return {**aggregate([EpisodeResult(**e) for e in episodes]), "episodes": episodes}
 
 
 def main(argv: list[str] | None = None) -> str:
