@@ -30,6 +30,7 @@ from lerobot.utils.constants import SUCCESS
 
 from lerobot_flowmpc import compat
 from lerobot_flowmpc.cli_config import parse_cli
+from lerobot_flowmpc.eval.metrics import auc
 
 
 @dataclass
@@ -49,16 +50,6 @@ class ValueDiscriminationConfig:
             raise ValueError("pass --policy_path=<FlowMPC checkpoint> and --replay=<later training_state>")
         if any(t < 0 for t in self.steps):
             raise ValueError(f"steps must be >= 0, got {self.steps}; fix --steps")
-
-
-def auc(score: np.ndarray, label: np.ndarray) -> float:
-    """P(score of a positive > score of a negative) + P(tie) / 2 (Mann-Whitney); NaN without both classes.
-    score (N,), label (N,) bool."""
-    pos, neg = score[label], score[~label]
-    if len(pos) == 0 or len(neg) == 0:
-        return float("nan")
-    diff = pos[:, None] - neg[None]  # (P, N)
-    return float((diff > 0).mean() + 0.5 * (diff == 0).mean())
 
 
 def frames_at(bounds: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:

@@ -7,6 +7,8 @@ Builders (one of each):
   checkpoint layout; features and statistics from a dataset (as ``lerobot-train`` does) or from sizes
   (fake statistics).
 
+``load_benchmark(script)``: a script of benchmarks/ as a module, for tests of its functions.
+
 Fixtures (session-scoped factories: each distinct input is built once per test session):
 ``tiny_dataset(**kw)``, ``fm_checkpoint(**kw)`` and ``fake_stats``. What they return is shared: treat it as
 read-only and copy it (``shutil.copytree``) before changing or deleting it.
@@ -14,6 +16,8 @@ read-only and copy it (``shutil.copytree``) before changing or deleting it.
 
 from __future__ import annotations
 
+import importlib.util
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +31,21 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 STATE, ACT, CAM = OBS_STATE, ACTION, f"{OBS_IMAGES}.base_camera"
 ACTION_DIM, IMG = 4, 32  # PickCube-v1's pd_ee_delta_pos action size; toy camera frames are IMG x IMG
 TOY_FPS, TOY_TASK = 20, "pick the cube"
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_benchmark(script: str):
+    """The benchmark script (``"paired_runs.py"``) as a module named after it (sys.path as it was before)."""
+    path = BENCHMARKS / script
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[path.stem] = module  # as an import does: dataclasses resolve string annotations through it
+    before = list(sys.path)
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path[:] = before  # some scripts add tests/ or benchmarks/ to import their helpers
+    return module
 
 
 # ------------------------------------------------------------------------------------------------ dataset

@@ -1,18 +1,15 @@
 """Option checks and command building of benchmarks/bench_fm_vs_diffusion.py (nothing is trained here)."""
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
 
 import pytest
+from conftest import load_benchmark
 
 from lerobot_flowmpc.cli_config import parse_cli
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_fm_vs_diffusion.py"
-_spec = importlib.util.spec_from_file_location("bench_fm_vs_diffusion", _PATH)
-bench = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench)
+bench = load_benchmark("bench_fm_vs_diffusion.py")
 
 
 def _args(tmp_path, *extra):

@@ -2,15 +2,12 @@
 parses into the config, a bad value is refused with one line on stderr and exit status 1, by `parse_cli` and
 by the script's `main` before it runs anything. Nothing is benchmarked here."""
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
+from conftest import BENCHMARKS, load_benchmark
 
 from lerobot_flowmpc.cli_config import parse_cli
-
-_BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 # (script, config class, argv, expected field values, [(bad argv, its one stderr line)])
 CASES = [
@@ -78,25 +75,17 @@ CASES = [
        "--datasets='[<root>, ...]'"),
       (["--policy_path=fm", "--datasets=[a]", "--n_windows=1"], "error: ProbeConfig: n_windows=1: needs >= 2 "
        "windows; fix --n_windows")]),
+    ("chunk_ranking.py", "ChunkRankingConfig", ["--policy_path=p", "--branch_steps=[0,4]", "--num_chunks=8"],
+     {"policy_path": "p", "branch_steps": [0, 4], "num_chunks": 8, "seed": 200_000, "n_seeds": 20,
+      "score_lengths": [1, 4]},
+     [(["--num_chunks=8"], "error: ChunkRankingConfig: pass --policy_path=<FlowMPC checkpoint>"),
+      (["--policy_path=p", "--num_chunks=1"], "error: ChunkRankingConfig: n_seeds=20, num_chunks=1: need "
+       "n_seeds >= 1 and num_chunks >= 2; fix --n_seeds / --num_chunks")]),
     ("paired_runs.py", "PairedRunsConfig", ["--runs=[a,b]", "--label=[x,y]", "--baseline=x/FM"],
      {"runs": [Path("a"), Path("b")], "label": ["x", "y"], "baseline": "x/FM"},
      [(["--runs=[a,b]", "--label=[x]"], "error: PairedRunsConfig: got 2 --runs and 1 --label: give one name "
        "per run")]),
 ]
-
-
-def _load(script: str):
-    """The benchmark script as a module named after it (sys.path as it was before)."""
-    path = _BENCHMARKS / script
-    spec = importlib.util.spec_from_file_location(path.stem, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[path.stem] = module  # as an import does: dataclasses resolve string annotations through it
-    before = list(sys.path)
-    try:
-        spec.loader.exec_module(module)
-    finally:
-        sys.path[:] = before  # some scripts add tests/ or benchmarks/ to import their helpers
-    return module
 
 
 def _exit_line(call, argv, capsys) -> str:
@@ -114,7 +103,7 @@ def _exit_line(call, argv, capsys) -> str:
 
 @pytest.mark.parametrize("script, config, argv, expected, refused", CASES, ids=[c[0] for c in CASES])
 def test_benchmark_options(script, config, argv, expected, refused, capsys):
-    module = _load(script)
+    module = load_benchmark(script)
     config_class = getattr(module, config)
     assert not hasattr(module, "argparse")
     cfg = parse_cli(config_class, argv)
@@ -127,12 +116,12 @@ def test_benchmark_options(script, config, argv, expected, refused, capsys):
 def test_every_benchmark_reads_its_options_with_parse_cli():
     """No script in benchmarks/ still imports argparse."""
     imports = {p.name: [line for line in p.read_text().splitlines() if line.startswith(("import ", "from "))]
-               for p in sorted(_BENCHMARKS.glob("*.py"))}
+               for p in sorted(BENCHMARKS.glob("*.py"))}
     assert [name for name, lines in imports.items() if any("argparse" in line for line in lines)] == []
 
 
 def test_throughput_reads_lerobots_own_step_timings_after_the_warmup():
-    module = _load("bench_train_throughput.py")
+    module = load_benchmark("bench_train_throughput.py")
     log = "\n".join(f"INFO ... step:{s} smpl:{s * 32} ep:1 epch:0.1 loss:0.5 grdn:1.0 lr:1e-3 updt_s:{u} "
                     f"data_s:{d} smp/s:100" for s, u, d in [(10, 0.9, 0.9), (20, 0.1, 0.05), (30, 0.3, 0.15)])
     assert module.timings(log, warmup=10) == (0.2, pytest.approx(0.1))  # steps 20 and 30 only
@@ -157,7 +146,7 @@ def _write_results(folder: Path, ends_by_label: dict[str, list[bool]], first_see
 
 
 def test_paired_runs_pairs_policies_of_two_runs_on_their_common_seeds(tmp_path, capsys):
-    module = _load("paired_runs.py")
+    module = load_benchmark("paired_runs.py")
 
     def run(name, ends_by_label):
         _write_results(tmp_path / name, ends_by_label)
@@ -183,7 +172,7 @@ def test_paired_runs_pairs_policies_of_two_runs_on_their_common_seeds(tmp_path, 
 def test_paired_runs_joins_runs_of_one_label_as_the_whole_evaluation(tmp_path):
     """An evaluation split over two seed ranges, passed as two runs with one label, gives the tables of the
     whole evaluation; two parts with a seed in common are refused."""
-    module = _load("paired_runs.py")
+    module = load_benchmark("paired_runs.py")
     fm, mpc = [True, False, False, True, True, False], [True, True, False, True, False, True]
     _write_results(tmp_path / "whole", {"FM": fm, "FlowMPC": mpc})
     _write_results(tmp_path / "fm_a", {"FM": fm[:4]})

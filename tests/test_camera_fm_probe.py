@@ -1,20 +1,13 @@
 """benchmarks/camera_fm_probe.py: the probe, the latent spread and the image-reliance check (exact)."""
 
-import importlib.util
-import sys
-from pathlib import Path
 
 import pytest
 import torch
-from conftest import ACTION_DIM, CAM, IMG, fm_config
+from conftest import ACTION_DIM, CAM, IMG, fm_config, load_benchmark
 
 from lerobot_flowmpc.policies.flow_matching.modeling_flow_matching import FlowMatchingPolicy
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "camera_fm_probe.py"
-_spec = importlib.util.spec_from_file_location("camera_fm_probe", _PATH)
-probe = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = probe  # its dataclass looks its module up while being defined
-_spec.loader.exec_module(probe)
+probe = load_benchmark("camera_fm_probe.py")
 
 torch.set_num_threads(1)
 

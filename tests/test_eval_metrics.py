@@ -2,12 +2,14 @@
 
 from statistics import NormalDist
 
+import numpy as np
 import pytest
 import torch
 
 from lerobot_flowmpc.eval.metrics import (
     EpisodeResult,
     aggregate,
+    auc,
     episodes_from_rollout,
     markdown_table,
     wilson_interval,
@@ -255,3 +257,13 @@ def test_evaluate_namespace_console_script_and_library_imports():
     for path in [*(repo / "lerobot_flowmpc" / "online").glob("*.py"),
                  repo / "lerobot_flowmpc/eval/rollouts.py"]:
         assert eval_imports(path) <= library, path.name
+
+
+def test_auc_exact_values():
+    label = np.array([False, False, True, True])
+    assert auc(np.array([0.1, 0.2, 0.3, 0.4]), label) == 1.0
+    assert auc(np.array([0.4, 0.3, 0.2, 0.1]), label) == 0.0
+    assert auc(np.ones(4), label) == 0.5  # all tied
+    assert auc(np.array([0.1, 0.4, 0.35, 0.8]), label) == 0.75  # 3 of the 4 pairs ordered
+    assert auc(np.array([0.1, 0.4, 0.4, 0.8]), label) == 0.875  # one tie counts half
+    assert np.isnan(auc(np.ones(2), np.array([True, True])))

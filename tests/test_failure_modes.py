@@ -1,12 +1,8 @@
 """The episode classes of benchmarks/failure_modes.py (exact, on hand-made flag sequences)."""
 
-import importlib.util
-from pathlib import Path
+from conftest import load_benchmark
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "failure_modes.py"
-_spec = importlib.util.spec_from_file_location("failure_modes", _PATH)
-fm = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(fm)
+fm = load_benchmark("failure_modes.py")
 
 
 def _flags(grasped: str, placed: str) -> list[dict[str, bool]]:

@@ -1,35 +1,19 @@
-"""benchmarks/value_discrimination.py: AUC, frame selection and the batched scoring against a plain loop."""
+"""benchmarks/value_discrimination.py: frame selection and the batched scoring against a plain loop."""
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import load_benchmark
 
 from lerobot_flowmpc.online.replay import ReplayBuffer
 from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
 from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "value_discrimination.py"
-_spec = importlib.util.spec_from_file_location("value_discrimination", _PATH)
-vd = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = vd  # its dataclass looks its module up while being defined
-_spec.loader.exec_module(vd)
+vd = load_benchmark("value_discrimination.py")
 
 D_S, ACTION_DIM = 7, 4
-
-
-def test_auc_exact_values():
-    label = np.array([False, False, True, True])
-    assert vd.auc(np.array([0.1, 0.2, 0.3, 0.4]), label) == 1.0
-    assert vd.auc(np.array([0.4, 0.3, 0.2, 0.1]), label) == 0.0
-    assert vd.auc(np.ones(4), label) == 0.5  # all tied
-    assert vd.auc(np.array([0.1, 0.4, 0.35, 0.8]), label) == 0.75  # 3 of the 4 pairs ordered
-    assert vd.auc(np.array([0.1, 0.4, 0.4, 0.8]), label) == 0.875  # one tie counts half
-    assert np.isnan(vd.auc(np.ones(2), np.array([True, True])))
 
 
 def test_frames_at_skips_episodes_too_short():

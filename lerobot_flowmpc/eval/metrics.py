@@ -138,6 +138,16 @@ def markdown_table(results: dict[str, dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def auc(score: np.ndarray, label: np.ndarray) -> float:
+    """P(score of a positive > score of a negative) + P(tie) / 2 (Mann-Whitney); NaN without both classes.
+    score (N,), label (N,) bool."""
+    pos, neg = score[label], score[~label]
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    diff = pos[:, None] - neg[None]  # (P, N)
+    return float((diff > 0).mean() + 0.5 * (diff == 0).mean())
+
+
 def paired_sign_test(a: Sequence[bool], b: Sequence[bool]) -> dict:
     """Exact two-sided sign test on paired outcomes (same seeds): does ``b`` succeed more often than ``a``?
 

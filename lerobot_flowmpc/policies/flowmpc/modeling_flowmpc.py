@@ -24,7 +24,7 @@ from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD
 from .. import checks
 from .configuration_flowmpc import FlowMPCConfig, fm_config_from_dict
 from .latent_cache import FM_LATENT, check_latent_cache
-from .planner import plan, plan_length, rank_proposals
+from .planner import PlannerConfig, plan, plan_length, rank_proposals
 from .world_model import LatentWorldModel, StateWorldModel, WorldModelLossWeights
 
 COLLECT_HINT = (
@@ -275,18 +275,21 @@ class FlowMPCPolicy(PreTrainedPolicy):
             if self.config.mode == "flowmpc" and any(v is not None for v in constraint):
                 proposals = self._with_anchor(proposals)
         if self.config.mode == "rerank":
-            n_exec = self.fm_config.n_action_steps
-            cfg = self.config.planner_config()
-            n_scored = min(self.config.rerank_horizon or n_exec, proposals.shape[2])
-            extra = plan_length(cfg) - cfg.horizon  # 1 with the paper's J: H+1 actions for horizon H
-            cfg = replace(cfg, horizon=n_scored - extra)
-            chunk, _ = rank_proposals(self.world_model, x, proposals, cfg)
-            self._queue = deque(chunk[:, :n_exec].transpose(0, 1))  # n_exec x (B, A)
+            chunk, _ = rank_proposals(self.world_model, x, proposals, self.rerank_config())
+            self._queue = deque(chunk[:, : self.fm_config.n_action_steps].transpose(0, 1))  # n_exec x (B, A)
             return self._explore_noise(self._queue.popleft(), gen)
         action, self._prev_mean = plan(
             self.world_model, x, proposals, self._prev_mean, self.config.planner_config(), gen, self.explore
         )
         return action
+
+    def rerank_config(self, num_scored: int | None = None) -> PlannerConfig:
+        """The planner config with which rerank mode scores FM chunks: J over their first ``num_scored``
+        actions (default ``rerank_horizon``; 0 there: the FM's n_action_steps), at most the FM horizon."""
+        n_scored = num_scored or self.config.rerank_horizon or self.fm_config.n_action_steps
+        cfg = self.config.planner_config()
+        extra = plan_length(cfg) - cfg.horizon  # 1 with the paper's J: H+1 actions for horizon H
+        return replace(cfg, horizon=min(n_scored, self.fm_config.horizon) - extra)
 
     def _with_anchor(self, proposals: Tensor) -> Tensor:
         """Put the FM policy's own plan first: its current chunk, advanced by the actions already executed and

@@ -1,0 +1,216 @@
+"""Does a FlowMPC world model rank the FM policy's own chunks by the outcomes they lead to? Measured with
+branching rollouts in the simulator.
+
+For each seed and branch step t (a chunk boundary of the FM), K CPU envs are reset to the same seed and kept
+identical: until t the FM acts on env 0 and every env executes that action. At t the FM proposes K chunks
+from env 0's observation (exactly what it samples one of there), the world model scores them with rerank's
+J over their first n actions, and env k executes chunk k's first n_action_steps actions; then every env
+runs the FM on its own to the end of the episode. Each chunk thus gets one real outcome (end success),
+scored against its J:
+
+- ``mixed``: branch points whose K outcomes are not all alike (only there can a ranking matter);
+- ``AUC``: over the pairs (chunk that ended in success, chunk that failed) of one branch point, the chance
+  that J ranks the success higher (0.5: chance, 1: perfect), pooled over the mixed branch points;
+- ``FM``: the mean outcome of the K chunks, the FM policy's own success rate from that point;
+  ``top-J``: the outcome of the chunk J ranks first (what `rerank` executes), averaged over branch points.
+
+Its outcome after the branch is one FM rollout, so a chunk's outcome is a noisy label and a perfect ranker
+would have AUC below 1; a ranker no better than chance has AUC 0.5 and ``top-J`` equal to ``FM`` up to noise.
+
+    python benchmarks/chunk_ranking.py \\
+        --policy_path=outputs/bench_rgb/flowmpc_online/checkpoints/last/pretrained_model \\
+        --env.obs_mode=rgb --env.camera_width=128 --env.camera_height=128 --seed=200000 --n_seeds=20
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from lerobot.envs import close_envs, make_env
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import OBS_STATE
+from lerobot.utils.random_utils import set_seed
+
+from lerobot_flowmpc import compat
+from lerobot_flowmpc.atomic import atomic_dir
+from lerobot_flowmpc.cli_config import parse_cli
+from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
+from lerobot_flowmpc.eval.metrics import auc, episodes_from_rollout
+from lerobot_flowmpc.eval.rollouts import Variant, load_policy
+from lerobot_flowmpc.policies.flowmpc.planner import rank_proposals
+
+
+@dataclass
+class ChunkRankingConfig:
+    # The FlowMPC checkpoint whose world model scores the chunks (a pretrained_model folder).
+    policy_path: str = ""
+    # The env (CPU sim; the same --env.* flags as flowmpc-eval).
+    env: EnvConfig = field(default_factory=ManiSkillEnvConfig)
+    # First env seed (use validation seeds, not the held-out ones results are reported on).
+    seed: int = 200_000
+    # Seeds branched, seed .. seed + n_seeds - 1.
+    n_seeds: int = 20
+    # Episode steps at which the rollouts branch (multiples of the FM's n_action_steps).
+    branch_steps: list[int] = field(default_factory=lambda: [0, 8, 16, 24])
+    # K, chunks proposed at each branch point (one env each).
+    num_chunks: int = 16
+    # Actions of each chunk J scores, one ranking each (1: rerank's default, J = r_hat(x, a_0) + Q_min).
+    score_lengths: list[int] = field(default_factory=lambda: [1, 4])
+    # Where chunk_ranking.json goes (a new or empty folder); None: printed only.
+    output_dir: Path | None = None
+
+    @compat.reports_errors
+    def __post_init__(self) -> None:
+        if not self.policy_path:
+            raise ValueError("pass --policy_path=<FlowMPC checkpoint>")
+        if self.n_seeds < 1 or self.num_chunks < 2:
+            raise ValueError(f"n_seeds={self.n_seeds}, num_chunks={self.num_chunks}: need n_seeds >= 1 and "
+                             "num_chunks >= 2; fix --n_seeds / --num_chunks")
+        if any(t < 0 for t in self.branch_steps) or any(n < 1 for n in self.score_lengths):
+            raise ValueError(f"branch_steps {self.branch_steps} must be >= 0 and score_lengths "
+                             f"{self.score_lengths} >= 1; fix --branch_steps / --score_lengths")
+
+
+class BranchingFM(torch.nn.Module):
+    """The policy of one branched rollout over K envs reset to one seed (see the module docstring).
+
+    Takes and returns what a policy does in LeRobot's ``rollout`` (normalized observations of the K envs,
+    normalized actions (K, A)). After the branch step, ``scores`` holds {n: J over n actions (K,)} and
+    ``spread`` the largest difference between the K envs' observations at the branch (0: identical)."""
+
+    def __init__(self, flowmpc, branch_step: int, score_lengths: list[int], generator: torch.Generator):
+        super().__init__()
+        self.flowmpc, self.fm = flowmpc, flowmpc.fm
+        self.config = flowmpc.config
+        self.n_exec = self.fm.config.n_action_steps
+        if branch_step % self.n_exec:
+            raise ValueError(f"branch step {branch_step} is no chunk boundary of the FM (n_action_steps "
+                             f"{self.n_exec}): fix --branch_steps")
+        self.branch_step, self.score_lengths, self.generator = branch_step, score_lengths, generator
+        self.keys = [OBS_STATE, *flowmpc.image_keys]
+        self.reset()
+
+    def reset(self) -> None:
+        self.t = 0
+        self.history: deque = deque(maxlen=self.fm.config.n_obs_steps)
+        self.queue: deque = deque()
+        self.scores: dict[int, Tensor] = {}
+        self.spread = float("nan")
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor]) -> Tensor:
+        frame = {k: batch[k] for k in self.keys}  # state (K, Ds), images (K, C, H, W)
+        if not self.history:
+            self.history.extend([frame] * self.history.maxlen)  # an episode's first frame fills the history
+        else:
+            self.history.append(frame)
+        if not self.queue:
+            hist = {k: torch.stack([f[k] for f in self.history], 1) for k in self.keys}  # (K, n_obs, ...)
+            k_envs = hist[OBS_STATE].shape[0]
+            if self.t < self.branch_step:  # env 0's FM chunk, executed by all
+                first = {k: v[:1] for k, v in hist.items()}  # (1, n_obs, ...)
+                chunk = self.fm.sample_action_chunks(first, 1, generator=self.generator)[:, 0]  # (1, Hf, A)
+                chunk = chunk.expand(k_envs, -1, -1)  # (K, Hf, A)
+            elif self.t == self.branch_step:
+                chunk = self._branch(hist)  # (K, Hf, A)
+            else:
+                chunk = self.fm.sample_action_chunks(hist, 1, generator=self.generator)[:, 0]  # (K, Hf, A)
+            self.queue.extend(chunk[:, : self.n_exec].transpose(0, 1))  # n_exec x (K, A)
+        self.t += 1
+        return self.queue.popleft()
+
+    def _branch(self, hist: dict[str, Tensor]) -> Tensor:
+        """K FM chunks from env 0's history, scored by the world model; chunk k for env k: (K, Hf, A)."""
+        k_envs = hist[OBS_STATE].shape[0]
+        self.spread = max(float((v - v[:1]).abs().max()) for v in hist.values())
+        first = {k: v[:1] for k, v in hist.items()}  # (1, n_obs, ...)
+        z_viz = self.flowmpc.encode_viz(first)  # (1, n_obs, viz) or None
+        proposals = self.fm.sample_action_chunks(first, k_envs, generator=self.generator, z_viz=z_viz)
+        state = first[OBS_STATE][:, -1]  # (1, Ds)
+        x = state if z_viz is None else torch.cat([state, z_viz[:, -1].to(state.dtype)], -1)  # (1, Dx)
+        x = self.flowmpc.clip_states(x)
+        for n in self.score_lengths:
+            _, value = rank_proposals(self.flowmpc.world_model, x, proposals, self.flowmpc.rerank_config(n))
+            self.scores[n] = value[0]  # (K,)
+        return proposals[0]  # (1, K, Hf, A) -> (K, Hf, A)
+
+
+def summarize(points: list[dict], score_lengths: list[int]) -> list[dict]:
+    """One row per (branch step, score length) and one per score length over all steps: branch points,
+    mixed ones, the FM's mean outcome, the top-J chunk's, the pooled within-point AUC."""
+    rows = []
+    steps = sorted({p["t"] for p in points})
+    for n in score_lengths:
+        for t in [*steps, None]:
+            sel = [p for p in points if t is None or p["t"] == t]
+            mixed = [p for p in sel if 0 < sum(p["end"]) < len(p["end"])]
+            pairs, above = 0, 0.0
+            for p in mixed:
+                end = np.asarray(p["end"], dtype=bool)
+                n_pairs = int(end.sum() * (~end).sum())
+                above += auc(np.asarray(p["scores"][str(n)]), end) * n_pairs
+                pairs += n_pairs
+            top = [p["end"][int(np.nanargmax(np.nan_to_num(p["scores"][str(n)], nan=-np.inf)))] for p in sel]
+            rows.append({"t": "all" if t is None else t, "n": n, "points": len(sel), "mixed": len(mixed),
+                         "fm": float(np.mean([np.mean(p["end"]) for p in sel])),
+                         "top": float(np.mean(top)), "auc": above / pairs if pairs else float("nan")})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    cfg = parse_cli(ChunkRankingConfig, argv)
+    if cfg.env.sim_backend == "gpu":
+        raise SystemExit("chunk_ranking keeps K CPU envs identical until they branch: pass "
+                         "--env.sim_backend=cpu")
+    flowmpc, pre, post, env_pre, env_post = load_policy(Variant("FlowMPC", cfg.policy_path), cfg.env)
+    if flowmpc.name != "flowmpc":
+        raise SystemExit(f"{cfg.policy_path} is a {flowmpc.name} checkpoint: pass a FlowMPC one (its world "
+                         "model scores the chunks)")
+    envs = make_env(cfg.env, n_envs=cfg.num_chunks)
+    vec_env = next(iter(next(iter(envs.values())).values()))
+    points: list[dict] = []
+    try:
+        for seed in tqdm(range(cfg.seed, cfg.seed + cfg.n_seeds), desc="seeds"):
+            for t in cfg.branch_steps:
+                set_seed(seed)
+                gen = torch.Generator().manual_seed(seed * 1000 + t)
+                policy = BranchingFM(flowmpc, t, cfg.score_lengths, gen)
+                data = compat.rollout(env=vec_env, policy=policy, env_preprocessor=env_pre,
+                                      env_postprocessor=env_post, preprocessor=pre, postprocessor=post,
+                                      seeds=[seed] * cfg.num_chunks)
+                if not policy.scores:
+                    raise SystemExit(f"branch step {t} is past the episode's end: lower --branch_steps")
+                episodes = episodes_from_rollout(data, [seed] * cfg.num_chunks)
+                points.append({"seed": seed, "t": t, "spread": policy.spread,
+                               "end": [e.end for e in episodes], "anytime": [e.anytime for e in episodes],
+                               "scores": {str(n): s.tolist() for n, s in policy.scores.items()}})
+    finally:
+        close_envs(envs)
+    rows = summarize(points, cfg.score_lengths)
+    spread = max(p["spread"] for p in points)
+    print(f"{cfg.policy_path}: {cfg.num_chunks} FM chunks per branch point, seeds {cfg.seed}-"
+          f"{cfg.seed + cfg.n_seeds - 1}; largest observation difference between the envs before they "
+          f"branch: {spread:.2g}")
+    print("| J over n actions | branch step | points | mixed | FM (mean of the K chunks) | top-J chunk | "
+          "AUC within mixed points |")
+    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for r in rows:
+        print(f"| {r['n']} | {r['t']} | {r['points']} | {r['mixed']} | {r['fm']:.3f} | {r['top']:.3f} | "
+              f"{r['auc']:.2f} |")
+    if cfg.output_dir is not None:
+        with atomic_dir(cfg.output_dir) as tmp:
+            (tmp / "chunk_ranking.json").write_text(json.dumps({"config": str(cfg), "points": points,
+                                                                "rows": rows}))
+    return rows
+
+
+if __name__ == "__main__":
+    main()

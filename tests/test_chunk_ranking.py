@@ -1,0 +1,64 @@
+"""benchmarks/chunk_ranking.py: the branching policy's actions and scores, and the summary's exact numbers."""
+
+
+import numpy as np
+import pytest
+import torch
+from conftest import load_benchmark
+
+from lerobot.utils.constants import OBS_STATE
+
+from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
+from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
+
+cr = load_benchmark("chunk_ranking.py")
+
+D_S, K = 7, 3
+
+
+def test_summary_counts_mixed_points_pools_pairs_and_takes_the_top_chunk():
+    points = [
+        # mixed: 2 successes x 1 failure; J orders one pair right, one wrong -> 1 of 2 pairs; top chunk fails
+        {"t": 0, "end": [True, False, True], "scores": {"1": [0.1, 0.5, 0.9]}},
+        # mixed: 1 x 2 pairs, both right; top chunk succeeds
+        {"t": 0, "end": [False, True, False], "scores": {"1": [0.0, 2.0, 1.0]}},
+        # all alike: no pairs, top chunk succeeds
+        {"t": 4, "end": [True, True, True], "scores": {"1": [0.0, float("nan"), 1.0]}},
+    ]
+    rows = {r["t"]: r for r in cr.summarize(points, [1])}
+    assert rows[0] == {"t": 0, "n": 1, "points": 2, "mixed": 2, "fm": 0.5, "top": 1.0, "auc": 3 / 4}
+    assert rows[4]["mixed"] == 0 and np.isnan(rows[4]["auc"]) and rows[4]["top"] == 1.0
+    assert rows["all"]["points"] == 3 and rows["all"]["auc"] == 3 / 4
+    assert rows["all"]["fm"] == pytest.approx((2 / 3 + 1 / 3 + 1) / 3, abs=0)
+
+
+def test_envs_copy_env_0_until_the_branch_then_each_executes_its_own_scored_chunk(fm_checkpoint):
+    cfg = FlowMPCConfig(fm_policy_path=str(fm_checkpoint(state_dim=D_S, with_camera=False)), device="cpu",
+                        hidden_dim=32, num_layers=1, num_q=2, num_fm_samples=K, push_to_hub=False)
+    flowmpc = FlowMPCPolicy(cfg).eval()
+    n, hf, a_dim = flowmpc.fm_config.n_action_steps, flowmpc.fm_config.horizon, 4
+    calls = []
+
+    def chunks(batch, num_samples, generator=None, z_viz=None):  # chunk j of row b, call c: (100c+10b+j)/1000
+        b = batch[OBS_STATE].shape[0]
+        calls.append((b, num_samples))
+        base = torch.arange(b)[:, None] * 10 + torch.arange(num_samples)[None] + 100 * len(calls)  # (b, S)
+        return base[..., None, None].div(1000).expand(b, num_samples, hf, a_dim).clone()  # (b, S, Hf, A)
+
+    flowmpc.fm.sample_action_chunks = chunks
+    flowmpc.world_model.reward = lambda z, a: 200.0 - 1000 * a[..., 0]  # toy reward logit: falls with a_0
+    flowmpc.world_model.q = lambda z, a: torch.zeros(2, *z.shape[:-1])
+    policy = cr.BranchingFM(flowmpc, branch_step=n, score_lengths=[1], generator=torch.Generator())
+    obs = {OBS_STATE: torch.zeros(K, D_S)}
+    actions = torch.stack([policy.select_action(obs) for _ in range(3 * n)])  # (3n, K, A)
+    assert calls == [(1, 1), (1, K), (K, 1)]  # env 0's chunk, the K proposals, then each env's own
+    assert torch.equal(actions[:n], torch.full((n, K, a_dim), 0.1))  # every env copies env 0's chunk
+    assert torch.equal(actions[n:2 * n, :, 0], (200.0 + torch.arange(K))[None].expand(n, K) / 1000)  # chunk k
+    assert torch.equal(actions[2 * n:, :, 0], (300.0 + 10 * torch.arange(K))[None].expand(n, K) / 1000)
+    # rerank's J over one action: sigmoid(reward logit) + Q (zero) of each proposal
+    torch.testing.assert_close(policy.scores[1], torch.sigmoid(-torch.arange(K).float()), atol=1e-6, rtol=0)
+    assert policy.spread == 0.0
+    policy.reset()
+    assert (policy.t, policy.scores, len(policy.queue)) == (0, {}, 0)
+    with pytest.raises(ValueError, match="chunk boundary"):
+        cr.BranchingFM(flowmpc, branch_step=n + 1, score_lengths=[1], generator=torch.Generator())
