@@ -12,14 +12,19 @@ scored against its J:
 - ``AUC``: over the pairs (chunk that ended in success, chunk that failed) of one branch point, the chance
   that J ranks the success higher (0.5: chance, 1: perfect), pooled over the mixed branch points;
 - ``FM``: the mean outcome of the K chunks, the FM policy's own success rate from that point;
-  ``top-J``: the outcome of the chunk J ranks first (what `rerank` executes), averaged over branch points.
+  ``some chunk succeeds``: the share of points where one does (the most any ranking could reach);
+  ``top-J``: the outcome of the chunk J ranks first (what `rerank` executes), averaged over branch points,
+  and its gain over ``FM`` with a 95% normal interval over the points.
 
 Its outcome after the branch is one FM rollout, so a chunk's outcome is a noisy label and a perfect ranker
 would have AUC below 1; a ranker no better than chance has AUC 0.5 and ``top-J`` equal to ``FM`` up to noise.
 
-    python benchmarks/chunk_ranking.py \\
+    python benchmarks/chunk_ranking.py --output_dir=outputs/chunk_ranking \\
         --policy_path=outputs/bench_rgb/flowmpc_online/checkpoints/last/pretrained_model \\
         --env.obs_mode=rgb --env.camera_width=128 --env.camera_height=128 --seed=200000 --n_seeds=20
+
+Runs over other seeds of the same checkpoint (e.g. one process each) are joined with
+``--parts=[outputs/chunk_ranking_a,outputs/chunk_ranking_b]``.
 """
 
 from __future__ import annotations
@@ -66,11 +71,13 @@ class ChunkRankingConfig:
     score_lengths: list[int] = field(default_factory=lambda: [1, 4])
     # Where chunk_ranking.json goes (a new or empty folder); None: printed only.
     output_dir: Path | None = None
+    # Output folders of earlier runs (other seeds of one checkpoint): print their joint table, run nothing.
+    parts: list[Path] = field(default_factory=list)
 
     @compat.reports_errors
     def __post_init__(self) -> None:
-        if not self.policy_path:
-            raise ValueError("pass --policy_path=<FlowMPC checkpoint>")
+        if not self.policy_path and not self.parts:
+            raise ValueError("pass --policy_path=<FlowMPC checkpoint> (or --parts=[<earlier outputs>])")
         if self.n_seeds < 1 or self.num_chunks < 2:
             raise ValueError(f"n_seeds={self.n_seeds}, num_chunks={self.num_chunks}: need n_seeds >= 1 and "
                              "num_chunks >= 2; fix --n_seeds / --num_chunks")
@@ -143,12 +150,13 @@ class BranchingFM(torch.nn.Module):
         return proposals[0]  # (1, K, Hf, A) -> (K, Hf, A)
 
 
-def summarize(points: list[dict], score_lengths: list[int]) -> list[dict]:
-    """One row per (branch step, score length) and one per score length over all steps: branch points,
-    mixed ones, the FM's mean outcome, the top-J chunk's, the pooled within-point AUC."""
+def summarize(points: list[dict]) -> list[dict]:
+    """One row per (score length n, branch step) and one per n over all steps: branch points, mixed ones,
+    the FM's mean outcome, the share of points where some chunk succeeds, the top-J chunk's outcome, its
+    gain over the FM with a 95% normal interval over the points, and the pooled within-point AUC."""
     rows = []
     steps = sorted({p["t"] for p in points})
-    for n in score_lengths:
+    for n in sorted({int(k) for p in points for k in p["scores"]}):
         for t in [*steps, None]:
             sel = [p for p in points if t is None or p["t"] == t]
             mixed = [p for p in sel if 0 < sum(p["end"]) < len(p["end"])]
@@ -158,18 +166,54 @@ def summarize(points: list[dict], score_lengths: list[int]) -> list[dict]:
                 n_pairs = int(end.sum() * (~end).sum())
                 above += auc(np.asarray(p["scores"][str(n)]), end) * n_pairs
                 pairs += n_pairs
-            top = [p["end"][int(np.nanargmax(np.nan_to_num(p["scores"][str(n)], nan=-np.inf)))] for p in sel]
+            fm = np.array([np.mean(p["end"]) for p in sel])  # (P,)
+            top = np.array([p["end"][int(np.argmax(np.nan_to_num(p["scores"][str(n)], nan=-np.inf)))]
+                            for p in sel], dtype=float)  # (P,)
+            gain = top - fm  # (P,)
+            half = 1.96 * gain.std(ddof=1) / np.sqrt(len(gain)) if len(gain) > 1 else float("nan")
             rows.append({"t": "all" if t is None else t, "n": n, "points": len(sel), "mixed": len(mixed),
-                         "fm": float(np.mean([np.mean(p["end"]) for p in sel])),
-                         "top": float(np.mean(top)), "auc": above / pairs if pairs else float("nan")})
+                         "fm": float(fm.mean()), "any": float(np.mean([any(p["end"]) for p in sel])),
+                         "top": float(top.mean()), "gain": float(gain.mean()), "gain_ci": float(half),
+                         "auc": above / pairs if pairs else float("nan")})
     return rows
 
 
-def main(argv: list[str] | None = None) -> list[dict]:
-    cfg = parse_cli(ChunkRankingConfig, argv)
-    if cfg.env.sim_backend == "gpu":
-        raise SystemExit("chunk_ranking keeps K CPU envs identical until they branch: pass "
-                         "--env.sim_backend=cpu")
+def print_table(points: list[dict], source: str) -> list[dict]:
+    """Print the summary of ``points`` as a markdown table under a line naming ``source``; returns it."""
+    rows = summarize(points)
+    seeds = sorted({p["seed"] for p in points})
+    print(f"{source}: {len(points[0]['end'])} FM chunks per branch point, {len(seeds)} seeds {seeds[0]}-"
+          f"{seeds[-1]}; largest observation difference between the envs before they branch: "
+          f"{max(p['spread'] for p in points):.2g}")
+    print("| J over n actions | branch step | points | mixed | FM (mean of the chunks) | some chunk "
+          "succeeds | top-J chunk | top-J - FM [95% CI] | AUC within mixed points |")
+    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for r in rows:
+        print(f"| {r['n']} | {r['t']} | {r['points']} | {r['mixed']} | {r['fm']:.3f} | {r['any']:.3f} | "
+              f"{r['top']:.3f} | {r['gain']:+.3f} [{r['gain'] - r['gain_ci']:+.3f}, "
+              f"{r['gain'] + r['gain_ci']:+.3f}] | {r['auc']:.2f} |")
+    return rows
+
+
+def load_parts(parts: list[Path]) -> list[dict]:
+    """The branch points of earlier runs' ``chunk_ranking.json`` (one evaluation split over seeds)."""
+    points, owner = [], {}
+    for part in parts:
+        path = Path(part) / "chunk_ranking.json"
+        if not path.is_file():
+            raise SystemExit(f"{path} not found: pass output folders of chunk_ranking.py runs to --parts")
+        for p in json.loads(path.read_text())["points"]:
+            key = (p["seed"], p["t"])
+            if key in owner:
+                raise SystemExit(f"seed {key[0]} branch step {key[1]} is in both {owner[key]} and {part}: "
+                                 "give runs of other seeds")
+            owner[key] = part
+            points.append(p)
+    return points
+
+
+def branch_points(cfg: ChunkRankingConfig) -> list[dict]:
+    """Run the branched rollouts of every seed and branch step of ``cfg``."""
     flowmpc, pre, post, env_pre, env_post = load_policy(Variant("FlowMPC", cfg.policy_path), cfg.env)
     if flowmpc.name != "flowmpc":
         raise SystemExit(f"{cfg.policy_path} is a {flowmpc.name} checkpoint: pass a FlowMPC one (its world "
@@ -194,17 +238,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
                                "scores": {str(n): s.tolist() for n, s in policy.scores.items()}})
     finally:
         close_envs(envs)
-    rows = summarize(points, cfg.score_lengths)
-    spread = max(p["spread"] for p in points)
-    print(f"{cfg.policy_path}: {cfg.num_chunks} FM chunks per branch point, seeds {cfg.seed}-"
-          f"{cfg.seed + cfg.n_seeds - 1}; largest observation difference between the envs before they "
-          f"branch: {spread:.2g}")
-    print("| J over n actions | branch step | points | mixed | FM (mean of the K chunks) | top-J chunk | "
-          "AUC within mixed points |")
-    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
-    for r in rows:
-        print(f"| {r['n']} | {r['t']} | {r['points']} | {r['mixed']} | {r['fm']:.3f} | {r['top']:.3f} | "
-              f"{r['auc']:.2f} |")
+    return points
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    cfg = parse_cli(ChunkRankingConfig, argv)
+    if cfg.parts:
+        return print_table(load_parts(cfg.parts), ", ".join(str(p) for p in cfg.parts))
+    if cfg.env.sim_backend == "gpu":
+        raise SystemExit("chunk_ranking keeps K CPU envs identical until they branch: pass "
+                         "--env.sim_backend=cpu")
+    points = branch_points(cfg)
+    rows = print_table(points, cfg.policy_path)
     if cfg.output_dir is not None:
         with atomic_dir(cfg.output_dir) as tmp:
             (tmp / "chunk_ranking.json").write_text(json.dumps({"config": str(cfg), "points": points,

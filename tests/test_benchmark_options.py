@@ -78,7 +78,8 @@ CASES = [
     ("chunk_ranking.py", "ChunkRankingConfig", ["--policy_path=p", "--branch_steps=[0,4]", "--num_chunks=8"],
      {"policy_path": "p", "branch_steps": [0, 4], "num_chunks": 8, "seed": 200_000, "n_seeds": 20,
       "score_lengths": [1, 4]},
-     [(["--num_chunks=8"], "error: ChunkRankingConfig: pass --policy_path=<FlowMPC checkpoint>"),
+     [(["--num_chunks=8"], "error: ChunkRankingConfig: pass --policy_path=<FlowMPC checkpoint> (or "
+       "--parts=[<earlier outputs>])"),
       (["--policy_path=p", "--num_chunks=1"], "error: ChunkRankingConfig: n_seeds=20, num_chunks=1: need "
        "n_seeds >= 1 and num_chunks >= 2; fix --n_seeds / --num_chunks")]),
     ("paired_runs.py", "PairedRunsConfig", ["--runs=[a,b]", "--label=[x,y]", "--baseline=x/FM"],

@@ -1,5 +1,7 @@
-"""benchmarks/chunk_ranking.py: the branching policy's actions and scores, and the summary's exact numbers."""
+"""benchmarks/chunk_ranking.py: the branching policy's actions and scores, the summary's exact numbers and
+joining parts."""
 
+import json
 
 import numpy as np
 import pytest
@@ -16,20 +18,40 @@ cr = load_benchmark("chunk_ranking.py")
 D_S, K = 7, 3
 
 
+POINTS = [
+    # mixed: 2 successes x 1 failure; J orders one pair right, one wrong; top chunk (0.9) succeeds
+    {"seed": 5, "t": 0, "spread": 0.0, "end": [True, False, True], "scores": {"1": [0.1, 0.5, 0.9]}},
+    # mixed: 1 x 2 pairs, both right; top chunk succeeds
+    {"seed": 6, "t": 0, "spread": 0.0, "end": [False, True, False], "scores": {"1": [0.0, 2.0, 1.0]}},
+    # all alike: no pairs, top chunk succeeds (a NaN score is never the top)
+    {"seed": 5, "t": 4, "spread": 0.0, "end": [True, True, True], "scores": {"1": [0.0, float("nan"), 1.0]}},
+]
+
+
 def test_summary_counts_mixed_points_pools_pairs_and_takes_the_top_chunk():
-    points = [
-        # mixed: 2 successes x 1 failure; J orders one pair right, one wrong -> 1 of 2 pairs; top chunk fails
-        {"t": 0, "end": [True, False, True], "scores": {"1": [0.1, 0.5, 0.9]}},
-        # mixed: 1 x 2 pairs, both right; top chunk succeeds
-        {"t": 0, "end": [False, True, False], "scores": {"1": [0.0, 2.0, 1.0]}},
-        # all alike: no pairs, top chunk succeeds
-        {"t": 4, "end": [True, True, True], "scores": {"1": [0.0, float("nan"), 1.0]}},
-    ]
-    rows = {r["t"]: r for r in cr.summarize(points, [1])}
-    assert rows[0] == {"t": 0, "n": 1, "points": 2, "mixed": 2, "fm": 0.5, "top": 1.0, "auc": 3 / 4}
+    rows = {r["t"]: r for r in cr.summarize(POINTS)}
+    # t = 0: both top-J chunks succeed, against FM means 2/3 and 1/3
+    assert {k: rows[0][k] for k in ("n", "points", "mixed", "any", "top", "auc")} == {
+        "n": 1, "points": 2, "mixed": 2, "any": 1.0, "top": 1.0, "auc": 3 / 4}
+    assert rows[0]["fm"] == pytest.approx(0.5, abs=1e-12)
+    assert rows[0]["gain"] == pytest.approx(0.5, abs=1e-12)  # (1 - 2/3 + 1 - 1/3) / 2
+    assert rows[0]["gain_ci"] == pytest.approx(1.96 * np.std([1 / 3, 2 / 3], ddof=1) / np.sqrt(2), abs=1e-12)
     assert rows[4]["mixed"] == 0 and np.isnan(rows[4]["auc"]) and rows[4]["top"] == 1.0
+    assert np.isnan(rows[4]["gain_ci"])  # one point: no interval
     assert rows["all"]["points"] == 3 and rows["all"]["auc"] == 3 / 4
-    assert rows["all"]["fm"] == pytest.approx((2 / 3 + 1 / 3 + 1) / 3, abs=0)
+
+
+def test_parts_are_joined_and_a_branch_point_in_two_parts_refused(tmp_path, capsys):
+    for name, points in (("a", POINTS[:2]), ("b", POINTS[2:]), ("c", POINTS[:1])):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "chunk_ranking.json").write_text(json.dumps({"points": points}))
+    rows = cr.main([f"--parts=[{tmp_path / 'a'},{tmp_path / 'b'}]"])
+    assert json.dumps(rows) == json.dumps(cr.summarize(POINTS))  # (NaN cells compare equal as text)
+    assert "| 1 | all | 3 | 2 |" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="seed 5 branch step 0 is in both"):
+        cr.main([f"--parts=[{tmp_path / 'a'},{tmp_path / 'c'}]"])
+    with pytest.raises(SystemExit, match="not found"):
+        cr.main([f"--parts=[{tmp_path / 'none'}]"])
 
 
 def test_envs_copy_env_0_until_the_branch_then_each_executes_its_own_scored_chunk(fm_checkpoint):
