@@ -139,11 +139,8 @@ class BranchingFM(torch.nn.Module):
         k_envs = hist[OBS_STATE].shape[0]
         self.spread = max(float((v - v[:1]).abs().max()) for v in hist.values())
         first = {k: v[:1] for k, v in hist.items()}  # (1, n_obs, ...)
-        z_viz = self.flowmpc.encode_viz(first)  # (1, n_obs, viz) or None
-        proposals = self.fm.sample_action_chunks(first, k_envs, generator=self.generator, z_viz=z_viz)
-        state = first[OBS_STATE][:, -1]  # (1, Ds)
-        x = state if z_viz is None else torch.cat([state, z_viz[:, -1].to(state.dtype)], -1)  # (1, Dx)
-        x = self.flowmpc.clip_states(x)
+        proposals = self.fm.sample_action_chunks(first, k_envs, generator=self.generator)  # (1, K, Hf, A)
+        x = self.flowmpc.model_states(first)[:, -1]  # (1, n_obs, Dx) -> (1, Dx): the planner's x = [s, z_viz]
         for n in self.score_lengths:
             _, value = rank_proposals(self.flowmpc.world_model, x, proposals, self.flowmpc.rerank_config(n))
             self.scores[n] = value[0]  # (K,)
