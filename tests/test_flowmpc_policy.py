@@ -224,6 +224,8 @@ def test_config_validation_delta_indices_and_presets(fm_dirs):
         ({"num_elites": 64, "num_samples": 32}, "num_elites=64"),
         ({"gamma": 1.5}, "gamma=1.5"),
         ({"world_model": "pixels"}, "world_model='pixels'"),
+        ({"rerank_top_k": 9}, r"rerank_top_k=9, num_fm_samples=8: need 1 <= rerank_top_k <= num_fm_samples"),
+        ({"rerank_top_k": 0}, "rerank_top_k=0"),
     ]:
         with pytest.raises(ValueError, match=msg):
             small_cfg(fm_dirs[False], **bad)

@@ -204,6 +204,27 @@ def test_rank_proposals_picks_the_chunk_that_reaches_the_goal():
     assert torch.equal(chunk[0], proposals[0, 4]) and torch.equal(chunk[1], proposals[1, 2])
 
 
+def test_rank_proposals_top_k_draws_uniformly_among_the_k_best():
+    goal = torch.zeros(1, 1, 2)
+    x = torch.zeros(4000, 2)  # one state, many draws
+    dist = torch.tensor([0.5, 0.1, 0.9, 0.2, 0.7])  # chunk k's first action at distance dist[k] from the goal
+    proposals = torch.zeros(4000, 5, 3, 2)  # (B, K_pi, Hf, A)
+    proposals[:, :, :, 0] = dist[None, :, None]
+    chunk, value = rank_proposals(QuadraticToy(goal), x, proposals, PlannerConfig(horizon=0), top_k=3,
+                                  generator=torch.Generator().manual_seed(0))
+    chosen = chunk[:, 0, 0]  # (B,): the distance identifies the chunk
+    counts = [int((chosen == d).sum()) for d in dist]  # draws of each chunk
+    assert counts[0] + counts[1] + counts[3] == 4000  # only the three best (closest) chunks
+    assert all(1200 < counts[k] < 1467 for k in (0, 1, 3))  # each about a third (4000/3 = 1333)
+    best, _ = rank_proposals(QuadraticToy(goal), x[:2], proposals[:2], PlannerConfig(horizon=0))
+    assert best[:, 0, 0].tolist() == [dist[1].item()] * 2  # top_k = 1: the best, no generator needed
+    with pytest.raises(ValueError, match="top_k=3 with 5 proposals"):
+        rank_proposals(QuadraticToy(goal), x, proposals, PlannerConfig(horizon=0), top_k=3)
+    with pytest.raises(ValueError, match="top_k=6 with 5 proposals"):
+        rank_proposals(QuadraticToy(goal), x, proposals, PlannerConfig(horizon=0), top_k=6,
+                       generator=torch.Generator())
+
+
 class HeadsToy(QuadraticToy):
     """QuadraticToy whose Q heads are constants ``heads`` (so min, mean and std are known)."""
 

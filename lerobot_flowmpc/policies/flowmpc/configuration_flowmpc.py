@@ -149,6 +149,9 @@ class FlowMPCConfig(PreTrainedConfig):
     # Rerank mode: actions of each FM chunk rolled out and scored by J (then Q); 0 = the FM's
     # n_action_steps, i.e. exactly the part of the chunk that will be executed.
     rerank_horizon: int = 1
+    # Rerank mode: the executed chunk is drawn uniformly from the rerank_top_k best by J (1: the best; a
+    # hedge against a noisy ranking, whose single best is often noise).
+    rerank_top_k: int = 1
     # Std of the Gaussian noise on executed actions in rerank mode during online collection.
     explore_std: float = 0.1
     # Seed of the policy's planner/FM-sampling generator (reseeded by ``policy.seed``).
@@ -186,6 +189,11 @@ class FlowMPCConfig(PreTrainedConfig):
             *planner_rules(self),  # the planner's own settings, checked as PlannerConfig checks them
             (self.explore_std >= 0.0, ("explore_std",), "must be >= 0"),
             (self.rerank_horizon >= 0, ("rerank_horizon",), "must be >= 0 (0: the FM's n_action_steps)"),
+            (
+                1 <= self.rerank_top_k <= max(self.num_fm_samples, 1),
+                ("rerank_top_k", "num_fm_samples"),
+                "need 1 <= rerank_top_k <= num_fm_samples",
+            ),
             (
                 self.mode != "rerank" or self.num_fm_samples >= 1,
                 ("mode", "num_fm_samples"),

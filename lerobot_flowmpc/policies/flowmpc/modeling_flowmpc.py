@@ -275,7 +275,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
             if self.config.mode == "flowmpc" and any(v is not None for v in constraint):
                 proposals = self._with_anchor(proposals)
         if self.config.mode == "rerank":
-            chunk, _ = rank_proposals(self.world_model, x, proposals, self.rerank_config())
+            chunk, _ = rank_proposals(self.world_model, x, proposals, self.rerank_config(),
+                                      self.config.rerank_top_k, gen)
             self._queue = deque(chunk[:, : self.fm_config.n_action_steps].transpose(0, 1))  # n_exec x (B, A)
             return self._explore_noise(self._queue.popleft(), gen)
         action, self._prev_mean = plan(

@@ -36,8 +36,9 @@ Choices (documented here, as the paper leaves them open):
   PickCube's success also needs the arm at rest).
 - MPPI update: softmax(temperature * (J_elite - max J)) weights over the ``num_elites`` best samples;
   std clamped to [min_std, max_std].
-- ``rank_proposals`` (the policy's ``mode="rerank"``) scores whole FM chunks and returns the best one, for
-  open-loop execution of its first actions like the FM policy's own chunking.
+- ``rank_proposals`` (the policy's ``mode="rerank"``) scores whole FM chunks and returns the best one (or one
+  of the ``top_k`` best, uniformly: ``rerank_top_k``), for open-loop execution of its first actions like the
+  FM policy's own chunking.
 - Executed action: ``action_selection="sample_elite"`` (TD-MPC2 at evaluation) draws one elite with
   probability equal to its MPPI weight and executes its first action; ``"best"`` executes the first action of
   the highest-scoring sample; ``"mean"`` executes the first action of the MPPI mean. The returned mean is
@@ -206,21 +207,35 @@ def evaluate_trajectories(
 
 @torch.no_grad()
 def rank_proposals(
-    world_model: PlannerWorldModel, x: Tensor, proposals: Tensor, cfg: PlannerConfig
+    world_model: PlannerWorldModel,
+    x: Tensor,
+    proposals: Tensor,
+    cfg: PlannerConfig,
+    top_k: int = 1,
+    generator: torch.Generator | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Score whole FM chunks with J over their first ``plan_length(cfg)`` actions; pick the best per env.
+    """Score whole FM chunks with J over their first ``plan_length(cfg)`` actions; pick the best per env, or
+    with ``top_k`` > 1 one of the ``top_k`` best, uniformly (drawn from ``generator``).
 
-    x (B, Dx), proposals (B, K_pi, H_p >= L, A) -> (best chunk (B, H_p, A), J (B, K_pi)). The caller executes
-    the chunk's first actions open-loop, as the FM policy itself does; choosing a chunk at random would be
-    exactly the FM policy, so the world model only has to rank its own proposals.
+    x (B, Dx), proposals (B, K_pi, H_p >= L, A) -> (chosen chunk (B, H_p, A), J (B, K_pi)). The caller
+    executes the chunk's first actions open-loop, as the FM policy itself does; choosing a chunk at random
+    would be exactly the FM policy (top_k = K_pi), so the world model only has to rank its own proposals.
     """
     check_planner_config(cfg)
     b, k = proposals.shape[:2]
+    if not 1 <= top_k <= k or (top_k > 1 and generator is None):
+        raise ValueError(f"top_k={top_k} with {k} proposals: need 1 <= top_k <= {k}, and a generator if > 1")
     z = world_model.encode(x).unsqueeze(1).expand(b, k, -1)  # (B, K_pi, Z)
     chunks = proposals.clamp(-1.0, 1.0)  # (B, K_pi, H_p, A)
     value = evaluate_trajectories(world_model, z, chunks[:, :, : plan_length(cfg)], cfg)  # (B, K_pi)
-    best = torch.nan_to_num(value, nan=-torch.inf).argmax(1)  # (B,)
-    return chunks[torch.arange(b, device=x.device), best], value  # (B, H_p, A)
+    score = torch.nan_to_num(value, nan=-torch.inf)  # (B, K_pi)
+    rows = torch.arange(b, device=x.device)
+    if top_k == 1:
+        chosen = score.argmax(1)  # (B,)
+    else:
+        best = score.topk(top_k, dim=1).indices  # (B, top_k)
+        chosen = best[rows, torch.randint(top_k, (b,), generator=generator, device=x.device)]  # (B,)
+    return chunks[rows, chosen], value  # (B, H_p, A)
 
 
 @torch.no_grad()
