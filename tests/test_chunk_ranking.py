@@ -84,3 +84,25 @@ def test_envs_copy_env_0_until_the_branch_then_each_executes_its_own_scored_chun
     assert (policy.t, policy.scores, len(policy.queue)) == (0, {}, 0)
     with pytest.raises(ValueError, match="chunk boundary"):
         cr.BranchingFM(flowmpc, branch_step=n + 1, score_lengths=[1], generator=torch.Generator())
+
+
+@pytest.mark.slow
+def test_branched_rollouts_on_real_maniskill(fm_checkpoint, tmp_path):
+    """The script end to end on the CPU sim (state obs, 8-step episodes, 3 chunks): identical envs up to the
+    branch, one outcome and one J per chunk, the JSON written."""
+    from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors
+
+    cfg = FlowMPCConfig(fm_policy_path=str(fm_checkpoint(state_dim=42, with_camera=False)), device="cpu",
+                        hidden_dim=32, num_layers=1, num_q=2, num_fm_samples=K, push_to_hub=False)
+    ckpt = tmp_path / "flowmpc"
+    FlowMPCPolicy(cfg).save_pretrained(ckpt)
+    for processor in make_flowmpc_pre_post_processors(cfg):
+        processor.save_pretrained(ckpt)
+    out = tmp_path / "out"
+    rows = cr.main([f"--policy_path={ckpt}", "--env.obs_mode=state", "--env.episode_length=8", "--seed=3",
+                    "--n_seeds=1", f"--num_chunks={K}", "--branch_steps=[4]", "--score_lengths=[1]",
+                    f"--output_dir={out}"])
+    points = json.loads((out / "chunk_ranking.json").read_text())["points"]
+    assert [(p["seed"], p["t"], p["spread"], len(p["end"]), len(p["scores"]["1"])) for p in points] == [
+        (3, 4, 0.0, K, K)]
+    assert [(r["t"], r["points"]) for r in rows] == [(4, 1), ("all", 1)]
