@@ -96,7 +96,6 @@ class BranchingFM(torch.nn.Module):
     def __init__(self, flowmpc, branch_step: int, score_lengths: list[int], generator: torch.Generator):
         super().__init__()
         self.flowmpc, self.fm = flowmpc, flowmpc.fm
-        self.config = flowmpc.config
         self.n_exec = self.fm.config.n_action_steps
         if branch_step % self.n_exec:
             raise ValueError(f"branch step {branch_step} is no chunk boundary of the FM (n_action_steps "
