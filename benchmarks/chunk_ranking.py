@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors.torch import save_file
 from torch import Tensor
 from tqdm import tqdm
 
@@ -51,6 +52,8 @@ from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.eval.metrics import auc, episodes_from_rollout
 from lerobot_flowmpc.eval.rollouts import Variant, load_policy
 from lerobot_flowmpc.policies.flowmpc.planner import rank_proposals
+
+SAMPLES = "branch_samples.safetensors"  # the points' x, chunks and outcomes, beside chunk_ranking.json
 
 
 @dataclass
@@ -69,7 +72,7 @@ class ChunkRankingConfig:
     num_chunks: int = 16
     # Actions of each chunk J scores, one ranking each (1: rerank's default, J = r_hat(x, a_0) + Q_min).
     score_lengths: list[int] = field(default_factory=lambda: [1, 4])
-    # Where chunk_ranking.json goes (a new or empty folder); None: printed only.
+    # Where chunk_ranking.json and branch_samples.safetensors go (a new or empty folder); None: printed only.
     output_dir: Path | None = None
     # Output folders of earlier runs (other seeds of one checkpoint): print their joint table, run nothing.
     parts: list[Path] = field(default_factory=list)
@@ -90,8 +93,9 @@ class BranchingFM(torch.nn.Module):
     """The policy of one branched rollout over K envs reset to one seed (see the module docstring).
 
     Takes and returns what a policy does in LeRobot's ``rollout`` (normalized observations of the K envs,
-    normalized actions (K, A)). After the branch step, ``scores`` holds {n: J over n actions (K,)} and
-    ``spread`` the largest difference between the K envs' observations at the branch (0: identical)."""
+    normalized actions (K, A)). After the branch step, ``scores`` holds {n: J over n actions (K,)},
+    ``spread`` the largest difference between the K envs' observations at the branch (0: identical) and
+    ``sample`` the model state x (Dx,) and the K normalized chunks (K, Hf, A) the outcomes belong to."""
 
     def __init__(self, flowmpc, branch_step: int, score_lengths: list[int], generator: torch.Generator):
         super().__init__()
@@ -110,6 +114,7 @@ class BranchingFM(torch.nn.Module):
         self.queue: deque = deque()
         self.scores: dict[int, Tensor] = {}
         self.spread = float("nan")
+        self.sample: dict[str, Tensor] = {}
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor]) -> Tensor:
@@ -143,6 +148,7 @@ class BranchingFM(torch.nn.Module):
         for n in self.score_lengths:
             _, value = rank_proposals(self.flowmpc.world_model, x, proposals, self.flowmpc.rerank_config(n))
             self.scores[n] = value[0]  # (K,)
+        self.sample = {"x": x[0], "proposals": proposals[0]}  # (Dx,), (K, Hf, A) normalized
         return proposals[0]  # (1, K, Hf, A) -> (K, Hf, A)
 
 
@@ -208,8 +214,9 @@ def load_parts(parts: list[Path]) -> list[dict]:
     return points
 
 
-def branch_points(cfg: ChunkRankingConfig) -> list[dict]:
-    """Run the branched rollouts of every seed and branch step of ``cfg``."""
+def branch_points(cfg: ChunkRankingConfig) -> tuple[list[dict], dict[str, Tensor]]:
+    """Run the branched rollouts of every seed and branch step of ``cfg``: the points, and their tensors
+    (x (P, Dx), proposals (P, K, Hf, A), end (P, K), seed (P,), t (P,)) for training or scoring offline."""
     flowmpc, pre, post, env_pre, env_post = load_policy(Variant("FlowMPC", cfg.policy_path), cfg.env)
     if flowmpc.name != "flowmpc":
         raise SystemExit(f"{cfg.policy_path} is a {flowmpc.name} checkpoint: pass a FlowMPC one (its world "
@@ -217,6 +224,7 @@ def branch_points(cfg: ChunkRankingConfig) -> list[dict]:
     envs = make_env(cfg.env, n_envs=cfg.num_chunks)
     vec_env = next(iter(next(iter(envs.values())).values()))
     points: list[dict] = []
+    samples: list[dict[str, Tensor]] = []
     try:
         for seed in tqdm(range(cfg.seed, cfg.seed + cfg.n_seeds), desc="seeds"):
             for t in cfg.branch_steps:
@@ -232,9 +240,11 @@ def branch_points(cfg: ChunkRankingConfig) -> list[dict]:
                 points.append({"seed": seed, "t": t, "spread": policy.spread,
                                "end": [e.end for e in episodes], "anytime": [e.anytime for e in episodes],
                                "scores": {str(n): s.tolist() for n, s in policy.scores.items()}})
+                samples.append({**policy.sample, "end": torch.tensor(points[-1]["end"], dtype=torch.bool),
+                                "seed": torch.tensor(seed), "t": torch.tensor(t)})
     finally:
         close_envs(envs)
-    return points
+    return points, {k: torch.stack([s[k] for s in samples]).contiguous() for k in samples[0]}
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -244,12 +254,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if cfg.env.sim_backend == "gpu":
         raise SystemExit("chunk_ranking keeps K CPU envs identical until they branch: pass "
                          "--env.sim_backend=cpu")
-    points = branch_points(cfg)
+    points, tensors = branch_points(cfg)
     rows = print_table(points, cfg.policy_path)
     if cfg.output_dir is not None:
         with atomic_dir(cfg.output_dir) as tmp:
             (tmp / "chunk_ranking.json").write_text(json.dumps({"config": str(cfg), "points": points,
                                                                 "rows": rows}))
+            save_file(tensors, tmp / SAMPLES)
     return rows
 
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import load_benchmark
+from safetensors.torch import load_file
 
 from lerobot.utils.constants import OBS_STATE
 
@@ -80,6 +81,9 @@ def test_envs_copy_env_0_until_the_branch_then_each_executes_its_own_scored_chun
     # rerank's J over one action: sigmoid(reward logit) + Q (zero) of each proposal
     torch.testing.assert_close(policy.scores[1], torch.sigmoid(-torch.arange(K).float()), atol=1e-6, rtol=0)
     assert policy.spread == 0.0
+    assert torch.equal(policy.sample["proposals"], ((200.0 + torch.arange(K)) / 1000)[:, None, None].expand(
+        K, hf, a_dim))  # the K chunks the outcomes belong to, as proposed (K, Hf, A)
+    assert policy.sample["x"].shape == (flowmpc.x_dim,)
     policy.reset()
     assert (policy.t, policy.scores, len(policy.queue)) == (0, {}, 0)
     with pytest.raises(ValueError, match="chunk boundary"):
@@ -106,3 +110,7 @@ def test_branched_rollouts_on_real_maniskill(fm_checkpoint, tmp_path):
     assert [(p["seed"], p["t"], p["spread"], len(p["end"]), len(p["scores"]["1"])) for p in points] == [
         (3, 4, 0.0, K, K)]
     assert [(r["t"], r["points"]) for r in rows] == [(4, 1), ("all", 1)]
+    samples = load_file(out / cr.SAMPLES)  # the tensors a chunk scorer is trained on, one row per point
+    assert {k: tuple(v.shape) for k, v in samples.items()} == {
+        "x": (1, 42), "proposals": (1, K, cfg.fm_config["horizon"], 4), "end": (1, K), "seed": (1,), "t": (1,)}
+    assert samples["end"].tolist() == [points[0]["end"]] and samples["t"].tolist() == [4]
