@@ -112,5 +112,6 @@ def test_branched_rollouts_on_real_maniskill(fm_checkpoint, tmp_path):
     assert [(r["t"], r["points"]) for r in rows] == [(4, 1), ("all", 1)]
     samples = load_file(out / cr.SAMPLES)  # the tensors a chunk scorer is trained on, one row per point
     assert {k: tuple(v.shape) for k, v in samples.items()} == {
-        "x": (1, 42), "proposals": (1, K, cfg.fm_config["horizon"], 4), "end": (1, K), "seed": (1,), "t": (1,)}
+        "x": (1, 42), "proposals": (1, K, cfg.fm_config["horizon"], 4), "end": (1, K), "seed": (1,),
+        "t": (1,)}
     assert samples["end"].tolist() == [points[0]["end"]] and samples["t"].tolist() == [4]

@@ -226,6 +226,8 @@ def test_config_validation_delta_indices_and_presets(fm_dirs):
         ({"world_model": "pixels"}, "world_model='pixels'"),
         ({"rerank_top_k": 9}, r"rerank_top_k=9, num_fm_samples=8: need 1 <= rerank_top_k <= num_fm_samples"),
         ({"rerank_top_k": 0}, "rerank_top_k=0"),
+        ({"rerank_score": "v"}, r"rerank_score='v': must be one of \('j', 'q'\)"),
+        ({"rerank_chunks": -1}, "rerank_chunks=-1: must be >= 0"),
     ]:
         with pytest.raises(ValueError, match=msg):
             small_cfg(fm_dirs[False], **bad)
@@ -341,6 +343,32 @@ def test_rerank_executes_the_best_fm_chunk_open_loop(fm_dirs):
     torch.testing.assert_close(a0, chunks[torch.arange(2), best_n, 0], atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="rerank"):
         small_cfg(fm_dirs[False], mode="rerank", num_fm_samples=0)
+
+
+def test_rerank_by_q_for_the_first_chunks_then_the_fms_own_draw(fm_dirs):
+    policy = FlowMPCPolicy(small_cfg(fm_dirs[False], mode="rerank", num_fm_samples=5, rerank_score="q",
+                                     rerank_chunks=1)).eval()
+    n = policy.fm_config.n_action_steps
+    g = torch.Generator().manual_seed(0)
+    draws = [torch.rand(2, k, policy.fm_config.horizon, ACTION_DIM, generator=g) * 2 - 1 for k in (5, 1, 5)]
+    calls = []
+
+    def fixed_chunks(batch, num_samples, generator=None, z_viz=None):
+        calls.append(num_samples)
+        return draws[len(calls) - 1]
+
+    policy.fm.sample_action_chunks = fixed_chunks
+    policy.world_model.q = lambda z, a: torch.stack([a[..., 1], a[..., 1] + 1])  # Q_min: a_0's 2nd entry
+    policy.world_model.reward = lambda z, a: torch.full(a.shape[:-1], float("nan"))  # J would be NaN: unused
+    actions = torch.stack([policy.select_action(obs(False, seed=i)) for i in range(2 * n)])  # (2n, B, A)
+    best = draws[0][:, :, 0, 1].argmax(1)  # (B,): the chunk whose first action has the highest Q
+    torch.testing.assert_close(actions[:n], draws[0][torch.arange(2), best, :n].transpose(0, 1), atol=1e-6,
+                               rtol=0)
+    torch.testing.assert_close(actions[n:], draws[1][:, 0, :n].transpose(0, 1), atol=1e-6, rtol=0)
+    assert calls == [5, 1]  # K_pi proposals for the ranked chunk, then the FM's single draw
+    policy.reset()  # a new episode: its first chunk is ranked again
+    policy.select_action(obs(False))
+    assert calls == [5, 1, 5]
 
 
 def test_trust_radius_zero_executes_the_fm_chunks_as_the_fm_does(fm_dirs):

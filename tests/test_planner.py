@@ -204,6 +204,32 @@ def test_rank_proposals_picks_the_chunk_that_reaches_the_goal():
     assert torch.equal(chunk[0], proposals[0, 4]) and torch.equal(chunk[1], proposals[1, 2])
 
 
+class FirstActionQToy(QuadraticToy):
+    """QuadraticToy with Q head i = -(i + 1) * ||a - goal||^2 at any state: Q_min is the last head's."""
+
+    def q(self, z, a):
+        scale = torch.arange(1, self.num_q + 1, dtype=a.dtype).view(-1, *[1] * (a.dim() - 1))  # (num_q, 1..)
+        return -scale * (a - self.goal).pow(2).sum(-1)  # (num_q, ...)
+
+
+def test_rank_proposals_by_q_scores_the_first_action_at_the_current_state():
+    goal = torch.tensor([0.3, 0.1])
+    wm = FirstActionQToy(goal, num_q=3)
+    proposals = torch.zeros(2, 4, 3, 2)  # (B, K_pi, Hf, A)
+    proposals[:, :, 0, 0] = torch.tensor([0.9, 0.3, -0.5, 0.6])  # chunk 1's first action is the goal
+    proposals[:, 1, 0, 1] = 0.1
+    proposals[:, 2, 1:] = torch.tensor([0.3, 0.1])  # chunk 2 reaches the goal later: Q ignores that
+    chunk, value = rank_proposals(wm, torch.zeros(2, 2), proposals, PlannerConfig(horizon=0), score="q")
+    expected = -3 * (proposals[:, :, 0] - goal).pow(2).sum(-1)  # (B, K_pi): Q_min = the 3rd head
+    torch.testing.assert_close(value, expected, atol=0, rtol=0)
+    assert torch.equal(chunk, proposals[:, 1])
+    _, mean = rank_proposals(wm, torch.zeros(2, 2), proposals, PlannerConfig(horizon=1, value_form="tdmpc2"),
+                             score="q")  # TD-MPC2's form: the mean of the heads
+    torch.testing.assert_close(mean, expected * 2 / 3, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="score='v': must be one of"):
+        rank_proposals(wm, torch.zeros(2, 2), proposals, PlannerConfig(horizon=0), score="v")
+
+
 def test_rank_proposals_top_k_draws_uniformly_among_the_k_best():
     goal = torch.zeros(1, 1, 2)
     x = torch.zeros(4000, 2)  # one state, many draws

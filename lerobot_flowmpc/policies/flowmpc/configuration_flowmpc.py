@@ -19,7 +19,7 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot_flowmpc import compat
 from lerobot_flowmpc.paths import missing_path_message
 
-from .planner import PlannerConfig, plan_length, planner_rules
+from .planner import RERANK_SCORES, PlannerConfig, plan_length, planner_rules
 
 WORLD_MODELS = ("state", "latent")
 MODES = ("flowmpc", "mppi", "fm_only", "rerank")
@@ -152,6 +152,12 @@ class FlowMPCConfig(PreTrainedConfig):
     # Rerank mode: the executed chunk is drawn uniformly from the rerank_top_k best by J (1: the best; a
     # hedge against a noisy ranking, whose single best is often noise).
     rerank_top_k: int = 1
+    # Rerank mode: what ranks the chunks: "j" (J over rerank_horizon actions) or "q" (Q_min(x_t, a_t) of
+    # the chunk's first action at the current state, no model rollout).
+    rerank_score: str = "j"
+    # Rerank mode: chunks per episode the world model chooses (0: all; n: the first n, then the FM's own
+    # draw).
+    rerank_chunks: int = 0
     # Std of the Gaussian noise on executed actions in rerank mode during online collection.
     explore_std: float = 0.1
     # Seed of the policy's planner/FM-sampling generator (reseeded by ``policy.seed``).
@@ -194,6 +200,8 @@ class FlowMPCConfig(PreTrainedConfig):
                 ("rerank_top_k", "num_fm_samples"),
                 "need 1 <= rerank_top_k <= num_fm_samples",
             ),
+            (self.rerank_score in RERANK_SCORES, ("rerank_score",), f"must be one of {RERANK_SCORES}"),
+            (self.rerank_chunks >= 0, ("rerank_chunks",), "must be >= 0 (0: every chunk)"),
             (
                 self.mode != "rerank" or self.num_fm_samples >= 1,
                 ("mode", "num_fm_samples"),

@@ -149,6 +149,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
         self._anchor: Tensor | None = None  # trust region: the FM chunk (B, Hf, A) the FM would execute
         self._anchor_step = 0  # actions of the anchor chunk already executed
         self._queue: deque = deque()  # rerank mode: actions (B, A) of the chosen chunk still to execute
+        self._chunks_ranked = 0  # rerank mode: chunks of this episode the world model chose
         self._history: deque = deque(maxlen=self.fm_config.n_obs_steps)
         self.fm.reset()
 
@@ -264,6 +265,9 @@ class FlowMPCPolicy(PreTrainedPolicy):
             return self._explore_noise(self._queue.popleft(), gen)
         proposals = None
         k_pi = self.config.effective_num_fm_samples
+        fm_draw = self.config.mode == "rerank" and 0 < self.config.rerank_chunks <= self._chunks_ranked
+        if fm_draw:
+            k_pi = 1  # past the chunks the world model chooses: the FM's own draw
         if k_pi > 0:
             hist = {k: torch.cat([f[k] for f, _ in self._history], 1) for k in frame}  # (B, n_obs, ...)
             hist_z = None if z_viz is None else torch.cat([z for _, z in self._history], 1)  # (B, n_obs, viz)
@@ -275,8 +279,12 @@ class FlowMPCPolicy(PreTrainedPolicy):
             if self.config.mode == "flowmpc" and any(v is not None for v in constraint):
                 proposals = self._with_anchor(proposals)
         if self.config.mode == "rerank":
-            chunk, _ = rank_proposals(self.world_model, x, proposals, self.rerank_config(),
-                                      self.config.rerank_top_k, gen)
+            if fm_draw:
+                chunk = proposals[:, 0]  # (B, Hf, A)
+            else:
+                chunk, _ = rank_proposals(self.world_model, x, proposals, self.rerank_config(),
+                                          self.config.rerank_top_k, gen, self.config.rerank_score)
+                self._chunks_ranked += 1
             self._queue = deque(chunk[:, : self.fm_config.n_action_steps].transpose(0, 1))  # n_exec x (B, A)
             return self._explore_noise(self._queue.popleft(), gen)
         action, self._prev_mean = plan(

@@ -38,7 +38,7 @@ Choices (documented here, as the paper leaves them open):
   std clamped to [min_std, max_std].
 - ``rank_proposals`` (the policy's ``mode="rerank"``) scores whole FM chunks and returns the best one (or one
   of the ``top_k`` best, uniformly: ``rerank_top_k``), for open-loop execution of its first actions like the
-  FM policy's own chunking.
+  FM policy's own chunking; ``score="q"`` ranks them by Q(x_t, a_t) of their first action instead of J.
 - Executed action: ``action_selection="sample_elite"`` (TD-MPC2 at evaluation) draws one elite with
   probability equal to its MPPI weight and executes its first action; ``"best"`` executes the first action of
   the highest-scoring sample; ``"mean"`` executes the first action of the MPPI mean. The returned mean is
@@ -56,6 +56,7 @@ import torch
 from torch import Tensor
 
 Generators = torch.Generator | Sequence[torch.Generator]  # one for the batch, or one per env
+RERANK_SCORES = ("j", "q")  # rank_proposals: J over a model rollout, or Q(x, a_0) at the current state
 
 
 class PlannerWorldModel(Protocol):
@@ -199,10 +200,16 @@ def evaluate_trajectories(
             z = z.clamp(-cfg.state_clip, cfg.state_clip)
         w *= cfg.planning_discount
     q = world_model.q(z, world_model.pi(z))  # (num_q, B, K) at the in-distribution terminal action
-    terminal = q.min(0).values if cfg.value_form == "paper" else q.mean(0)  # (B, K)
+    return value + w * ensemble_value(q, cfg)  # (B, K)
+
+
+def ensemble_value(q: Tensor, cfg: PlannerConfig) -> Tensor:
+    """One value from the Q ensemble's heads q (num_q, ...) -> (...): their minimum (``value_form="paper"``)
+    or mean (TD-MPC2), minus ``uncertainty_coef`` times their std (ensemble disagreement penalty)."""
+    value = q.min(0).values if cfg.value_form == "paper" else q.mean(0)
     if cfg.uncertainty_coef > 0 and q.shape[0] > 1:
-        terminal = terminal - cfg.uncertainty_coef * q.std(0)  # ensemble disagreement penalty
-    return value + w * terminal  # (B, K)
+        value = value - cfg.uncertainty_coef * q.std(0)
+    return value
 
 
 @torch.no_grad()
@@ -213,9 +220,12 @@ def rank_proposals(
     cfg: PlannerConfig,
     top_k: int = 1,
     generator: torch.Generator | None = None,
+    score: str = "j",
 ) -> tuple[Tensor, Tensor]:
-    """Score whole FM chunks with J over their first ``plan_length(cfg)`` actions; pick the best per env, or
-    with ``top_k`` > 1 one of the ``top_k`` best, uniformly (drawn from ``generator``).
+    """Score whole FM chunks with J over their first ``plan_length(cfg)`` actions (``score="j"``) or with the
+    Q ensemble at the current state and each chunk's first action, no model rollout (``"q"``: Q_min(x, a_0)
+    in the paper's value form); pick the best per env, or with ``top_k`` > 1 one of the ``top_k`` best,
+    uniformly (drawn from ``generator``).
 
     x (B, Dx), proposals (B, K_pi, H_p >= L, A) -> (chosen chunk (B, H_p, A), J (B, K_pi)). The caller
     executes the chunk's first actions open-loop, as the FM policy itself does; choosing a chunk at random
@@ -225,9 +235,14 @@ def rank_proposals(
     b, k = proposals.shape[:2]
     if not 1 <= top_k <= k or (top_k > 1 and generator is None):
         raise ValueError(f"top_k={top_k} with {k} proposals: need 1 <= top_k <= {k}, and a generator if > 1")
+    if score not in RERANK_SCORES:
+        raise ValueError(f"score={score!r}: must be one of {RERANK_SCORES}")
     z = world_model.encode(x).unsqueeze(1).expand(b, k, -1)  # (B, K_pi, Z)
     chunks = proposals.clamp(-1.0, 1.0)  # (B, K_pi, H_p, A)
-    value = evaluate_trajectories(world_model, z, chunks[:, :, : plan_length(cfg)], cfg)  # (B, K_pi)
+    if score == "q":
+        value = ensemble_value(world_model.q(z, chunks[:, :, 0]), cfg)  # (num_q, B, K_pi) -> (B, K_pi)
+    else:
+        value = evaluate_trajectories(world_model, z, chunks[:, :, : plan_length(cfg)], cfg)  # (B, K_pi)
     score = torch.nan_to_num(value, nan=-torch.inf)  # (B, K_pi)
     rows = torch.arange(b, device=x.device)
     if top_k == 1:
