@@ -16,6 +16,10 @@ scored against its J:
   ``top-J``: the outcome of the chunk J ranks first (what `rerank` executes), averaged over branch points,
   and its gain over ``FM`` with a 95% normal interval over the points.
 
+With ``--score_q`` (the default) the chunks are also ranked by Q_min(x, a_0) of their first action at the
+branch state, no model rollout (what ``--policy.rerank_score=q`` executes); the table's ``score`` column says
+which ranking a row is about.
+
 Its outcome after the branch is one FM rollout, so a chunk's outcome is a noisy label and a perfect ranker
 would have AUC below 1; a ranker no better than chance has AUC 0.5 and ``top-J`` equal to ``FM`` up to noise.
 
@@ -72,6 +76,8 @@ class ChunkRankingConfig:
     num_chunks: int = 16
     # Actions of each chunk J scores, one ranking each (1: rerank's default, J = r_hat(x, a_0) + Q_min).
     score_lengths: list[int] = field(default_factory=lambda: [1, 4])
+    # Also rank by Q_min(x, a_0) of each chunk's first action, no model rollout (rerank_score=q; score "q").
+    score_q: bool = True
     # Where chunk_ranking.json and branch_samples.safetensors go (a new or empty folder); None: printed only.
     output_dir: Path | None = None
     # Output folders of earlier runs (other seeds of one checkpoint): print their joint table, run nothing.
@@ -93,11 +99,13 @@ class BranchingFM(torch.nn.Module):
     """The policy of one branched rollout over K envs reset to one seed (see the module docstring).
 
     Takes and returns what a policy does in LeRobot's ``rollout`` (normalized observations of the K envs,
-    normalized actions (K, A)). After the branch step, ``scores`` holds {n: J over n actions (K,)},
+    normalized actions (K, A)). After the branch step, ``scores`` holds {n: J over n actions (K,)} (and
+    {"q": Q_min(x, a_0) (K,)} with ``score_q``),
     ``spread`` the largest difference between the K envs' observations at the branch (0: identical) and
     ``sample`` the model state x (Dx,) and the K normalized chunks (K, Hf, A) the outcomes belong to."""
 
-    def __init__(self, flowmpc, branch_step: int, score_lengths: list[int], generator: torch.Generator):
+    def __init__(self, flowmpc, branch_step: int, score_lengths: list[int], generator: torch.Generator,
+                 score_q: bool = False):
         super().__init__()
         self.flowmpc, self.fm = flowmpc, flowmpc.fm
         self.n_exec = self.fm.config.n_action_steps
@@ -105,6 +113,7 @@ class BranchingFM(torch.nn.Module):
             raise ValueError(f"branch step {branch_step} is no chunk boundary of the FM (n_action_steps "
                              f"{self.n_exec}): fix --branch_steps")
         self.branch_step, self.score_lengths, self.generator = branch_step, score_lengths, generator
+        self.score_q = score_q
         self.keys = [OBS_STATE, *flowmpc.image_keys]
         self.reset()
 
@@ -112,7 +121,7 @@ class BranchingFM(torch.nn.Module):
         self.t = 0
         self.history: deque = deque(maxlen=self.fm.config.n_obs_steps)
         self.queue: deque = deque()
-        self.scores: dict[int, Tensor] = {}
+        self.scores: dict[int | str, Tensor] = {}
         self.spread = float("nan")
         self.sample: dict[str, Tensor] = {}
 
@@ -148,17 +157,22 @@ class BranchingFM(torch.nn.Module):
         for n in self.score_lengths:
             _, value = rank_proposals(self.flowmpc.world_model, x, proposals, self.flowmpc.rerank_config(n))
             self.scores[n] = value[0]  # (K,)
+        if self.score_q:
+            _, value = rank_proposals(self.flowmpc.world_model, x, proposals, self.flowmpc.rerank_config(),
+                                      score="q")
+            self.scores["q"] = value[0]  # (K,)
         self.sample = {"x": x[0], "proposals": proposals[0]}  # (Dx,), (K, Hf, A) normalized
         return proposals[0]  # (1, K, Hf, A) -> (K, Hf, A)
 
 
 def summarize(points: list[dict]) -> list[dict]:
-    """One row per (score length n, branch step) and one per n over all steps: branch points, mixed ones,
+    """One row per (score, branch step) and one per score over all steps (score: "n" for J over n actions,
+    "q" for Q_min(x, a_0)): branch points, mixed ones,
     the FM's mean outcome, the share of points where some chunk succeeds, the top-J chunk's outcome, its
     gain over the FM with a 95% normal interval over the points, and the pooled within-point AUC."""
     rows = []
     steps = sorted({p["t"] for p in points})
-    for n in sorted({int(k) for p in points for k in p["scores"]}):
+    for n in sorted({k for p in points for k in p["scores"]}, key=lambda k: (not k.isdigit(), k.zfill(4))):
         for t in [*steps, None]:
             sel = [p for p in points if t is None or p["t"] == t]
             mixed = [p for p in sel if 0 < sum(p["end"]) < len(p["end"])]
@@ -166,14 +180,14 @@ def summarize(points: list[dict]) -> list[dict]:
             for p in mixed:
                 end = np.asarray(p["end"], dtype=bool)
                 n_pairs = int(end.sum() * (~end).sum())
-                above += auc(np.asarray(p["scores"][str(n)]), end) * n_pairs
+                above += auc(np.asarray(p["scores"][n]), end) * n_pairs
                 pairs += n_pairs
             fm = np.array([np.mean(p["end"]) for p in sel])  # (P,)
-            top = np.array([p["end"][int(np.argmax(np.nan_to_num(p["scores"][str(n)], nan=-np.inf)))]
+            top = np.array([p["end"][int(np.argmax(np.nan_to_num(p["scores"][n], nan=-np.inf)))]
                             for p in sel], dtype=float)  # (P,)
             gain = top - fm  # (P,)
             half = 1.96 * gain.std(ddof=1) / np.sqrt(len(gain)) if len(gain) > 1 else float("nan")
-            rows.append({"t": "all" if t is None else t, "n": n, "points": len(sel), "mixed": len(mixed),
+            rows.append({"t": "all" if t is None else t, "score": n, "points": len(sel), "mixed": len(mixed),
                          "fm": float(fm.mean()), "any": float(np.mean([any(p["end"]) for p in sel])),
                          "top": float(top.mean()), "gain": float(gain.mean()), "gain_ci": float(half),
                          "auc": above / pairs if pairs else float("nan")})
@@ -187,11 +201,12 @@ def print_table(points: list[dict], source: str) -> list[dict]:
     print(f"{source}: {len(points[0]['end'])} FM chunks per branch point, {len(seeds)} seeds {seeds[0]}-"
           f"{seeds[-1]}; largest observation difference between the envs before they branch: "
           f"{max(p['spread'] for p in points):.2g}")
-    print("| J over n actions | branch step | points | mixed | FM (mean of the chunks) | some chunk "
-          "succeeds | top-J chunk | top-J - FM [95% CI] | AUC within mixed points |")
+    print("score n: J over n actions; q: Q_min(x, a_0) of the chunk's first action")
+    print("| score | branch step | points | mixed | FM (mean of the chunks) | some chunk succeeds | "
+          "top chunk | top - FM [95% CI] | AUC within mixed points |")
     print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
-        print(f"| {r['n']} | {r['t']} | {r['points']} | {r['mixed']} | {r['fm']:.3f} | {r['any']:.3f} | "
+        print(f"| {r['score']} | {r['t']} | {r['points']} | {r['mixed']} | {r['fm']:.3f} | {r['any']:.3f} | "
               f"{r['top']:.3f} | {r['gain']:+.3f} [{r['gain'] - r['gain_ci']:+.3f}, "
               f"{r['gain'] + r['gain_ci']:+.3f}] | {r['auc']:.2f} |")
     return rows
@@ -230,7 +245,7 @@ def branch_points(cfg: ChunkRankingConfig) -> tuple[list[dict], dict[str, Tensor
             for t in cfg.branch_steps:
                 set_seed(seed)
                 gen = torch.Generator().manual_seed(seed * 1000 + t)
-                policy = BranchingFM(flowmpc, t, cfg.score_lengths, gen)
+                policy = BranchingFM(flowmpc, t, cfg.score_lengths, gen, cfg.score_q)
                 data = compat.rollout(env=vec_env, policy=policy, env_preprocessor=env_pre,
                                       env_postprocessor=env_post, preprocessor=pre, postprocessor=post,
                                       seeds=[seed] * cfg.num_chunks)

@@ -32,8 +32,8 @@ POINTS = [
 def test_summary_counts_mixed_points_pools_pairs_and_takes_the_top_chunk():
     rows = {r["t"]: r for r in cr.summarize(POINTS)}
     # t = 0: both top-J chunks succeed, against FM means 2/3 and 1/3
-    assert {k: rows[0][k] for k in ("n", "points", "mixed", "any", "top", "auc")} == {
-        "n": 1, "points": 2, "mixed": 2, "any": 1.0, "top": 1.0, "auc": 3 / 4}
+    assert {k: rows[0][k] for k in ("score", "points", "mixed", "any", "top", "auc")} == {
+        "score": "1", "points": 2, "mixed": 2, "any": 1.0, "top": 1.0, "auc": 3 / 4}
     assert rows[0]["fm"] == pytest.approx(0.5, abs=1e-12)
     assert rows[0]["gain"] == pytest.approx(0.5, abs=1e-12)  # (1 - 2/3 + 1 - 1/3) / 2
     assert rows[0]["gain_ci"] == pytest.approx(1.96 * np.std([1 / 3, 2 / 3], ddof=1) / np.sqrt(2), abs=1e-12)
@@ -70,8 +70,10 @@ def test_envs_copy_env_0_until_the_branch_then_each_executes_its_own_scored_chun
 
     flowmpc.fm.sample_action_chunks = chunks
     flowmpc.world_model.reward = lambda z, a: 200.0 - 1000 * a[..., 0]  # toy reward logit: falls with a_0
-    flowmpc.world_model.q = lambda z, a: torch.zeros(2, *z.shape[:-1])
-    policy = cr.BranchingFM(flowmpc, branch_step=n, score_lengths=[1], generator=torch.Generator())
+    flowmpc.world_model.q = lambda z, a: torch.stack([a[..., 0], a[..., 0] + 1])  # toy Q: min = a[0]
+    flowmpc.world_model.pi = lambda z: torch.zeros(*z.shape[:-1], a_dim)  # so Q(z', pi(z')) = 0 in J
+    policy = cr.BranchingFM(flowmpc, branch_step=n, score_lengths=[1], generator=torch.Generator(),
+                            score_q=True)
     obs = {OBS_STATE: torch.zeros(K, D_S)}
     actions = torch.stack([policy.select_action(obs) for _ in range(3 * n)])  # (3n, K, A)
     assert calls == [(1, 1), (1, K), (K, 1)]  # env 0's chunk, the K proposals, then each env's own
@@ -80,6 +82,8 @@ def test_envs_copy_env_0_until_the_branch_then_each_executes_its_own_scored_chun
     assert torch.equal(actions[2 * n:, :, 0], (300.0 + 10 * torch.arange(K))[None].expand(n, K) / 1000)
     # rerank's J over one action: sigmoid(reward logit) + Q (zero) of each proposal
     torch.testing.assert_close(policy.scores[1], torch.sigmoid(-torch.arange(K).float()), atol=1e-6, rtol=0)
+    # Q_min(x, a_0) of each proposal's first action: its first entry
+    torch.testing.assert_close(policy.scores["q"], (200.0 + torch.arange(K)) / 1000, atol=1e-6, rtol=0)
     assert policy.spread == 0.0
     assert torch.equal(policy.sample["proposals"], ((200.0 + torch.arange(K)) / 1000)[:, None, None].expand(
         K, hf, a_dim))  # the K chunks the outcomes belong to, as proposed (K, Hf, A)
@@ -107,9 +111,10 @@ def test_branched_rollouts_on_real_maniskill(fm_checkpoint, tmp_path):
                     "--n_seeds=1", f"--num_chunks={K}", "--branch_steps=[4]", "--score_lengths=[1]",
                     f"--output_dir={out}"])
     points = json.loads((out / "chunk_ranking.json").read_text())["points"]
-    assert [(p["seed"], p["t"], p["spread"], len(p["end"]), len(p["scores"]["1"])) for p in points] == [
-        (3, 4, 0.0, K, K)]
-    assert [(r["t"], r["points"]) for r in rows] == [(4, 1), ("all", 1)]
+    assert [(p["seed"], p["t"], p["spread"], len(p["end"]), len(p["scores"]["1"]), len(p["scores"]["q"]))
+            for p in points] == [(3, 4, 0.0, K, K, K)]
+    assert [(r["score"], r["t"], r["points"]) for r in rows] == [("1", 4, 1), ("1", "all", 1), ("q", 4, 1),
+                                                                 ("q", "all", 1)]
     samples = load_file(out / cr.SAMPLES)  # the tensors a chunk scorer is trained on, one row per point
     assert {k: tuple(v.shape) for k, v in samples.items()} == {
         "x": (1, 42), "proposals": (1, K, cfg.fm_config["horizon"], 4), "end": (1, K), "seed": (1,),
