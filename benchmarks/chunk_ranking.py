@@ -28,7 +28,10 @@ would have AUC below 1; a ranker no better than chance has AUC 0.5 and ``top-J``
         --env.obs_mode=rgb --env.camera_width=128 --env.camera_height=128 --seed=200000 --n_seeds=20
 
 Runs over other seeds of the same checkpoint (e.g. one process each) are joined with
-``--parts=[outputs/chunk_ranking_a,outputs/chunk_ranking_b]``.
+``--parts=[outputs/chunk_ranking_a,outputs/chunk_ranking_b]``. Each run also saves its branch points' model
+states, chunks and outcomes (``branch_samples.safetensors``); ``--rescore=[<those folders>]`` scores the same
+chunks with the world model of another ``--policy_path`` offline, in seconds and without the simulator, so a
+new world model (or score) is measured on the same outcomes before any rollout.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import save_file
+from safetensors.torch import load_file, save_file
 from torch import Tensor
 from tqdm import tqdm
 
@@ -82,6 +85,9 @@ class ChunkRankingConfig:
     output_dir: Path | None = None
     # Output folders of earlier runs (other seeds of one checkpoint): print their joint table, run nothing.
     parts: list[Path] = field(default_factory=list)
+    # Output folders of earlier runs whose saved chunks the world model of --policy_path scores again,
+    # offline (no sim): a new world model measured on the same branch points and outcomes.
+    rescore: list[Path] = field(default_factory=list)
 
     @compat.reports_errors
     def __post_init__(self) -> None:
@@ -154,15 +160,22 @@ class BranchingFM(torch.nn.Module):
         first = {k: v[:1] for k, v in hist.items()}  # (1, n_obs, ...)
         proposals = self.fm.sample_action_chunks(first, k_envs, generator=self.generator)  # (1, K, Hf, A)
         x = self.flowmpc.model_states(first)[:, -1]  # (1, n_obs, Dx) -> (1, Dx): the planner's x = [s, z_viz]
-        for n in self.score_lengths:
-            _, value = rank_proposals(self.flowmpc.world_model, x, proposals, self.flowmpc.rerank_config(n))
-            self.scores[n] = value[0]  # (K,)
-        if self.score_q:
-            _, value = rank_proposals(self.flowmpc.world_model, x, proposals, self.flowmpc.rerank_config(),
-                                      score="q")
-            self.scores["q"] = value[0]  # (K,)
+        scores = score_chunks(self.flowmpc, x, proposals, self.score_lengths, self.score_q)
+        self.scores = {k: v[0] for k, v in scores.items()}  # (K,) each
         self.sample = {"x": x[0], "proposals": proposals[0]}  # (Dx,), (K, Hf, A) normalized
         return proposals[0]  # (1, K, Hf, A) -> (K, Hf, A)
+
+
+@torch.no_grad()
+def score_chunks(flowmpc, x: Tensor, proposals: Tensor, score_lengths: list[int], score_q: bool
+                 ) -> dict[int | str, Tensor]:
+    """Each ranking of the chunks: {n: J over n actions, "q": Q_min(x, a_0)}: x (P, Dx), proposals
+    (P, K, Hf, A) -> (P, K) each."""
+    wm = flowmpc.world_model
+    scores = {n: rank_proposals(wm, x, proposals, flowmpc.rerank_config(n))[1] for n in score_lengths}
+    if score_q:
+        scores["q"] = rank_proposals(wm, x, proposals, flowmpc.rerank_config(), score="q")[1]
+    return scores
 
 
 def summarize(points: list[dict]) -> list[dict]:
@@ -198,9 +211,10 @@ def print_table(points: list[dict], source: str) -> list[dict]:
     """Print the summary of ``points`` as a markdown table under a line naming ``source``; returns it."""
     rows = summarize(points)
     seeds = sorted({p["seed"] for p in points})
+    spreads = [p["spread"] for p in points if not np.isnan(p["spread"])]  # NaN: not recorded (rescored)
     print(f"{source}: {len(points[0]['end'])} FM chunks per branch point, {len(seeds)} seeds {seeds[0]}-"
           f"{seeds[-1]}; largest observation difference between the envs before they branch: "
-          f"{max(p['spread'] for p in points):.2g}")
+          f"{f'{max(spreads):.2g}' if spreads else 'not recorded'}")
     print("score n: J over n actions; q: Q_min(x, a_0) of the chunk's first action")
     print("| score | branch step | points | mixed | FM (mean of the chunks) | some chunk succeeds | "
           "top chunk | top - FM [95% CI] | AUC within mixed points |")
@@ -220,12 +234,41 @@ def load_parts(parts: list[Path]) -> list[dict]:
         if not path.is_file():
             raise SystemExit(f"{path} not found: pass output folders of chunk_ranking.py runs to --parts")
         for p in json.loads(path.read_text())["points"]:
-            key = (p["seed"], p["t"])
-            if key in owner:
-                raise SystemExit(f"seed {key[0]} branch step {key[1]} is in both {owner[key]} and {part}: "
-                                 "give runs of other seeds")
-            owner[key] = part
+            claim(owner, p, part)
             points.append(p)
+    return points
+
+
+def claim(owner: dict, point: dict, part: Path) -> None:
+    """Record that ``part`` holds ``point``; a branch point (seed, step) in another part is refused."""
+    key = (point["seed"], point["t"])
+    if key in owner:
+        raise SystemExit(f"seed {key[0]} branch step {key[1]} is in both {owner[key]} and {part}: give runs "
+                         "of other seeds")
+    owner[key] = part
+
+
+def rescore_points(cfg: ChunkRankingConfig) -> list[dict]:
+    """The branch points saved in ``cfg.rescore``, their chunks scored by the world model of
+    ``cfg.policy_path`` (the outcomes are the saved ones)."""
+    flowmpc = load_policy(Variant("FlowMPC", cfg.policy_path), cfg.env)[0]
+    points, owner = [], {}
+    for part in cfg.rescore:
+        path = Path(part) / SAMPLES
+        if not path.is_file():
+            raise SystemExit(f"{path} not found: pass output folders of chunk_ranking.py runs that saved "
+                             "their chunks to --rescore")
+        saved = load_file(path)  # x (P, Dx), proposals (P, K, Hf, A), end (P, K), seed (P,), t (P,)
+        if saved["x"].shape[1] != flowmpc.x_dim:
+            raise SystemExit(f"{path} holds model states of width {saved['x'].shape[1]}, the world model of "
+                             f"{cfg.policy_path} takes {flowmpc.x_dim}: rescore with a FlowMPC checkpoint of "
+                             "the same FM")
+        scores = score_chunks(flowmpc, saved["x"], saved["proposals"], cfg.score_lengths, cfg.score_q)
+        for i in range(len(saved["x"])):
+            points.append({"seed": int(saved["seed"][i]), "t": int(saved["t"][i]), "spread": float("nan"),
+                           "end": saved["end"][i].tolist(),
+                           "scores": {str(k): v[i].tolist() for k, v in scores.items()}})
+            claim(owner, points[-1], part)
     return points
 
 
@@ -266,6 +309,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     cfg = parse_cli(ChunkRankingConfig, argv)
     if cfg.parts:
         return print_table(load_parts(cfg.parts), ", ".join(str(p) for p in cfg.parts))
+    if cfg.rescore:
+        return print_table(rescore_points(cfg), f"{cfg.policy_path} on the chunks of "
+                           f"{', '.join(str(p) for p in cfg.rescore)}")
     if cfg.env.sim_backend == "gpu":
         raise SystemExit("chunk_ranking keeps K CPU envs identical until they branch: pass "
                          "--env.sim_backend=cpu")

@@ -11,6 +11,7 @@ from safetensors.torch import load_file
 
 from lerobot.utils.constants import OBS_STATE
 
+from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
 from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
 
@@ -97,7 +98,7 @@ def test_envs_copy_env_0_until_the_branch_then_each_executes_its_own_scored_chun
 @pytest.mark.slow
 def test_branched_rollouts_on_real_maniskill(fm_checkpoint, tmp_path):
     """The script end to end on the CPU sim (state obs, 8-step episodes, 3 chunks): identical envs up to the
-    branch, one outcome and one J per chunk, the JSON written."""
+    branch, one outcome and one J per chunk, the JSON and the chunks written, and scored again offline."""
     from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors
 
     cfg = FlowMPCConfig(fm_policy_path=str(fm_checkpoint(state_dim=42, with_camera=False)), device="cpu",
@@ -120,3 +121,13 @@ def test_branched_rollouts_on_real_maniskill(fm_checkpoint, tmp_path):
         "x": (1, 42), "proposals": (1, K, cfg.fm_config["horizon"], 4), "end": (1, K), "seed": (1,),
         "t": (1,)}
     assert samples["end"].tolist() == [points[0]["end"]] and samples["t"].tolist() == [4]
+    # scored again offline from the saved chunks by the same world model: the same rankings exactly
+    args = [f"--policy_path={ckpt}", "--env.obs_mode=state", "--score_lengths=[1]", f"--rescore=[{out}]"]
+    again = cr.rescore_points(parse_cli(cr.ChunkRankingConfig, args))
+    assert [(p["seed"], p["t"], p["end"], p["scores"]) for p in again] == [
+        (p["seed"], p["t"], p["end"], p["scores"]) for p in points]
+    assert json.dumps(cr.main(args)) == json.dumps(rows)
+    with pytest.raises(SystemExit, match="is in both"):
+        cr.main([f"--policy_path={ckpt}", "--env.obs_mode=state", f"--rescore=[{out},{out}]"])
+    with pytest.raises(SystemExit, match="branch_samples.safetensors not found"):
+        cr.main([f"--policy_path={ckpt}", "--env.obs_mode=state", f"--rescore=[{tmp_path}]"])
