@@ -16,9 +16,9 @@ scored against its J:
   ``top-J``: the outcome of the chunk J ranks first (what `rerank` executes), averaged over branch points,
   and its gain over ``FM`` with a 95% normal interval over the points.
 
-With ``--score_q`` (the default) the chunks are also ranked by Q_min(x, a_0) of their first action at the
-branch state, no model rollout (what ``--policy.rerank_score=q`` executes); the table's ``score`` column says
-which ranking a row is about.
+With ``--score_q`` (the default) the chunks are also ranked by the Q ensemble at their first action and the
+branch state (Q_min(x, a_0) in the paper's value form), no model rollout (what ``--policy.rerank_score=q``
+executes); the table's ``score`` column says which ranking a row is about.
 
 Its outcome after the branch is one FM rollout, so a chunk's outcome is a noisy label and a perfect ranker
 would have AUC below 1; a ranker no better than chance has AUC 0.5 and ``top-J`` equal to ``FM`` up to noise.
@@ -79,14 +79,14 @@ class ChunkRankingConfig:
     num_chunks: int = 16
     # Actions of each chunk J scores, one ranking each (1: rerank's default, J = r_hat(x, a_0) + Q_min).
     score_lengths: list[int] = field(default_factory=lambda: [1, 4])
-    # Also rank by Q_min(x, a_0) of each chunk's first action, no model rollout (rerank_score=q; score "q").
+    # Also rank by the Q ensemble at each chunk's first action, no model rollout (rerank_score=q; score "q").
     score_q: bool = True
     # Where chunk_ranking.json and branch_samples.safetensors go (a new or empty folder); None: printed only.
     output_dir: Path | None = None
     # Output folders of earlier runs (other seeds of one checkpoint): print their joint table, run nothing.
     parts: list[Path] = field(default_factory=list)
     # Output folders of earlier runs whose saved chunks the world model of --policy_path scores again,
-    # offline (no sim): a new world model measured on the same branch points and outcomes.
+    # offline (no sim; prints the table, writes nothing): a new world model on the same outcomes.
     rescore: list[Path] = field(default_factory=list)
 
     @compat.reports_errors
@@ -96,6 +96,9 @@ class ChunkRankingConfig:
         if self.n_seeds < 1 or self.num_chunks < 2:
             raise ValueError(f"n_seeds={self.n_seeds}, num_chunks={self.num_chunks}: need n_seeds >= 1 and "
                              "num_chunks >= 2; fix --n_seeds / --num_chunks")
+        if self.rescore and (self.parts or self.output_dir is not None):
+            raise ValueError("--rescore prints the table of the saved chunks and writes nothing: drop "
+                             "--parts / --output_dir")
         if any(t < 0 for t in self.branch_steps) or any(n < 1 for n in self.score_lengths):
             raise ValueError(f"branch_steps {self.branch_steps} must be >= 0 and score_lengths "
                              f"{self.score_lengths} >= 1; fix --branch_steps / --score_lengths")
@@ -106,12 +109,12 @@ class BranchingFM(torch.nn.Module):
 
     Takes and returns what a policy does in LeRobot's ``rollout`` (normalized observations of the K envs,
     normalized actions (K, A)). After the branch step, ``scores`` holds {n: J over n actions (K,)} (and
-    {"q": Q_min(x, a_0) (K,)} with ``score_q``),
+    {"q": the Q ensemble at a_0 (K,)} with ``score_q``),
     ``spread`` the largest difference between the K envs' observations at the branch (0: identical) and
     ``sample`` the model state x (Dx,) and the K normalized chunks (K, Hf, A) the outcomes belong to."""
 
     def __init__(self, flowmpc, branch_step: int, score_lengths: list[int], generator: torch.Generator,
-                 score_q: bool = False):
+                 score_q: bool = True):
         super().__init__()
         self.flowmpc, self.fm = flowmpc, flowmpc.fm
         self.n_exec = self.fm.config.n_action_steps
@@ -169,9 +172,11 @@ class BranchingFM(torch.nn.Module):
 @torch.no_grad()
 def score_chunks(flowmpc, x: Tensor, proposals: Tensor, score_lengths: list[int], score_q: bool
                  ) -> dict[int | str, Tensor]:
-    """Each ranking of the chunks: {n: J over n actions, "q": Q_min(x, a_0)}: x (P, Dx), proposals
-    (P, K, Hf, A) -> (P, K) each."""
+    """Each ranking of the chunks: {n: J over n actions, "q": the Q ensemble at (x, a_0), Q_min(x, a_0) in
+    the paper's value form}: x (P, Dx), proposals (P, K, Hf, A) (any device) -> (P, K) each."""
     wm = flowmpc.world_model
+    device = next(wm.parameters()).device
+    x, proposals = x.to(device), proposals.to(device)
     scores = {n: rank_proposals(wm, x, proposals, flowmpc.rerank_config(n))[1] for n in score_lengths}
     if score_q:
         scores["q"] = rank_proposals(wm, x, proposals, flowmpc.rerank_config(), score="q")[1]
@@ -180,12 +185,13 @@ def score_chunks(flowmpc, x: Tensor, proposals: Tensor, score_lengths: list[int]
 
 def summarize(points: list[dict]) -> list[dict]:
     """One row per (score, branch step) and one per score over all steps (score: "n" for J over n actions,
-    "q" for Q_min(x, a_0)): branch points, mixed ones,
-    the FM's mean outcome, the share of points where some chunk succeeds, the top-J chunk's outcome, its
-    gain over the FM with a 95% normal interval over the points, and the pooled within-point AUC."""
+    "q" for the Q ensemble at a_0; only scores every point has): branch points, mixed ones, the FM's mean
+    outcome, the share of points where some chunk succeeds, the top chunk's outcome, its gain over the FM
+    with a 95% normal interval over the points, and the pooled within-point AUC."""
     rows = []
     steps = sorted({p["t"] for p in points})
-    for n in sorted({k for p in points for k in p["scores"]}, key=lambda k: (not k.isdigit(), k.zfill(4))):
+    shared = set.intersection(*(set(p["scores"]) for p in points))  # parts may have scored other rankings
+    for n in sorted(shared, key=lambda k: (not k.isdigit(), k.zfill(4))):
         for t in [*steps, None]:
             sel = [p for p in points if t is None or p["t"] == t]
             mixed = [p for p in sel if 0 < sum(p["end"]) < len(p["end"])]
@@ -215,7 +221,8 @@ def print_table(points: list[dict], source: str) -> list[dict]:
     print(f"{source}: {len(points[0]['end'])} FM chunks per branch point, {len(seeds)} seeds {seeds[0]}-"
           f"{seeds[-1]}; largest observation difference between the envs before they branch: "
           f"{f'{max(spreads):.2g}' if spreads else 'not recorded'}")
-    print("score n: J over n actions; q: Q_min(x, a_0) of the chunk's first action")
+    print("score n: J over n actions; q: the Q ensemble at the chunk's first action, Q_min(x, a_0) in the "
+          "paper's value form")
     print("| score | branch step | points | mixed | FM (mean of the chunks) | some chunk succeeds | "
           "top chunk | top - FM [95% CI] | AUC within mixed points |")
     print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
@@ -248,10 +255,19 @@ def claim(owner: dict, point: dict, part: Path) -> None:
     owner[key] = part
 
 
+def load_flowmpc(cfg: ChunkRankingConfig) -> tuple:
+    """The FlowMPC policy of ``cfg.policy_path`` and its processors (``load_policy``); others refused."""
+    loaded = load_policy(Variant("FlowMPC", cfg.policy_path), cfg.env)
+    if loaded[0].name != "flowmpc":
+        raise SystemExit(f"{cfg.policy_path} is a {loaded[0].name} checkpoint: pass a FlowMPC one (its world "
+                         "model scores the chunks)")
+    return loaded
+
+
 def rescore_points(cfg: ChunkRankingConfig) -> list[dict]:
     """The branch points saved in ``cfg.rescore``, their chunks scored by the world model of
     ``cfg.policy_path`` (the outcomes are the saved ones)."""
-    flowmpc = load_policy(Variant("FlowMPC", cfg.policy_path), cfg.env)[0]
+    flowmpc = load_flowmpc(cfg)[0]
     points, owner = [], {}
     for part in cfg.rescore:
         path = Path(part) / SAMPLES
@@ -267,7 +283,7 @@ def rescore_points(cfg: ChunkRankingConfig) -> list[dict]:
         for i in range(len(saved["x"])):
             points.append({"seed": int(saved["seed"][i]), "t": int(saved["t"][i]), "spread": float("nan"),
                            "end": saved["end"][i].tolist(),
-                           "scores": {str(k): v[i].tolist() for k, v in scores.items()}})
+                           "scores": {str(k): v[i].tolist() for k, v in scores.items()}})  # (K,) each
             claim(owner, points[-1], part)
     return points
 
@@ -275,10 +291,7 @@ def rescore_points(cfg: ChunkRankingConfig) -> list[dict]:
 def branch_points(cfg: ChunkRankingConfig) -> tuple[list[dict], dict[str, Tensor]]:
     """Run the branched rollouts of every seed and branch step of ``cfg``: the points, and their tensors
     (x (P, Dx), proposals (P, K, Hf, A), end (P, K), seed (P,), t (P,)) for training or scoring offline."""
-    flowmpc, pre, post, env_pre, env_post = load_policy(Variant("FlowMPC", cfg.policy_path), cfg.env)
-    if flowmpc.name != "flowmpc":
-        raise SystemExit(f"{cfg.policy_path} is a {flowmpc.name} checkpoint: pass a FlowMPC one (its world "
-                         "model scores the chunks)")
+    flowmpc, pre, post, env_pre, env_post = load_flowmpc(cfg)
     envs = make_env(cfg.env, n_envs=cfg.num_chunks)
     vec_env = next(iter(next(iter(envs.values())).values()))
     points: list[dict] = []

@@ -81,7 +81,9 @@ CASES = [
      [(["--num_chunks=8"], "error: ChunkRankingConfig: pass --policy_path=<FlowMPC checkpoint> (or "
        "--parts=[<earlier outputs>])"),
       (["--policy_path=p", "--num_chunks=1"], "error: ChunkRankingConfig: n_seeds=20, num_chunks=1: need "
-       "n_seeds >= 1 and num_chunks >= 2; fix --n_seeds / --num_chunks")]),
+       "n_seeds >= 1 and num_chunks >= 2; fix --n_seeds / --num_chunks"),
+      (["--policy_path=p", "--rescore=[a]", "--output_dir=o"], "error: ChunkRankingConfig: --rescore prints "
+       "the table of the saved chunks and writes nothing: drop --parts / --output_dir")]),
     ("paired_runs.py", "PairedRunsConfig", ["--runs=[a,b]", "--label=[x,y]", "--baseline=x/FM"],
      {"runs": [Path("a"), Path("b")], "label": ["x", "y"], "baseline": "x/FM"},
      [(["--runs=[a,b]", "--label=[x]"], "error: PairedRunsConfig: got 2 --runs and 1 --label: give one name "

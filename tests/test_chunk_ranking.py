@@ -43,6 +43,15 @@ def test_summary_counts_mixed_points_pools_pairs_and_takes_the_top_chunk():
     assert rows["all"]["points"] == 3 and rows["all"]["auc"] == 3 / 4
 
 
+def test_summary_orders_the_scores_and_keeps_those_every_point_has():
+    point = {"seed": 1, "t": 0, "spread": 0.0, "end": [True, False]}
+    points = [{**point, "scores": {k: [1.0, 0.0] for k in ("q", "16", "4", "1")}},
+              {**point, "seed": 2, "scores": {k: [0.0, 1.0] for k in ("4", "1", "16")}}]  # older part: no q
+    rows = cr.summarize(points)
+    assert [(r["score"], r["t"]) for r in rows] == [(s, t) for s in ("1", "4", "16") for t in (0, "all")]
+    assert [r["auc"] for r in rows] == [0.5] * 6 and [r["top"] for r in rows] == [0.5] * 6
+
+
 def test_parts_are_joined_and_a_branch_point_in_two_parts_refused(tmp_path, capsys):
     for name, points in (("a", POINTS[:2]), ("b", POINTS[2:]), ("c", POINTS[:1])):
         (tmp_path / name).mkdir()

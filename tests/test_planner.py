@@ -218,11 +218,20 @@ def test_rank_proposals_by_q_scores_the_first_action_at_the_current_state():
     proposals = torch.zeros(2, 4, 3, 2)  # (B, K_pi, Hf, A)
     proposals[:, :, 0, 0] = torch.tensor([0.9, 0.3, -0.5, 0.6])  # chunk 1's first action is the goal
     proposals[:, 1, 0, 1] = 0.1
-    proposals[:, 2, 1:] = torch.tensor([0.3, 0.1])  # chunk 2 reaches the goal later: Q ignores that
-    chunk, value = rank_proposals(wm, torch.zeros(2, 2), proposals, PlannerConfig(horizon=0), score="q")
+    cfg = PlannerConfig(horizon=2)  # J would roll out 3 actions; Q scores the first alone
+    chunk, value = rank_proposals(wm, torch.zeros(2, 2), proposals, cfg, score="q")
     expected = -3 * (proposals[:, :, 0] - goal).pow(2).sum(-1)  # (B, K_pi): Q_min = the 3rd head
     torch.testing.assert_close(value, expected, atol=0, rtol=0)
     assert torch.equal(chunk, proposals[:, 1])
+    later = proposals.clone()
+    later[:, :, 1:] = torch.rand(2, 4, 2, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    assert torch.equal(rank_proposals(wm, torch.zeros(2, 2), later, cfg, score="q")[1], value)  # a_1.. unused
+    assert not torch.equal(rank_proposals(wm, torch.zeros(2, 2), later, cfg)[1],
+                           rank_proposals(wm, torch.zeros(2, 2), proposals, cfg)[1])  # J uses them
+    heads = torch.stack([-(i + 1) * (proposals[:, :, 0] - goal).pow(2).sum(-1) for i in range(3)])  # (3,B,K)
+    cautious = PlannerConfig(horizon=0, uncertainty_coef=0.5)
+    _, penalized = rank_proposals(wm, torch.zeros(2, 2), proposals, cautious, score="q")
+    torch.testing.assert_close(penalized, expected - 0.5 * heads.std(0), atol=1e-6, rtol=0)  # - lambda * std
     _, mean = rank_proposals(wm, torch.zeros(2, 2), proposals, PlannerConfig(horizon=1, value_form="tdmpc2"),
                              score="q")  # TD-MPC2's form: the mean of the heads
     torch.testing.assert_close(mean, expected * 2 / 3, atol=1e-6, rtol=0)

@@ -149,11 +149,11 @@ class FlowMPCConfig(PreTrainedConfig):
     # Rerank mode: actions of each FM chunk rolled out and scored by J (then Q); 0 = the FM's
     # n_action_steps, i.e. exactly the part of the chunk that will be executed.
     rerank_horizon: int = 1
-    # Rerank mode: the executed chunk is drawn uniformly from the rerank_top_k best by J (1: the best; a
-    # hedge against a noisy ranking, whose single best is often noise).
+    # Rerank mode: the executed chunk is drawn uniformly from the rerank_top_k best by rerank_score (1: the
+    # best; a hedge against a noisy ranking, whose single best is often noise).
     rerank_top_k: int = 1
-    # Rerank mode: what ranks the chunks: "j" (J over rerank_horizon actions) or "q" (Q_min(x_t, a_t) of
-    # the chunk's first action at the current state, no model rollout).
+    # Rerank mode: what ranks the chunks: "j" (J over rerank_horizon actions) or "q" (the Q ensemble at the
+    # current state and the chunk's first action, Q_min(x_t, a_t) with value_form=paper; no model rollout).
     rerank_score: str = "j"
     # Rerank mode: chunks per episode the world model chooses (0: all; n: the first n, then the FM's own
     # draw).

@@ -149,7 +149,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
         self._anchor: Tensor | None = None  # trust region: the FM chunk (B, Hf, A) the FM would execute
         self._anchor_step = 0  # actions of the anchor chunk already executed
         self._queue: deque = deque()  # rerank mode: actions (B, A) of the chosen chunk still to execute
-        self._chunks_ranked = 0  # rerank mode: chunks of this episode the world model chose
+        self._chunks_ranked = 0  # rerank mode: chunks the world model chose since reset() (all envs together)
         self._history: deque = deque(maxlen=self.fm_config.n_obs_steps)
         self.fm.reset()
 
@@ -260,8 +260,10 @@ class FlowMPCPolicy(PreTrainedPolicy):
 
         if self._prev_mean is not None and self._prev_mean.shape[0] != x.shape[0]:
             self._prev_mean = None  # the number of envs changed: no warm start
+        if self._queue and self._queue[0].shape[0] != x.shape[0]:
+            self._queue, self._chunks_ranked = deque(), 0  # rerank, the number of envs changed: a new start
         gen = self._get_generator()
-        if self.config.mode == "rerank" and self._queue and self._queue[0].shape[0] == x.shape[0]:
+        if self.config.mode == "rerank" and self._queue:
             return self._explore_noise(self._queue.popleft(), gen)
         proposals = None
         k_pi = self.config.effective_num_fm_samples
@@ -280,7 +282,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
                 proposals = self._with_anchor(proposals)
         if self.config.mode == "rerank":
             if fm_draw:
-                chunk = proposals[:, 0]  # (B, Hf, A)
+                chunk = proposals[:, 0].clamp(-1.0, 1.0)  # (B, Hf, A), bounded as ranked chunks are
             else:
                 chunk, _ = rank_proposals(self.world_model, x, proposals, self.rerank_config(),
                                           self.config.rerank_top_k, gen, self.config.rerank_score)

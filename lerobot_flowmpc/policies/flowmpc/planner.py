@@ -227,9 +227,10 @@ def rank_proposals(
     in the paper's value form); pick the best per env, or with ``top_k`` > 1 one of the ``top_k`` best,
     uniformly (drawn from ``generator``).
 
-    x (B, Dx), proposals (B, K_pi, H_p >= L, A) -> (chosen chunk (B, H_p, A), J (B, K_pi)). The caller
-    executes the chunk's first actions open-loop, as the FM policy itself does; choosing a chunk at random
-    would be exactly the FM policy (top_k = K_pi), so the world model only has to rank its own proposals.
+    x (B, Dx), proposals (B, K_pi, H_p >= L, A) -> (chosen chunk (B, H_p, A), every chunk's J or Q (B, K_pi)).
+    The caller executes the chunk's first actions open-loop, as the FM policy itself does; choosing a chunk at
+    random would be exactly the FM policy (top_k = K_pi), so the world model only has to rank its own
+    proposals.
     """
     check_planner_config(cfg)
     b, k = proposals.shape[:2]
@@ -243,12 +244,12 @@ def rank_proposals(
         value = ensemble_value(world_model.q(z, chunks[:, :, 0]), cfg)  # (num_q, B, K_pi) -> (B, K_pi)
     else:
         value = evaluate_trajectories(world_model, z, chunks[:, :, : plan_length(cfg)], cfg)  # (B, K_pi)
-    score = torch.nan_to_num(value, nan=-torch.inf)  # (B, K_pi)
+    ranked = torch.nan_to_num(value, nan=-torch.inf)  # (B, K_pi)
     rows = torch.arange(b, device=x.device)
     if top_k == 1:
-        chosen = score.argmax(1)  # (B,)
+        chosen = ranked.argmax(1)  # (B,)
     else:
-        best = score.topk(top_k, dim=1).indices  # (B, top_k)
+        best = ranked.topk(top_k, dim=1).indices  # (B, top_k)
         chosen = best[rows, torch.randint(top_k, (b,), generator=generator, device=x.device)]  # (B,)
     return chunks[rows, chosen], value  # (B, H_p, A)
 
