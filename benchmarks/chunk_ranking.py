@@ -18,7 +18,8 @@ scored against its J:
 
 With ``--score_q`` (the default) the chunks are also ranked by the Q ensemble at their first action and the
 branch state (Q_min(x, a_0) in the paper's value form), no model rollout (what ``--policy.rerank_score=q``
-executes); the table's ``score`` column says which ranking a row is about.
+executes), and, for a checkpoint written by ``fit_chunk_preference.py``, by its chunk preference
+(``--policy.rerank_score=preference``); the table's ``score`` column says which ranking a row is about.
 
 Its outcome after the branch is one FM rollout, so a chunk's outcome is a noisy label and a perfect ranker
 would have AUC below 1; a ranker no better than chance has AUC 0.5 and ``top-J`` equal to ``FM`` up to noise.
@@ -173,21 +174,25 @@ class BranchingFM(torch.nn.Module):
 def score_chunks(flowmpc, x: Tensor, proposals: Tensor, score_lengths: list[int], score_q: bool
                  ) -> dict[int | str, Tensor]:
     """Each ranking of the chunks: {n: J over n actions, "q": the Q ensemble at (x, a_0), Q_min(x, a_0) in
-    the paper's value form}: x (P, Dx), proposals (P, K, Hf, A) (any device) -> (P, K) each."""
+    the paper's value form, "preference": the checkpoint's chunk preference if it has one}: x (P, Dx),
+    proposals (P, K, Hf, A) (any device) -> (P, K) each."""
     wm = flowmpc.world_model
     device = next(wm.parameters()).device
     x, proposals = x.to(device), proposals.to(device)
     scores = {n: rank_proposals(wm, x, proposals, flowmpc.rerank_config(n))[1] for n in score_lengths}
     if score_q:
         scores["q"] = rank_proposals(wm, x, proposals, flowmpc.rerank_config(), score="q")[1]
+    if flowmpc.preference is not None:
+        scores["preference"] = rank_proposals(wm, x, proposals, flowmpc.rerank_config(), score="preference",
+                                              preference=flowmpc.preference)[1]
     return scores
 
 
 def summarize(points: list[dict]) -> list[dict]:
     """One row per (score, branch step) and one per score over all steps (score: "n" for J over n actions,
-    "q" for the Q ensemble at a_0; only scores every point has): branch points, mixed ones, the FM's mean
-    outcome, the share of points where some chunk succeeds, the top chunk's outcome, its gain over the FM
-    with a 95% normal interval over the points, and the pooled within-point AUC."""
+    "q" for the Q ensemble at a_0, "preference"; only scores every point has): branch points, mixed ones,
+    the FM's mean outcome, the share of points where some chunk succeeds, the top chunk's outcome, its gain
+    over the FM with a 95% normal interval over the points, and the pooled within-point AUC."""
     rows = []
     steps = sorted({p["t"] for p in points})
     shared = set.intersection(*(set(p["scores"]) for p in points))  # parts may have scored other rankings
@@ -222,7 +227,7 @@ def print_table(points: list[dict], source: str) -> list[dict]:
           f"{seeds[-1]}; largest observation difference between the envs before they branch: "
           f"{f'{max(spreads):.2g}' if spreads else 'not recorded'}")
     print("score n: J over n actions; q: the Q ensemble at the chunk's first action, Q_min(x, a_0) in the "
-          "paper's value form")
+          "paper's value form; preference: the checkpoint's fitted chunk preference (no world model)")
     print("| score | branch step | points | mixed | FM (mean of the chunks) | some chunk succeeds | "
           "top chunk | top - FM [95% CI] | AUC within mixed points |")
     print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")

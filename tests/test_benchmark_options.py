@@ -84,6 +84,14 @@ CASES = [
        "n_seeds >= 1 and num_chunks >= 2; fix --n_seeds / --num_chunks"),
       (["--policy_path=p", "--rescore=[a]", "--output_dir=o"], "error: ChunkRankingConfig: --rescore prints "
        "the table of the saved chunks and writes nothing: drop --parts / --output_dir")]),
+    ("fit_chunk_preference.py", "FitPreferenceConfig", ["--samples=[a,b]", "--steps=4"],
+     {"samples": [Path("a"), Path("b")], "steps": 4, "l2": 1e-3, "output_dir": None, "policy_path": ""},
+     [(["--steps=4"], "error: FitPreferenceConfig: pass --samples=[<chunk_ranking.py output folders>]"),
+      (["--samples=[a]", "--steps=0"], "error: FitPreferenceConfig: steps=0, l2=0.001: need steps >= 1 and "
+       "l2 >= 0; fix --steps / --l2"),
+      (["--samples=[a]", "--policy_path=nowhere", "--output_dir=o"], "error: FitPreferenceConfig: "
+       "policy_path='nowhere' is no local checkpoint folder (no config.json): pass the pretrained_model "
+       "folder of a FlowMPC run")]),
     ("paired_runs.py", "PairedRunsConfig", ["--runs=[a,b]", "--label=[x,y]", "--baseline=x/FM"],
      {"runs": [Path("a"), Path("b")], "label": ["x", "y"], "baseline": "x/FM"},
      [(["--runs=[a,b]", "--label=[x]"], "error: PairedRunsConfig: got 2 --runs and 1 --label: give one name "

@@ -226,7 +226,10 @@ def test_config_validation_delta_indices_and_presets(fm_dirs):
         ({"world_model": "pixels"}, "world_model='pixels'"),
         ({"rerank_top_k": 9}, r"rerank_top_k=9, num_fm_samples=8: need 1 <= rerank_top_k <= num_fm_samples"),
         ({"rerank_top_k": 0}, "rerank_top_k=0"),
-        ({"rerank_score": "v"}, r"rerank_score='v': must be one of \('j', 'q'\)"),
+        ({"rerank_score": "v"}, r"rerank_score='v': must be one of \('j', 'q', 'preference'\)"),
+        ({"rerank_score": "preference"}, r"rerank_score='preference', rerank_preference=None: needs the "
+         "weights: use a checkpoint written by benchmarks/fit_chunk_preference.py; fix "
+         "--policy.rerank_score / --policy.rerank_preference"),
         ({"rerank_chunks": -1}, "rerank_chunks=-1: must be >= 0"),
     ]:
         with pytest.raises(ValueError, match=msg):
@@ -369,6 +372,28 @@ def test_rerank_by_q_for_the_first_chunks_then_the_fms_own_draw(fm_dirs):
     policy.reset()  # a new episode: its first chunk is ranked again
     policy.select_action(obs(False))
     assert calls == [5, 1, 5]
+
+
+def test_rerank_by_a_fitted_preference_round_trips_and_checks_its_shape(fm_dirs, tmp_path):
+    hf = FlowMPCPolicy(small_cfg(fm_dirs[False])).fm_config.horizon
+    weights = torch.zeros(2, ACTION_DIM)
+    weights[1, 2] = 1.0  # the chunk whose 2nd action's 3rd coordinate lies highest above the others wins
+    cfg = small_cfg(fm_dirs[False], mode="rerank", num_fm_samples=5, rerank_score="preference",
+                    rerank_preference=weights.flatten().tolist())
+    policy = FlowMPCPolicy(cfg).eval()
+    chunks = torch.rand(2, 5, hf, ACTION_DIM, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    policy.fm.sample_action_chunks = lambda batch, num_samples, generator=None, z_viz=None: chunks
+    policy.world_model.q = policy.world_model.reward = None  # the preference reads no world model
+    best = chunks[:, :, 1, 2].argmax(1)  # (B,)
+    torch.testing.assert_close(policy.select_action(obs(False)), chunks[torch.arange(2), best, 0], atol=0,
+                               rtol=0)
+    FlowMPCPolicy(cfg).save_pretrained(tmp_path / "ckpt")
+    loaded = FlowMPCPolicy.from_pretrained(tmp_path / "ckpt")
+    assert torch.equal(loaded.preference, weights) and "preference" not in loaded.state_dict()
+    assert loaded.config.rerank_preference == weights.flatten().tolist()
+    for n_weights in (ACTION_DIM + 1, ACTION_DIM * (hf + 1)):  # not n x A; n past the FM horizon
+        with pytest.raises(ValueError, match=f"rerank_preference has {n_weights} weights: need n x 4"):
+            FlowMPCPolicy(small_cfg(fm_dirs[False], rerank_preference=[0.0] * n_weights))
 
 
 def test_trust_radius_zero_executes_the_fm_chunks_as_the_fm_does(fm_dirs):

@@ -152,9 +152,13 @@ class FlowMPCConfig(PreTrainedConfig):
     # Rerank mode: the executed chunk is drawn uniformly from the rerank_top_k best by rerank_score (1: the
     # best; a hedge against a noisy ranking, whose single best is often noise).
     rerank_top_k: int = 1
-    # Rerank mode: what ranks the chunks: "j" (J over rerank_horizon actions) or "q" (the Q ensemble at the
-    # current state and the chunk's first action, Q_min(x_t, a_t) with value_form=paper; no model rollout).
+    # Rerank mode: what ranks the chunks: "j" (J over rerank_horizon actions), "q" (the Q ensemble at the
+    # current state and the chunk's first action, Q_min(x_t, a_t) with value_form=paper; no model rollout)
+    # or "preference" (rerank_preference; no world model).
     rerank_score: str = "j"
+    # Weights of a chunk preference fitted on branched rollouts (first n actions x action dim, step-major;
+    # written by benchmarks/fit_chunk_preference.py; null = none).
+    rerank_preference: list[float] | None = None
     # Rerank mode: chunks per episode the world model chooses (0: all; n: the first n, then the FM's own
     # draw).
     rerank_chunks: int = 0
@@ -202,6 +206,11 @@ class FlowMPCConfig(PreTrainedConfig):
             ),
             (self.rerank_score in RERANK_SCORES, ("rerank_score",), f"must be one of {RERANK_SCORES}"),
             (self.rerank_chunks >= 0, ("rerank_chunks",), "must be >= 0 (0: every chunk)"),
+            (
+                self.rerank_score != "preference" or bool(self.rerank_preference),
+                ("rerank_score", "rerank_preference"),
+                "needs the weights: use a checkpoint written by benchmarks/fit_chunk_preference.py",
+            ),
             (
                 self.mode != "rerank" or self.num_fm_samples >= 1,
                 ("mode", "num_fm_samples"),

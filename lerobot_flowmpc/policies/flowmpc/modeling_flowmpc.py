@@ -117,6 +117,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
                 simnorm_dim=config.simnorm_dim,
                 **wm_kw,
             )
+        self.register_buffer("preference", self._preference_weights(), persistent=False)  # (n, A) or None
         self.image_keys = list(config.image_features)
         self.explore = False  # exploration noise on the executed action (online collection sets it)
         self._generator: torch.Generator | None = None
@@ -130,6 +131,18 @@ class FlowMPCPolicy(PreTrainedPolicy):
         policy = super().from_pretrained(pretrained_name_or_path, strict=strict, **kwargs)
         check_latent_cache(kwargs.get("dataset_meta"), policy.fm, policy.name)
         return policy
+
+    def _preference_weights(self) -> Tensor | None:
+        """``config.rerank_preference`` as (n, A) weights (n at most the FM horizon), or None."""
+        w = self.config.rerank_preference
+        if not w:
+            return None
+        n = len(w) // self.action_dim
+        if len(w) % self.action_dim or n > self.fm_config.horizon:
+            raise ValueError(f"rerank_preference has {len(w)} weights: need n x {self.action_dim} (the "
+                             f"action dim) with n <= {self.fm_config.horizon} (the FM horizon); fit them "
+                             "again with benchmarks/fit_chunk_preference.py for this FM")
+        return torch.tensor(w, dtype=torch.float32).view(n, self.action_dim)
 
     # ---- bookkeeping -------------------------------------------------------------------------
     def train(self, mode: bool = True):
@@ -285,7 +298,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
                 chunk = proposals[:, 0].clamp(-1.0, 1.0)  # (B, Hf, A), bounded as ranked chunks are
             else:
                 chunk, _ = rank_proposals(self.world_model, x, proposals, self.rerank_config(),
-                                          self.config.rerank_top_k, gen, self.config.rerank_score)
+                                          self.config.rerank_top_k, gen, self.config.rerank_score,
+                                          self.preference)
                 self._chunks_ranked += 1
             self._queue = deque(chunk[:, : self.fm_config.n_action_steps].transpose(0, 1))  # n_exec x (B, A)
             return self._explore_noise(self._queue.popleft(), gen)

@@ -38,7 +38,8 @@ Choices (documented here, as the paper leaves them open):
   std clamped to [min_std, max_std].
 - ``rank_proposals`` (the policy's ``mode="rerank"``) scores whole FM chunks and returns the best one (or one
   of the ``top_k`` best, uniformly: ``rerank_top_k``), for open-loop execution of its first actions like the
-  FM policy's own chunking; ``score="q"`` ranks them by Q(x_t, a_t) of their first action instead of J.
+  FM policy's own chunking; ``score="q"`` ranks them by Q(x_t, a_t) of their first action instead of J,
+  ``"preference"`` by a preference fitted on branched rollouts, no world model (``chunk_preference.py``).
 - Executed action: ``action_selection="sample_elite"`` (TD-MPC2 at evaluation) draws one elite with
   probability equal to its MPPI weight and executes its first action; ``"best"`` executes the first action of
   the highest-scoring sample; ``"mean"`` executes the first action of the MPPI mean. The returned mean is
@@ -55,8 +56,11 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
+from .chunk_preference import preference_scores
+
 Generators = torch.Generator | Sequence[torch.Generator]  # one for the batch, or one per env
-RERANK_SCORES = ("j", "q")  # rank_proposals: J over a model rollout, or Q(x, a_0) at the current state
+# rank_proposals: J over a model rollout, Q(x, a_0) at the current state, or a learned chunk preference
+RERANK_SCORES = ("j", "q", "preference")
 
 
 class PlannerWorldModel(Protocol):
@@ -221,13 +225,15 @@ def rank_proposals(
     top_k: int = 1,
     generator: torch.Generator | None = None,
     score: str = "j",
+    preference: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Score whole FM chunks with J over their first ``plan_length(cfg)`` actions (``score="j"``) or with the
+    """Score whole FM chunks with J over their first ``plan_length(cfg)`` actions (``score="j"``), with the
     Q ensemble at the current state and each chunk's first action, no model rollout (``"q"``: Q_min(x, a_0)
-    in the paper's value form); pick the best per env, or with ``top_k`` > 1 one of the ``top_k`` best,
-    uniformly (drawn from ``generator``).
+    in the paper's value form), or with the learned chunk preference of weights ``preference`` (n, A)
+    (``"preference"``, ``chunk_preference.preference_scores``); pick the best per env, or with ``top_k`` > 1
+    one of the ``top_k`` best, uniformly (drawn from ``generator``).
 
-    x (B, Dx), proposals (B, K_pi, H_p >= L, A) -> (chosen chunk (B, H_p, A), every chunk's J or Q (B, K_pi)).
+    x (B, Dx), proposals (B, K_pi, H_p >= L, A) -> (chosen chunk (B, H_p, A), every chunk's score (B, K_pi)).
     The caller executes the chunk's first actions open-loop, as the FM policy itself does; choosing a chunk at
     random would be exactly the FM policy (top_k = K_pi), so the world model only has to rank its own
     proposals.
@@ -238,12 +244,17 @@ def rank_proposals(
         raise ValueError(f"top_k={top_k} with {k} proposals: need 1 <= top_k <= {k}, and a generator if > 1")
     if score not in RERANK_SCORES:
         raise ValueError(f"score={score!r}: must be one of {RERANK_SCORES}")
-    z = world_model.encode(x).unsqueeze(1).expand(b, k, -1)  # (B, K_pi, Z)
+    if score == "preference" and preference is None:
+        raise ValueError("score='preference' needs its weights (benchmarks/fit_chunk_preference.py)")
     chunks = proposals.clamp(-1.0, 1.0)  # (B, K_pi, H_p, A)
-    if score == "q":
-        value = ensemble_value(world_model.q(z, chunks[:, :, 0]), cfg)  # (num_q, B, K_pi) -> (B, K_pi)
+    if score == "preference":
+        value = preference_scores(chunks, preference)  # (B, K_pi)
     else:
-        value = evaluate_trajectories(world_model, z, chunks[:, :, : plan_length(cfg)], cfg)  # (B, K_pi)
+        z = world_model.encode(x).unsqueeze(1).expand(b, k, -1)  # (B, K_pi, Z)
+        if score == "q":
+            value = ensemble_value(world_model.q(z, chunks[:, :, 0]), cfg)  # (num_q, B, K_pi) -> (B, K_pi)
+        else:
+            value = evaluate_trajectories(world_model, z, chunks[:, :, : plan_length(cfg)], cfg)  # (B, K_pi)
     ranked = torch.nan_to_num(value, nan=-torch.inf)  # (B, K_pi)
     rows = torch.arange(b, device=x.device)
     if top_k == 1:

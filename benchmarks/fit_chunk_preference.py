@@ -1,0 +1,132 @@
+"""Fit a chunk preference on the branch points ``chunk_ranking.py`` saved, and write it into a copy of a
+FlowMPC checkpoint (``lerobot_flowmpc/policies/flowmpc/chunk_preference.py``: a conditional logit over the
+FM's own chunks at one state, on each chunk's deviation from their mean over its first ``--steps`` actions;
+it reads neither the state nor the world model).
+
+With two or more ``--samples`` folders it first prints a leave-one-folder-out table (fitted on the other
+folders, scored on that one's points, in ``chunk_ranking.py``'s columns), the estimate of what the fit does
+on branch points it has not seen; then it fits on all of them and, with ``--output_dir``, writes the
+checkpoint (every file of ``--policy_path``, its config's ``rerank_preference`` set):
+
+    python benchmarks/fit_chunk_preference.py --policy_path=<run>/checkpoints/last/pretrained_model \\
+        --samples=[outputs/chunk_ranking_a,outputs/chunk_ranking_b] --steps=8 --output_dir=outputs/preference
+    python benchmarks/chunk_ranking.py --policy_path=outputs/preference --rescore=[<other branch points>]
+    flowmpc-eval ... --policy.path=outputs/preference --policy.mode=rerank --policy.rerank_score=preference
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file
+from torch import Tensor
+
+from lerobot_flowmpc import compat
+from lerobot_flowmpc.atomic import atomic_dir
+from lerobot_flowmpc.cli_config import parse_cli
+from lerobot_flowmpc.policies.flowmpc.chunk_preference import fit_preference, preference_scores
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # chunk_ranking.py's table and sample files
+from chunk_ranking import SAMPLES, claim, print_table  # noqa: E402
+
+
+@dataclass
+class FitPreferenceConfig:
+    # The FlowMPC checkpoint (a local pretrained_model folder) the preference is written into a copy of.
+    policy_path: str = ""
+    # Output folders of chunk_ranking.py runs (their branch_samples.safetensors), one fold each.
+    samples: list[Path] = field(default_factory=list)
+    # n, the first actions of each chunk the preference reads (at most the FM horizon).
+    steps: int = 8
+    # L2 penalty on the weights.
+    l2: float = 1e-3
+    # Where the checkpoint with the preference goes (a new or empty folder); None: the table only.
+    output_dir: Path | None = None
+
+    @compat.reports_errors
+    def __post_init__(self) -> None:
+        if not self.samples:
+            raise ValueError("pass --samples=[<chunk_ranking.py output folders>]")
+        if self.steps < 1 or self.l2 < 0:
+            raise ValueError(f"steps={self.steps}, l2={self.l2}: need steps >= 1 and l2 >= 0; fix --steps / "
+                             "--l2")
+        if self.output_dir is not None and not (Path(self.policy_path) / "config.json").is_file():
+            raise ValueError(f"policy_path={self.policy_path!r} is no local checkpoint folder (no "
+                             "config.json): pass the pretrained_model folder of a FlowMPC run")
+
+
+def load_samples(folders: list[Path]) -> list[dict[str, Tensor]]:
+    """Each folder's saved branch points (x, proposals (P, K, Hf, A), end (P, K), seed, t); a branch point in
+    two folders is refused."""
+    parts, owner = [], {}
+    for folder in folders:
+        path = Path(folder) / SAMPLES
+        if not path.is_file():
+            raise SystemExit(f"{path} not found: pass output folders of chunk_ranking.py runs to --samples")
+        part = load_file(path)
+        for seed, t in zip(part["seed"].tolist(), part["t"].tolist(), strict=True):
+            claim(owner, {"seed": seed, "t": t}, folder)
+        parts.append(part)
+    return parts
+
+
+def as_points(part: dict[str, Tensor], scores: Tensor) -> list[dict]:
+    """Branch points in ``chunk_ranking.py``'s form, ranked by ``scores`` (P, K)."""
+    return [{"seed": int(part["seed"][i]), "t": int(part["t"][i]), "spread": float("nan"),
+             "end": part["end"][i].tolist(), "scores": {"preference": scores[i].tolist()}}
+            for i in range(len(part["seed"]))]
+
+
+def held_out_points(parts: list[dict[str, Tensor]], steps: int, l2: float) -> list[dict]:
+    """Every folder's points scored by the preference fitted on the other folders."""
+    points = []
+    for i, part in enumerate(parts):
+        rest = [p for j, p in enumerate(parts) if j != i]
+        w = fit_preference(torch.cat([p["proposals"] for p in rest]), torch.cat([p["end"] for p in rest]),
+                           steps, l2)  # (n, A)
+        points += as_points(part, preference_scores(part["proposals"], w))
+    return points
+
+
+def flowmpc_config(policy_path: str) -> dict:
+    """The checkpoint's config.json; a checkpoint of another policy type is refused."""
+    config = json.loads((Path(policy_path) / "config.json").read_text())
+    if config.get("type") != "flowmpc":
+        raise SystemExit(f"{policy_path} is a {config.get('type')!r} checkpoint: pass a FlowMPC one")
+    return config
+
+
+def write_checkpoint(policy_path: str, config: dict, weights: Tensor, output_dir: Path) -> None:
+    """A copy of the checkpoint whose config holds the preference's weights (step-major)."""
+    with atomic_dir(output_dir) as tmp:
+        shutil.copytree(policy_path, tmp, dirs_exist_ok=True)
+        config["rerank_preference"] = weights.flatten().tolist()
+        (tmp / "config.json").write_text(json.dumps(config, indent=4))
+
+
+def main(argv: list[str] | None = None) -> Tensor:
+    cfg = parse_cli(FitPreferenceConfig, argv)
+    config = flowmpc_config(cfg.policy_path) if cfg.output_dir is not None else None
+    parts = load_samples(cfg.samples)
+    horizon = parts[0]["proposals"].shape[2]
+    if cfg.steps > horizon:
+        raise SystemExit(f"--steps={cfg.steps} is longer than the saved chunks ({horizon} actions): lower it")
+    if len(parts) > 1:
+        print_table(held_out_points(parts, cfg.steps, cfg.l2),
+                    f"preference over the first {cfg.steps} actions, each folder fitted on the others")
+    weights = fit_preference(torch.cat([p["proposals"] for p in parts]), torch.cat([p["end"] for p in parts]),
+                             cfg.steps, cfg.l2)  # (n, A)
+    print(f"weights (first {cfg.steps} actions x action dim), fitted on all {len(parts)} folders:\n{weights}")
+    if cfg.output_dir is not None:
+        write_checkpoint(cfg.policy_path, config, weights, cfg.output_dir)
+        print(f"wrote {cfg.output_dir}: evaluate with --policy.mode=rerank --policy.rerank_score=preference")
+    return weights
+
+
+if __name__ == "__main__":
+    main()

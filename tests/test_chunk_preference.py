@@ -1,0 +1,128 @@
+"""The chunk preference fitted on branched rollouts: its deviations and scores exactly, a fit that finds a
+planted preference, rank_proposals with it, and benchmarks/fit_chunk_preference.py end to end (held-out
+table, the checkpoint it writes, chunk_ranking.py --rescore ranking with it)."""
+
+import json
+
+import pytest
+import torch
+from conftest import load_benchmark
+from safetensors.torch import save_file
+
+from lerobot_flowmpc.policies.flowmpc.chunk_preference import (
+    EPS,
+    chunk_deviations,
+    fit_preference,
+    preference_scores,
+)
+from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
+from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
+from lerobot_flowmpc.policies.flowmpc.planner import PlannerConfig, rank_proposals
+
+A = 4
+
+
+def test_deviations_and_scores_are_the_formula_and_a_plain_loop():
+    chunks = torch.tensor([[[[-0.5, 1.0]], [[0.0, 1.0]], [[0.5, 3.5]]]])  # (B=1, K=3, H=1, A=2)
+    dev = chunk_deviations(chunks, 1)  # first coordinate: mean 0, std 0.5; second: clamped to 1, 1, 1 -> 0
+    expected = torch.tensor([-0.5, 0.0, 0.5]) / (0.5 + EPS)
+    torch.testing.assert_close(dev[0, :, 0, 0], expected, atol=1e-7, rtol=0)
+    assert torch.equal(dev[..., 1], torch.zeros(1, 3, 1))  # bounded to [-1, 1] first: all equal
+    g = torch.Generator().manual_seed(0)
+    chunks, w = torch.randn(2, 5, 6, A, generator=g), torch.randn(3, A, generator=g)
+    dev = chunk_deviations(chunks, 3)  # (B, K, 3, A)
+    loop = torch.tensor([[sum(float(w[t, a] * dev[b, k, t, a]) for t in range(3) for a in range(A))
+                          for k in range(5)] for b in range(2)])
+    torch.testing.assert_close(preference_scores(chunks, w), loop, atol=1e-5, rtol=0)
+
+
+def planted(points: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Branch points whose chunks succeed where their second action's first coordinate lies above the
+    others' (plus noise): chunks (P, 8, 6, A) in [-1, 1], end (P, 8)."""
+    g = torch.Generator().manual_seed(seed)
+    chunks = (torch.randn(points, 8, 6, A, generator=g) * 0.3).clamp(-1, 1)
+    lead = chunk_deviations(chunks, 2)[:, :, 1, 0]  # (P, K)
+    end = lead + 0.5 * torch.randn(points, 8, generator=g) > 0.3
+    return chunks, end
+
+
+def test_the_fit_finds_a_planted_preference_and_ignores_points_all_alike():
+    chunks, end = planted(200, seed=0)
+    w = fit_preference(chunks, end, n=3)  # (3, A)
+    assert w.shape == (3, A) and w.abs().argmax() == 1 * A + 0 and w[1, 0] > 5 * w.abs().flatten()[1:4].max()
+    test_chunks, test_end = planted(200, seed=1)
+    top = test_end[torch.arange(200), preference_scores(test_chunks, w).argmax(1)].float().mean()
+    assert top > 0.9 > test_end.float().mean() + 0.4  # on new points its best chunk nearly always succeeds
+    alike = torch.cat([chunks, torch.randn(2, 8, 6, A)]), torch.cat([end, torch.ones(1, 8, dtype=torch.bool),
+                                                                      torch.zeros(1, 8, dtype=torch.bool)])
+    assert torch.equal(fit_preference(*alike, n=3), w)  # all-success and all-failure points carry nothing
+    with pytest.raises(ValueError, match="no branch point has both a successful and a failed chunk"):
+        fit_preference(chunks[:1], torch.ones(1, 8, dtype=torch.bool), n=3)
+
+
+def test_rank_proposals_by_the_preference_reads_no_world_model():
+    chunks, _ = planted(3, seed=2)
+    w = torch.randn(2, A)
+    chosen, scores = rank_proposals(None, torch.zeros(3, 5), chunks, PlannerConfig(), score="preference",
+                                    preference=w)
+    assert torch.equal(scores, preference_scores(chunks, w))
+    assert torch.equal(chosen, chunks[torch.arange(3), scores.argmax(1)])
+    with pytest.raises(ValueError, match="score='preference' needs its weights"):
+        rank_proposals(None, torch.zeros(3, 5), chunks, PlannerConfig(), score="preference")
+
+
+def _save_samples(folder, chunks, end, first_seed, x_dim):
+    folder.mkdir()
+    p = len(end)
+    save_file({"x": torch.zeros(p, x_dim), "proposals": chunks.contiguous(), "end": end,
+               "seed": torch.arange(first_seed, first_seed + p), "t": torch.zeros(p, dtype=torch.int64)},
+              folder / "branch_samples.safetensors")
+
+
+def test_fit_script_prints_held_out_rows_and_writes_a_checkpoint_that_ranks(fm_checkpoint, tmp_path, capsys):
+    fit = load_benchmark("fit_chunk_preference.py")
+    cr = load_benchmark("chunk_ranking.py")
+    d_s = 7
+    cfg = FlowMPCConfig(fm_policy_path=str(fm_checkpoint(state_dim=d_s, with_camera=False)), device="cpu",
+                        hidden_dim=32, num_layers=1, num_q=2, push_to_hub=False)
+    from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors
+
+    ckpt = tmp_path / "flowmpc"
+    FlowMPCPolicy(cfg).save_pretrained(ckpt)
+    for processor in make_flowmpc_pre_post_processors(cfg):
+        processor.save_pretrained(ckpt)
+    hf = cfg.fm_config["horizon"]
+    folders = []
+    for i in range(3):
+        chunks, end = planted(60, seed=10 + i)  # (P, K, 6, A): cut to the FM's horizon as saved
+        chunks = chunks[:, :, :hf]  # (P, K, Hf, A)
+        folders.append(tmp_path / f"part{i}")
+        _save_samples(folders[-1], chunks, end, 1000 + 100 * i, d_s)
+    out = tmp_path / "with_preference"
+    args = [f"--policy_path={ckpt}", f"--samples=[{','.join(map(str, folders))}]", "--steps=2"]
+    weights = fit.main([*args, f"--output_dir={out}"])
+    printed = capsys.readouterr().out
+    row = next(line for line in printed.splitlines() if line.startswith("| preference | all |"))
+    assert row.startswith("| preference | all | 180 |")  # every folder's points, each fitted on the others
+    loaded = FlowMPCPolicy.from_pretrained(out)
+    assert torch.equal(loaded.preference, weights) and weights.shape == (2, A)
+    assert json.loads((out / "config.json").read_text())["rerank_preference"] == weights.flatten().tolist()
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in ckpt.iterdir())
+    # chunk_ranking.py --rescore ranks the saved chunks by it too: exactly the preference's own scores
+    points = cr.rescore_points(cr.parse_cli(cr.ChunkRankingConfig, [
+        f"--policy_path={out}", "--env.obs_mode=state", "--score_lengths=[1]", f"--rescore=[{folders[0]}]"]))
+    from safetensors.torch import load_file
+
+    saved = load_file(folders[0] / "branch_samples.safetensors")
+    assert [p["scores"]["preference"] for p in points] == preference_scores(saved["proposals"],
+                                                                           weights).tolist()
+    with pytest.raises(SystemExit, match="is in both"):
+        fit.main([f"--samples=[{folders[0]},{folders[0]}]"])
+    with pytest.raises(SystemExit, match=rf"--steps={hf + 1} is longer than the saved chunks \({hf} actions"):
+        fit.main([f"--samples=[{folders[0]}]", f"--steps={hf + 1}"])
+    with pytest.raises(SystemExit, match="branch_samples.safetensors not found"):
+        fit.main([f"--samples=[{tmp_path}]"])
+    with pytest.raises(SystemExit, match="is a 'flow_matching' checkpoint: pass a FlowMPC one"):
+        fit.main([f"--policy_path={cfg.fm_policy_path}", f"--samples=[{folders[0]}]",
+                  f"--output_dir={tmp_path / 'nothing'}"])
+    assert not (tmp_path / "nothing").exists()
