@@ -59,7 +59,8 @@ from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
 from lerobot_flowmpc.eval.metrics import auc, episodes_from_rollout
 from lerobot_flowmpc.eval.rollouts import Variant, load_policy
-from lerobot_flowmpc.policies.flowmpc.planner import rank_proposals
+from lerobot_flowmpc.paths import check_new_output_dir
+from lerobot_flowmpc.policies.flowmpc.rerank import rank_proposals
 
 SAMPLES = "branch_samples.safetensors"  # the points' x, chunks and outcomes, beside chunk_ranking.json
 
@@ -110,7 +111,7 @@ class BranchingFM(torch.nn.Module):
 
     Takes and returns what a policy does in LeRobot's ``rollout`` (normalized observations of the K envs,
     normalized actions (K, A)). After the branch step, ``scores`` holds {n: J over n actions (K,)} (and
-    {"q": the Q ensemble at a_0 (K,)} with ``score_q``),
+    {"q": the Q ensemble at a_0 (K,)} with ``score_q``, {"preference": (K,)} if the checkpoint has one),
     ``spread`` the largest difference between the K envs' observations at the branch (0: identical) and
     ``sample`` the model state x (Dx,) and the K normalized chunks (K, Hf, A) the outcomes belong to."""
 
@@ -275,22 +276,33 @@ def rescore_points(cfg: ChunkRankingConfig) -> list[dict]:
     flowmpc = load_flowmpc(cfg)[0]
     points, owner = [], {}
     for part in cfg.rescore:
-        path = Path(part) / SAMPLES
-        if not path.is_file():
-            raise SystemExit(f"{path} not found: pass output folders of chunk_ranking.py runs that saved "
-                             "their chunks to --rescore")
-        saved = load_file(path)  # x (P, Dx), proposals (P, K, Hf, A), end (P, K), seed (P,), t (P,)
+        saved = load_saved(part, "--rescore")
         if saved["x"].shape[1] != flowmpc.x_dim:
-            raise SystemExit(f"{path} holds model states of width {saved['x'].shape[1]}, the world model of "
+            raise SystemExit(f"{part} holds model states of width {saved['x'].shape[1]}, the world model of "
                              f"{cfg.policy_path} takes {flowmpc.x_dim}: rescore with a FlowMPC checkpoint of "
                              "the same FM")
         scores = score_chunks(flowmpc, saved["x"], saved["proposals"], cfg.score_lengths, cfg.score_q)
-        for i in range(len(saved["x"])):
-            points.append({"seed": int(saved["seed"][i]), "t": int(saved["t"][i]), "spread": float("nan"),
-                           "end": saved["end"][i].tolist(),
-                           "scores": {str(k): v[i].tolist() for k, v in scores.items()}})  # (K,) each
-            claim(owner, points[-1], part)
+        for point in saved_points(saved, scores):
+            claim(owner, point, part)
+            points.append(point)
     return points
+
+
+def load_saved(part: Path, flag: str) -> dict[str, Tensor]:
+    """The branch points an earlier run saved in ``part`` (x (P, Dx), proposals (P, K, Hf, A), end (P, K),
+    seed (P,), t (P,)); a folder without them is refused naming ``flag``."""
+    path = Path(part) / SAMPLES
+    if not path.is_file():
+        raise SystemExit(f"{path} not found: pass output folders of chunk_ranking.py runs that saved their "
+                         f"chunks to {flag}")
+    return load_file(path)
+
+
+def saved_points(saved: dict[str, Tensor], scores: dict) -> list[dict]:
+    """Saved branch points as this script's points, ranked by ``scores`` ({name: (P, K)})."""
+    return [{"seed": int(saved["seed"][i]), "t": int(saved["t"][i]), "spread": float("nan"),
+             "end": saved["end"][i].tolist(), "scores": {str(k): v[i].tolist() for k, v in scores.items()}}
+            for i in range(len(saved["seed"]))]  # (K,) each
 
 
 def branch_points(cfg: ChunkRankingConfig) -> tuple[list[dict], dict[str, Tensor]]:
@@ -333,6 +345,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if cfg.env.sim_backend == "gpu":
         raise SystemExit("chunk_ranking keeps K CPU envs identical until they branch: pass "
                          "--env.sim_backend=cpu")
+    if cfg.output_dir is not None:
+        check_new_output_dir(cfg.output_dir)  # before the rollouts, not after them
     points, tensors = branch_points(cfg)
     rows = print_table(points, cfg.policy_path)
     if cfg.output_dir is not None:

@@ -23,16 +23,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file
 from torch import Tensor
 
 from lerobot_flowmpc import compat
 from lerobot_flowmpc.atomic import atomic_dir
 from lerobot_flowmpc.cli_config import parse_cli
+from lerobot_flowmpc.paths import check_new_output_dir
 from lerobot_flowmpc.policies.flowmpc.chunk_preference import fit_preference, preference_scores
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # chunk_ranking.py's table and sample files
-from chunk_ranking import SAMPLES, claim, print_table  # noqa: E402
+from chunk_ranking import claim, load_saved, print_table, saved_points  # noqa: E402
 
 
 @dataclass
@@ -52,8 +52,8 @@ class FitPreferenceConfig:
     def __post_init__(self) -> None:
         if not self.samples:
             raise ValueError("pass --samples=[<chunk_ranking.py output folders>]")
-        if self.steps < 1 or self.l2 < 0:
-            raise ValueError(f"steps={self.steps}, l2={self.l2}: need steps >= 1 and l2 >= 0; fix --steps / "
+        if self.steps < 1 or self.l2 <= 0:
+            raise ValueError(f"steps={self.steps}, l2={self.l2}: need steps >= 1 and l2 > 0; fix --steps / "
                              "--l2")
         if self.output_dir is not None and not (Path(self.policy_path) / "config.json").is_file():
             raise ValueError(f"policy_path={self.policy_path!r} is no local checkpoint folder (no "
@@ -61,43 +61,46 @@ class FitPreferenceConfig:
 
 
 def load_samples(folders: list[Path]) -> list[dict[str, Tensor]]:
-    """Each folder's saved branch points (x, proposals (P, K, Hf, A), end (P, K), seed, t); a branch point in
-    two folders is refused."""
+    """Each folder's saved branch points (``chunk_ranking.load_saved``), their chunks all of one shape; a
+    branch point in two folders is refused."""
     parts, owner = [], {}
     for folder in folders:
-        path = Path(folder) / SAMPLES
-        if not path.is_file():
-            raise SystemExit(f"{path} not found: pass output folders of chunk_ranking.py runs to --samples")
-        part = load_file(path)
-        for seed, t in zip(part["seed"].tolist(), part["t"].tolist(), strict=True):
-            claim(owner, {"seed": seed, "t": t}, folder)
+        part = load_saved(folder, "--samples")
+        for point in saved_points(part, {}):
+            claim(owner, point, folder)
+        shape, first = tuple(part["proposals"].shape[2:]), tuple((parts or [part])[0]["proposals"].shape[2:])
+        if shape != first:
+            raise SystemExit(f"{folder} holds chunks of shape {shape} (actions x action dim), {folders[0]} "
+                             f"{first}: pass branch points of one FM")
         parts.append(part)
     return parts
 
 
-def as_points(part: dict[str, Tensor], scores: Tensor) -> list[dict]:
-    """Branch points in ``chunk_ranking.py``'s form, ranked by ``scores`` (P, K)."""
-    return [{"seed": int(part["seed"][i]), "t": int(part["t"][i]), "spread": float("nan"),
-             "end": part["end"][i].tolist(), "scores": {"preference": scores[i].tolist()}}
-            for i in range(len(part["seed"]))]
-
-
-def held_out_points(parts: list[dict[str, Tensor]], steps: int, l2: float) -> list[dict]:
+def held_out_points(parts: list[dict[str, Tensor]], folders: list[Path], steps: int, l2: float) -> list[dict]:
     """Every folder's points scored by the preference fitted on the other folders."""
     points = []
     for i, part in enumerate(parts):
         rest = [p for j, p in enumerate(parts) if j != i]
-        w = fit_preference(torch.cat([p["proposals"] for p in rest]), torch.cat([p["end"] for p in rest]),
-                           steps, l2)  # (n, A)
-        points += as_points(part, preference_scores(part["proposals"], w))
+        try:
+            w = fit_preference(torch.cat([p["proposals"] for p in rest]),
+                               torch.cat([p["end"] for p in rest]), steps, l2)  # (n, A)
+        except ValueError as e:
+            raise SystemExit(f"fitted without {folders[i]}: {e}") from None
+        points += saved_points(part, {"preference": preference_scores(part["proposals"], w)})
     return points
 
 
-def flowmpc_config(policy_path: str) -> dict:
-    """The checkpoint's config.json; a checkpoint of another policy type is refused."""
+def flowmpc_config(policy_path: str, chunk_shape: tuple[int, ...]) -> dict:
+    """The checkpoint's config.json, after checking that it is a FlowMPC one whose FM makes chunks of
+    ``chunk_shape`` (horizon, action dim), those of the branch points."""
     config = json.loads((Path(policy_path) / "config.json").read_text())
     if config.get("type") != "flowmpc":
         raise SystemExit(f"{policy_path} is a {config.get('type')!r} checkpoint: pass a FlowMPC one")
+    fm = config["fm_config"]
+    shape = (fm["horizon"], fm["output_features"]["action"]["shape"][0])
+    if shape != tuple(chunk_shape):
+        raise SystemExit(f"{policy_path}'s FM makes chunks of shape {shape} (actions x action dim), the "
+                         f"branch points hold {tuple(chunk_shape)}: pass the checkpoint whose FM made them")
     return config
 
 
@@ -111,16 +114,22 @@ def write_checkpoint(policy_path: str, config: dict, weights: Tensor, output_dir
 
 def main(argv: list[str] | None = None) -> Tensor:
     cfg = parse_cli(FitPreferenceConfig, argv)
-    config = flowmpc_config(cfg.policy_path) if cfg.output_dir is not None else None
+    if cfg.output_dir is not None:
+        check_new_output_dir(cfg.output_dir)
     parts = load_samples(cfg.samples)
-    horizon = parts[0]["proposals"].shape[2]
-    if cfg.steps > horizon:
-        raise SystemExit(f"--steps={cfg.steps} is longer than the saved chunks ({horizon} actions): lower it")
+    chunk_shape = parts[0]["proposals"].shape[2:]  # (Hf, A)
+    if cfg.steps > chunk_shape[0]:
+        raise SystemExit(f"--steps={cfg.steps} is longer than the saved chunks ({chunk_shape[0]} actions): "
+                         "lower it")
+    config = flowmpc_config(cfg.policy_path, chunk_shape) if cfg.output_dir is not None else None
     if len(parts) > 1:
-        print_table(held_out_points(parts, cfg.steps, cfg.l2),
+        print_table(held_out_points(parts, cfg.samples, cfg.steps, cfg.l2),
                     f"preference over the first {cfg.steps} actions, each folder fitted on the others")
-    weights = fit_preference(torch.cat([p["proposals"] for p in parts]), torch.cat([p["end"] for p in parts]),
-                             cfg.steps, cfg.l2)  # (n, A)
+    try:
+        weights = fit_preference(torch.cat([p["proposals"] for p in parts]),
+                                 torch.cat([p["end"] for p in parts]), cfg.steps, cfg.l2)  # (n, A)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     print(f"weights (first {cfg.steps} actions x action dim), fitted on all {len(parts)} folders:\n{weights}")
     if cfg.output_dir is not None:
         write_checkpoint(cfg.policy_path, config, weights, cfg.output_dir)

@@ -88,7 +88,7 @@ CASES = [
      {"samples": [Path("a"), Path("b")], "steps": 4, "l2": 1e-3, "output_dir": None, "policy_path": ""},
      [(["--steps=4"], "error: FitPreferenceConfig: pass --samples=[<chunk_ranking.py output folders>]"),
       (["--samples=[a]", "--steps=0"], "error: FitPreferenceConfig: steps=0, l2=0.001: need steps >= 1 and "
-       "l2 >= 0; fix --steps / --l2"),
+       "l2 > 0; fix --steps / --l2"),
       (["--samples=[a]", "--policy_path=nowhere", "--output_dir=o"], "error: FitPreferenceConfig: "
        "policy_path='nowhere' is no local checkpoint folder (no config.json): pass the pretrained_model "
        "folder of a FlowMPC run")]),

@@ -17,7 +17,8 @@ from lerobot_flowmpc.policies.flowmpc.chunk_preference import (
 )
 from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
 from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
-from lerobot_flowmpc.policies.flowmpc.planner import PlannerConfig, rank_proposals
+from lerobot_flowmpc.policies.flowmpc.planner import PlannerConfig
+from lerobot_flowmpc.policies.flowmpc.rerank import rank_proposals
 
 A = 4
 
@@ -34,6 +35,11 @@ def test_deviations_and_scores_are_the_formula_and_a_plain_loop():
     loop = torch.tensor([[sum(float(w[t, a] * dev[b, k, t, a]) for t in range(3) for a in range(A))
                           for k in range(5)] for b in range(2)])
     torch.testing.assert_close(preference_scores(chunks, w), loop, atol=1e-5, rtol=0)
+    assert torch.equal(chunk_deviations(chunks[:, :1], 3), torch.zeros(2, 1, 3, A))  # one chunk: no deviation
+    with pytest.raises(ValueError, match="the preference reads 7 actions of chunks of 6"):
+        chunk_deviations(chunks, 7)
+    with pytest.raises(ValueError, match="preference weights for 3-D actions, chunks of 4-D ones"):
+        preference_scores(chunks, w[:, :3])
 
 
 def planted(points: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -58,6 +64,8 @@ def test_the_fit_finds_a_planted_preference_and_ignores_points_all_alike():
     assert torch.equal(fit_preference(*alike, n=3), w)  # all-success and all-failure points carry nothing
     with pytest.raises(ValueError, match="no branch point has both a successful and a failed chunk"):
         fit_preference(chunks[:1], torch.ones(1, 8, dtype=torch.bool), n=3)
+    with pytest.raises(ValueError, match="l2=0: must be > 0"):
+        fit_preference(chunks, end, n=3, l2=0)
 
 
 def test_rank_proposals_by_the_preference_reads_no_world_model():
@@ -67,7 +75,7 @@ def test_rank_proposals_by_the_preference_reads_no_world_model():
                                     preference=w)
     assert torch.equal(scores, preference_scores(chunks, w))
     assert torch.equal(chosen, chunks[torch.arange(3), scores.argmax(1)])
-    with pytest.raises(ValueError, match="score='preference' needs its weights"):
+    with pytest.raises(ValueError, match="score='preference' needs preference= weights"):
         rank_proposals(None, torch.zeros(3, 5), chunks, PlannerConfig(), score="preference")
 
 
@@ -123,6 +131,16 @@ def test_fit_script_prints_held_out_rows_and_writes_a_checkpoint_that_ranks(fm_c
     with pytest.raises(SystemExit, match="branch_samples.safetensors not found"):
         fit.main([f"--samples=[{tmp_path}]"])
     with pytest.raises(SystemExit, match="is a 'flow_matching' checkpoint: pass a FlowMPC one"):
-        fit.main([f"--policy_path={cfg.fm_policy_path}", f"--samples=[{folders[0]}]",
+        fit.main([f"--policy_path={cfg.fm_policy_path}", f"--samples=[{folders[0]}]", "--steps=2",
                   f"--output_dir={tmp_path / 'nothing'}"])
-    assert not (tmp_path / "nothing").exists()
+    with pytest.raises(SystemExit, match=r"FM makes chunks of shape \(4, 4\) \(actions x action dim\), the "
+                       r"branch points hold \(3, 4\)"):
+        short = tmp_path / "short"
+        _save_samples(short, chunks[:, :, :3], end, 5000, d_s)
+        fit.main([f"--policy_path={ckpt}", f"--samples=[{short}]", "--steps=2",
+                  f"--output_dir={tmp_path / 'o'}"])
+    with pytest.raises(SystemExit, match=r"short holds chunks of shape \(3, 4\) .*part0 \(4, 4\): pass"):
+        fit.main([f"--samples=[{folders[0]},{short}]"])
+    with pytest.raises(SystemExit, match=f"--output_dir={out} exists and is not empty"):  # before any work
+        fit.main([*args, f"--output_dir={out}"])
+    assert FlowMPCPolicy.from_pretrained(out).preference.equal(weights)  # what was there is kept

@@ -1,14 +1,10 @@
-"""MPPI planner: toy optimum, proposals, warm start, batched == per-env."""
+"""MPPI planner: toy optimum, proposals, warm start, batched == per-env; rerank's chunk ranking."""
 
 import pytest
 import torch
 
-from lerobot_flowmpc.policies.flowmpc.planner import (
-    PlannerConfig,
-    evaluate_trajectories,
-    plan,
-    rank_proposals,
-)
+from lerobot_flowmpc.policies.flowmpc.planner import PlannerConfig, evaluate_trajectories, plan
+from lerobot_flowmpc.policies.flowmpc.rerank import rank_proposals
 from lerobot_flowmpc.policies.flowmpc.world_model import StateWorldModel
 
 

@@ -8,8 +8,10 @@ departs from the proposals' mean, per step and action coordinate, in units of th
     d_k = (c_k[:n] - mean_j c_j[:n]) / (std_j c_j[:n] + eps),    score_k = <w, d_k>,    w: (n, A)
 
 It reads neither the state nor the world model: it learns in which directions the FM's own samples that
-succeed tend to lie, relative to the rest, wherever the FM is. ``rank_proposals(..., score="preference")``
-(rerank mode, ``--policy.rerank_score=preference``) executes the chunk it scores best.
+succeed tend to lie, relative to the rest, wherever the FM is. Subtracting the mean changes no ranking (the
+softmax and the argmax are shift-invariant), it only centres the scores; the std makes them scale-free.
+``rank_proposals(..., score="preference")`` (rerank mode, ``--policy.rerank_score=preference``) executes the
+chunk it scores best.
 """
 
 from __future__ import annotations
@@ -24,12 +26,19 @@ def chunk_deviations(chunks: Tensor, n: int) -> Tensor:
     """Each chunk's first ``n`` actions, bounded to [-1, 1] as they are executed, as deviations from the
     chunks' mean, divided by their std (over the K chunks of one state): chunks (B, K, H >= n, A) ->
     (B, K, n, A)."""
+    if not 1 <= n <= chunks.shape[2]:
+        raise ValueError(f"the preference reads {n} actions of chunks of {chunks.shape[2]}: fit it with "
+                         f"--steps <= {chunks.shape[2]}")
     head = chunks[:, :, :n].clamp(-1.0, 1.0)  # (B, K, n, A)
-    return (head - head.mean(1, keepdim=True)) / (head.std(1, keepdim=True) + EPS)
+    std = head.std(1, keepdim=True, correction=int(head.shape[1] > 1))  # (B, 1, n, A); one chunk: 0
+    return (head - head.mean(1, keepdim=True)) / (std + EPS)
 
 
 def preference_scores(chunks: Tensor, weights: Tensor) -> Tensor:
     """The preference's score of every chunk: chunks (B, K, H, A), weights (n, A) -> (B, K)."""
+    if weights.shape[-1] != chunks.shape[-1]:
+        raise ValueError(f"preference weights for {weights.shape[-1]}-D actions, chunks of "
+                         f"{chunks.shape[-1]}-D ones: fit it again for this FM")
     dev = chunk_deviations(chunks, weights.shape[0])  # (B, K, n, A)
     return (dev * weights.to(dev)).sum((-1, -2))  # (B, K)
 
@@ -38,7 +47,9 @@ def fit_preference(chunks: Tensor, end: Tensor, n: int, l2: float = 1e-3, max_it
     """Fit the weights (n, A) by maximum likelihood of the conditional logit with an L2 penalty ``l2``:
     for each branch point, the softmax of the K scores against its successes spread evenly (points whose
     chunks all succeed or all fail carry no information and are left out). chunks (P, K, H, A), end (P, K)
-    bool. Deterministic (L-BFGS from zero; the loss is convex)."""
+    bool. Deterministic (L-BFGS from zero; with l2 > 0 the loss is strictly convex)."""
+    if l2 <= 0:
+        raise ValueError(f"l2={l2}: must be > 0 (without it separable points have no finite optimum)")
     y = end.to(torch.float64)  # (P, K)
     mixed = (y.sum(1) > 0) & (y.sum(1) < y.shape[1])  # (P,)
     if not mixed.any():
@@ -46,7 +57,7 @@ def fit_preference(chunks: Tensor, end: Tensor, n: int, l2: float = 1e-3, max_it
                          "preference on; branch more seeds (benchmarks/chunk_ranking.py)")
     dev = chunk_deviations(chunks[mixed].to(torch.float64), n).flatten(2)  # (P', K, n*A)
     target = y[mixed] / y[mixed].sum(1, keepdim=True)  # (P', K): the successes, evenly
-    w = torch.zeros(dev.shape[-1], dtype=torch.float64, requires_grad=True)
+    w = torch.zeros(dev.shape[-1], dtype=torch.float64, device=dev.device, requires_grad=True)
     opt = torch.optim.LBFGS([w], max_iter=max_iter, line_search_fn="strong_wolfe")
 
     def closure() -> Tensor:

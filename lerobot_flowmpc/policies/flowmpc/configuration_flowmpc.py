@@ -19,7 +19,8 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot_flowmpc import compat
 from lerobot_flowmpc.paths import missing_path_message
 
-from .planner import RERANK_SCORES, PlannerConfig, plan_length, planner_rules
+from .planner import PlannerConfig, plan_length, planner_rules
+from .rerank import RERANK_SCORES
 
 WORLD_MODELS = ("state", "latent")
 MODES = ("flowmpc", "mppi", "fm_only", "rerank")

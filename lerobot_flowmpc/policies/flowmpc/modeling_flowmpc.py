@@ -24,7 +24,8 @@ from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD
 from .. import checks
 from .configuration_flowmpc import FlowMPCConfig, fm_config_from_dict
 from .latent_cache import FM_LATENT, check_latent_cache
-from .planner import PlannerConfig, plan, plan_length, rank_proposals
+from .planner import PlannerConfig, plan, plan_length
+from .rerank import rank_proposals
 from .world_model import LatentWorldModel, StateWorldModel, WorldModelLossWeights
 
 COLLECT_HINT = (
@@ -94,6 +95,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
         self.x_dim = self.state_dim + self.viz_dim
         action_ft = config.action_feature or fm_cfg.action_feature
         self.action_dim = action_ft.shape[0]
+        self.register_buffer("preference", self._preference_weights(), persistent=False)  # (n, A) or None
         wm_kw = dict(
             num_q=config.num_q,
             gamma=config.gamma,
@@ -117,7 +119,6 @@ class FlowMPCPolicy(PreTrainedPolicy):
                 simnorm_dim=config.simnorm_dim,
                 **wm_kw,
             )
-        self.register_buffer("preference", self._preference_weights(), persistent=False)  # (n, A) or None
         self.image_keys = list(config.image_features)
         self.explore = False  # exploration noise on the executed action (online collection sets it)
         self._generator: torch.Generator | None = None
