@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import shutil
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -55,9 +56,6 @@ class FitPreferenceConfig:
         if self.steps < 1 or self.l2 <= 0:
             raise ValueError(f"steps={self.steps}, l2={self.l2}: need steps >= 1 and l2 > 0; fix --steps / "
                              "--l2")
-        if self.output_dir is not None and not (Path(self.policy_path) / "config.json").is_file():
-            raise ValueError(f"policy_path={self.policy_path!r} is no local checkpoint folder (no "
-                             "config.json): pass the pretrained_model folder of a FlowMPC run")
 
 
 def load_samples(folders: list[Path]) -> list[dict[str, Tensor]]:
@@ -76,24 +74,34 @@ def load_samples(folders: list[Path]) -> list[dict[str, Tensor]]:
     return parts
 
 
-def held_out_points(parts: list[dict[str, Tensor]], folders: list[Path], steps: int, l2: float) -> list[dict]:
-    """Every folder's points scored by the preference fitted on the other folders."""
+def joined(parts: list[dict[str, Tensor]]) -> dict[str, Tensor]:
+    """The branch points of several folders as one set (their tensors concatenated)."""
+    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
+
+def held_out_points(parts: list[dict[str, Tensor]], folders: list[Path],
+                    fit_and_score: Callable[[dict[str, Tensor], dict[str, Tensor]], dict[str, Tensor]]
+                    ) -> list[dict]:
+    """Every folder's points ranked by ``fit_and_score(the other folders joined, this folder)`` ({score name:
+    (P, K)}), fitted without them."""
     points = []
     for i, part in enumerate(parts):
-        rest = [p for j, p in enumerate(parts) if j != i]
         try:
-            w = fit_preference(torch.cat([p["proposals"] for p in rest]),
-                               torch.cat([p["end"] for p in rest]), steps, l2)  # (n, A)
+            scores = fit_and_score(joined([p for j, p in enumerate(parts) if j != i]), part)
         except ValueError as e:
             raise SystemExit(f"fitted without {folders[i]}: {e}") from None
-        points += saved_points(part, {"preference": preference_scores(part["proposals"], w)})
+        points += saved_points(part, scores)
     return points
 
 
 def flowmpc_config(policy_path: str, chunk_shape: tuple[int, ...]) -> dict:
     """The checkpoint's config.json, after checking that it is a FlowMPC one whose FM makes chunks of
     ``chunk_shape`` (horizon, action dim), those of the branch points."""
-    config = json.loads((Path(policy_path) / "config.json").read_text())
+    path = Path(policy_path) / "config.json"
+    if not path.is_file():
+        raise SystemExit(f"--policy_path={policy_path} is no local checkpoint folder (no config.json): pass "
+                         "the pretrained_model folder of a FlowMPC run")
+    config = json.loads(path.read_text())
     if config.get("type") != "flowmpc":
         raise SystemExit(f"{policy_path} is a {config.get('type')!r} checkpoint: pass a FlowMPC one")
     fm = config["fm_config"]
@@ -122,12 +130,16 @@ def main(argv: list[str] | None = None) -> Tensor:
         raise SystemExit(f"--steps={cfg.steps} is longer than the saved chunks ({chunk_shape[0]} actions): "
                          "lower it")
     config = flowmpc_config(cfg.policy_path, chunk_shape) if cfg.output_dir is not None else None
+    def fit_and_score(train: dict[str, Tensor], test: dict[str, Tensor]) -> dict[str, Tensor]:
+        w = fit_preference(train["proposals"], train["end"], cfg.steps, cfg.l2)  # (n, A)
+        return {"preference": preference_scores(test["proposals"], w)}  # (P, K)
+
     if len(parts) > 1:
-        print_table(held_out_points(parts, cfg.samples, cfg.steps, cfg.l2),
+        print_table(held_out_points(parts, cfg.samples, fit_and_score),
                     f"preference over the first {cfg.steps} actions, each folder fitted on the others")
     try:
-        weights = fit_preference(torch.cat([p["proposals"] for p in parts]),
-                                 torch.cat([p["end"] for p in parts]), cfg.steps, cfg.l2)  # (n, A)
+        all_points = joined(parts)
+        weights = fit_preference(all_points["proposals"], all_points["end"], cfg.steps, cfg.l2)  # (n, A)
     except ValueError as e:
         raise SystemExit(str(e)) from None
     print(f"weights (first {cfg.steps} actions x action dim), fitted on all {len(parts)} folders:\n{weights}")

@@ -88,10 +88,12 @@ CASES = [
      {"samples": [Path("a"), Path("b")], "steps": 4, "l2": 1e-3, "output_dir": None, "policy_path": ""},
      [(["--steps=4"], "error: FitPreferenceConfig: pass --samples=[<chunk_ranking.py output folders>]"),
       (["--samples=[a]", "--steps=0"], "error: FitPreferenceConfig: steps=0, l2=0.001: need steps >= 1 and "
-       "l2 > 0; fix --steps / --l2"),
-      (["--samples=[a]", "--policy_path=nowhere", "--output_dir=o"], "error: FitPreferenceConfig: "
-       "policy_path='nowhere' is no local checkpoint folder (no config.json): pass the pretrained_model "
-       "folder of a FlowMPC run")]),
+       "l2 > 0; fix --steps / --l2")]),
+    ("finetune_q_on_branches.py", "FinetuneQConfig", ["--policy_path=p", "--samples=[a]", "--steps=5"],
+     {"samples": [Path("a")], "steps": 5, "lr": 3e-4, "anchor": 1.0, "output_dir": None},
+     [(["--policy_path=p"], "error: FinetuneQConfig: pass --samples=[<chunk_ranking.py output folders>]"),
+      (["--policy_path=p", "--samples=[a]", "--lr=0"], "error: FinetuneQConfig: steps=300, lr=0.0, "
+       "anchor=1.0: need steps >= 1, lr > 0 and anchor >= 0; fix --steps / --lr / --anchor")]),
     ("paired_runs.py", "PairedRunsConfig", ["--runs=[a,b]", "--label=[x,y]", "--baseline=x/FM"],
      {"runs": [Path("a"), Path("b")], "label": ["x", "y"], "baseline": "x/FM"},
      [(["--runs=[a,b]", "--label=[x]"], "error: PairedRunsConfig: got 2 --runs and 1 --label: give one name "

@@ -130,6 +130,9 @@ def test_fit_script_prints_held_out_rows_and_writes_a_checkpoint_that_ranks(fm_c
         fit.main([f"--samples=[{folders[0]}]", f"--steps={hf + 1}"])
     with pytest.raises(SystemExit, match="branch_samples.safetensors not found"):
         fit.main([f"--samples=[{tmp_path}]"])
+    with pytest.raises(SystemExit, match="no local checkpoint folder"):
+        fit.main([f"--policy_path={tmp_path / 'none'}", f"--samples=[{folders[0]}]", "--steps=2",
+                  f"--output_dir={tmp_path / 'nothing'}"])
     with pytest.raises(SystemExit, match="is a 'flow_matching' checkpoint: pass a FlowMPC one"):
         fit.main([f"--policy_path={cfg.fm_policy_path}", f"--samples=[{folders[0]}]", "--steps=2",
                   f"--output_dir={tmp_path / 'nothing'}"])
@@ -144,3 +147,53 @@ def test_fit_script_prints_held_out_rows_and_writes_a_checkpoint_that_ranks(fm_c
     with pytest.raises(SystemExit, match=f"--output_dir={out} exists and is not empty"):  # before any work
         fit.main([*args, f"--output_dir={out}"])
     assert FlowMPCPolicy.from_pretrained(out).preference.equal(weights)  # what was there is kept
+
+
+def test_q_fine_tuned_on_branch_points_ranks_them_and_changes_nothing_else(fm_checkpoint, tmp_path, capsys):
+    """finetune_q_on_branches.py on planted points (success where a_0's first coordinate is high): the Q
+    heads learn the order, nothing else in the checkpoint moves, and the written checkpoint scores alike."""
+    ft = load_benchmark("finetune_q_on_branches.py")
+    from lerobot_flowmpc.eval.metrics import auc
+    from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors
+
+    d_s = 7
+    cfg = FlowMPCConfig(fm_policy_path=str(fm_checkpoint(state_dim=d_s, with_camera=False)), device="cpu",
+                        hidden_dim=32, num_layers=1, num_q=2, push_to_hub=False)
+    ckpt = tmp_path / "flowmpc"
+    FlowMPCPolicy(cfg).save_pretrained(ckpt)
+    for processor in make_flowmpc_pre_post_processors(cfg):
+        processor.save_pretrained(ckpt)
+    hf, folders = cfg.fm_config["horizon"], []
+    g = torch.Generator().manual_seed(0)
+    for i in range(2):
+        chunks = torch.rand(40, 8, hf, A, generator=g) * 2 - 1  # (P, K, Hf, A)
+        end = chunks[:, :, 0, 0] > 0.2 * torch.randn(40, 8, generator=g)  # (P, K): a_0's first coordinate
+        folders.append(tmp_path / f"part{i}")
+        _save_samples(folders[-1], chunks, end, 100 * i, d_s)
+    args = [f"--policy_path={ckpt}", f"--samples=[{','.join(map(str, folders))}]", "--steps=60", "--lr=3e-3"]
+    tuned = ft.main([*args, f"--output_dir={tmp_path / 'tuned'}"])
+    rows = {line.split("|")[1].strip() for line in capsys.readouterr().out.splitlines()
+            if line.startswith("| q")}
+    assert rows == {"q", "q before"}  # the held-out table ranks by the fine-tuned and the original Q
+    points = ft.joined(ft.load_samples(folders))
+    mixed = [i for i in range(80) if 0 < points["end"][i].sum() < 8]
+
+    def pooled_auc(policy):
+        s = ft.q_scores(policy, points)
+        return sum(auc(s[i].double().numpy(), points["end"][i].numpy()) for i in mixed) / len(mixed)
+
+    original = FlowMPCPolicy.from_pretrained(ckpt)
+    assert pooled_auc(tuned) > max(0.8, pooled_auc(original) + 0.2)  # it learned the planted order
+    before, after = original.state_dict(), tuned.state_dict()
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert moved and all(k.startswith("world_model._q.") for k in moved)  # the Q heads only, targets kept
+    written = FlowMPCPolicy.from_pretrained(tmp_path / "tuned")
+    assert torch.equal(ft.q_scores(written, points), ft.q_scores(tuned, points))
+    alike = tmp_path / "alike"
+    _save_samples(alike, torch.zeros(3, 8, hf, A), torch.ones(3, 8, dtype=torch.bool), 900, d_s)
+    with pytest.raises(SystemExit, match="no branch point has both a successful and a failed chunk"):
+        ft.main([f"--policy_path={ckpt}", f"--samples=[{alike}]", "--steps=1"])
+    wide = tmp_path / "wide"
+    _save_samples(wide, chunks, end, 900, d_s + 1)
+    with pytest.raises(SystemExit, match=f"states of width {d_s + 1}, the world model of .* takes {d_s}"):
+        ft.main([f"--policy_path={ckpt}", f"--samples=[{wide}]", "--steps=1"])

@@ -117,6 +117,10 @@ class _WorldModelBase(nn.Module):
         """Behaviour-cloning action a_hat = pi_BC(x_t), in [-1, 1]; (..., Z) -> (..., A)."""
         return torch.tanh(self._pi(z))
 
+    def q_parameters(self) -> list[nn.Parameter]:
+        """The Q heads' own parameters (not their EMA targets), for fine-tuning Q alone."""
+        return list(self._q.parameters())
+
     @torch.no_grad()
     def update(self) -> None:
         """EMA of the target networks: theta_targ <- (1 - tau) theta_targ + tau theta."""
