@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import shutil
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -40,15 +40,17 @@ from lerobot_flowmpc.policies.flowmpc.rerank import rank_proposals
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the branch points and their table
 from chunk_ranking import print_table  # noqa: E402
-from fit_chunk_preference import flowmpc_config, held_out_points, joined, load_samples  # noqa: E402
+from fit_chunk_preference import (  # noqa: E402
+    BranchFitConfig,
+    flowmpc_config,
+    held_out_points,
+    joined,
+    load_samples,
+)
 
 
 @dataclass
-class FinetuneQConfig:
-    # The FlowMPC checkpoint (a local pretrained_model folder) whose Q heads are fine-tuned.
-    policy_path: str = ""
-    # Output folders of chunk_ranking.py runs (their branch_samples.safetensors), one fold each.
-    samples: list[Path] = field(default_factory=list)
+class FinetuneQConfig(BranchFitConfig):
     # Adam steps (full batch).
     steps: int = 300
     # Adam learning rate.
@@ -57,13 +59,10 @@ class FinetuneQConfig:
     anchor: float = 1.0
     # Seed of torch's global generator (the fine-tuning itself draws nothing; set for reproducibility).
     seed: int = 0
-    # Where the fine-tuned checkpoint goes (a new or empty folder); None: the table only.
-    output_dir: Path | None = None
 
     @compat.reports_errors
     def __post_init__(self) -> None:
-        if not self.samples:
-            raise ValueError("pass --samples=[<chunk_ranking.py output folders>]")
+        super().__post_init__()
         if self.steps < 1 or self.lr <= 0 or self.anchor < 0:
             raise ValueError(f"steps={self.steps}, lr={self.lr}, anchor={self.anchor}: need steps >= 1, lr "
                              "> 0 and anchor >= 0; fix --steps / --lr / --anchor")

@@ -37,22 +37,32 @@ from chunk_ranking import claim, load_saved, print_table, saved_points  # noqa: 
 
 
 @dataclass
-class FitPreferenceConfig:
-    # The FlowMPC checkpoint (a local pretrained_model folder) the preference is written into a copy of.
+class BranchFitConfig:
+    """What every fit on saved branch points reads and writes (here and in finetune_q_on_branches.py)."""
+
+    # The FlowMPC checkpoint (a local pretrained_model folder) a copy of which gets the fitted scorer.
     policy_path: str = ""
     # Output folders of chunk_ranking.py runs (their branch_samples.safetensors), one fold each.
     samples: list[Path] = field(default_factory=list)
-    # n, the first actions of each chunk the preference reads (at most the FM horizon).
-    steps: int = 8
-    # L2 penalty on the weights.
-    l2: float = 1e-3
-    # Where the checkpoint with the preference goes (a new or empty folder); None: the table only.
+    # Where the checkpoint with the fitted scorer goes (a new or empty folder); None: the table only.
     output_dir: Path | None = None
 
     @compat.reports_errors
     def __post_init__(self) -> None:
         if not self.samples:
             raise ValueError("pass --samples=[<chunk_ranking.py output folders>]")
+
+
+@dataclass
+class FitPreferenceConfig(BranchFitConfig):
+    # n, the first actions of each chunk the preference reads (at most the FM horizon).
+    steps: int = 8
+    # L2 penalty on the weights.
+    l2: float = 1e-3
+
+    @compat.reports_errors
+    def __post_init__(self) -> None:
+        super().__post_init__()
         if self.steps < 1 or self.l2 <= 0:
             raise ValueError(f"steps={self.steps}, l2={self.l2}: need steps >= 1 and l2 > 0; fix --steps / "
                              "--l2")

@@ -87,18 +87,23 @@ def _save_samples(folder, chunks, end, first_seed, x_dim):
               folder / "branch_samples.safetensors")
 
 
+def _flowmpc_checkpoint(fm_checkpoint, d_s: int, ckpt):
+    """A small FlowMPC checkpoint (untrained world model, processors saved) over a state-only toy FM."""
+    from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors
+
+    cfg = FlowMPCConfig(fm_policy_path=str(fm_checkpoint(state_dim=d_s, with_camera=False)), device="cpu",
+                        hidden_dim=32, num_layers=1, num_q=2, push_to_hub=False)
+    FlowMPCPolicy(cfg).save_pretrained(ckpt)
+    for processor in make_flowmpc_pre_post_processors(cfg):
+        processor.save_pretrained(ckpt)
+    return cfg, ckpt
+
+
 def test_fit_script_prints_held_out_rows_and_writes_a_checkpoint_that_ranks(fm_checkpoint, tmp_path, capsys):
     fit = load_benchmark("fit_chunk_preference.py")
     cr = load_benchmark("chunk_ranking.py")
     d_s = 7
-    cfg = FlowMPCConfig(fm_policy_path=str(fm_checkpoint(state_dim=d_s, with_camera=False)), device="cpu",
-                        hidden_dim=32, num_layers=1, num_q=2, push_to_hub=False)
-    from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors
-
-    ckpt = tmp_path / "flowmpc"
-    FlowMPCPolicy(cfg).save_pretrained(ckpt)
-    for processor in make_flowmpc_pre_post_processors(cfg):
-        processor.save_pretrained(ckpt)
+    cfg, ckpt = _flowmpc_checkpoint(fm_checkpoint, d_s, tmp_path / "flowmpc")
     hf = cfg.fm_config["horizon"]
     folders = []
     for i in range(3):
@@ -154,15 +159,9 @@ def test_q_fine_tuned_on_branch_points_ranks_them_and_changes_nothing_else(fm_ch
     heads learn the order, nothing else in the checkpoint moves, and the written checkpoint scores alike."""
     ft = load_benchmark("finetune_q_on_branches.py")
     from lerobot_flowmpc.eval.metrics import auc
-    from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors
 
     d_s = 7
-    cfg = FlowMPCConfig(fm_policy_path=str(fm_checkpoint(state_dim=d_s, with_camera=False)), device="cpu",
-                        hidden_dim=32, num_layers=1, num_q=2, push_to_hub=False)
-    ckpt = tmp_path / "flowmpc"
-    FlowMPCPolicy(cfg).save_pretrained(ckpt)
-    for processor in make_flowmpc_pre_post_processors(cfg):
-        processor.save_pretrained(ckpt)
+    cfg, ckpt = _flowmpc_checkpoint(fm_checkpoint, d_s, tmp_path / "flowmpc")
     hf, folders = cfg.fm_config["horizon"], []
     g = torch.Generator().manual_seed(0)
     for i in range(2):
