@@ -46,6 +46,7 @@ from fit_chunk_preference import (  # noqa: E402
     held_out_points,
     joined,
     load_samples,
+    record_fit,
 )
 
 
@@ -57,8 +58,6 @@ class FinetuneQConfig(BranchFitConfig):
     lr: float = 3e-4
     # Weight of the pull toward Q's values before fine-tuning.
     anchor: float = 1.0
-    # Seed of torch's global generator (the fine-tuning itself draws nothing; set for reproducibility).
-    seed: int = 0
 
     @compat.reports_errors
     def __post_init__(self) -> None:
@@ -109,8 +108,7 @@ def main(argv: list[str] | None = None) -> FlowMPCPolicy:
     flowmpc_config(cfg.policy_path, parts[0]["proposals"].shape[2:])  # a FlowMPC checkpoint of this FM
 
     def tuned(train: dict[str, Tensor]) -> FlowMPCPolicy:
-        torch.manual_seed(cfg.seed)
-        flowmpc = FlowMPCPolicy.from_pretrained(cfg.policy_path)
+        flowmpc = FlowMPCPolicy.from_pretrained(cfg.policy_path)  # fresh per fit (nothing random after)
         if train["x"].shape[1] != flowmpc.x_dim:
             raise SystemExit(f"the branch points hold model states of width {train['x'].shape[1]}, the "
                              f"world model of {cfg.policy_path} takes {flowmpc.x_dim}: pass a checkpoint of "
@@ -131,6 +129,7 @@ def main(argv: list[str] | None = None) -> FlowMPCPolicy:
         with atomic_dir(cfg.output_dir) as tmp:
             shutil.copytree(cfg.policy_path, tmp, dirs_exist_ok=True)  # processors, the online run's config
             flowmpc.save_pretrained(tmp)  # config.json and model.safetensors: the fine-tuned Q heads
+            record_fit(tmp, cfg)
         print(f"wrote {cfg.output_dir}: evaluate with --policy.mode=rerank --policy.rerank_score=q")
     return flowmpc
 

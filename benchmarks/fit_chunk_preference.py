@@ -20,7 +20,7 @@ import json
 import shutil
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -34,6 +34,8 @@ from lerobot_flowmpc.policies.flowmpc.chunk_preference import fit_preference, pr
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # chunk_ranking.py's table and sample files
 from chunk_ranking import claim, load_saved, print_table, saved_points  # noqa: E402
+
+FIT_RECORD = "branch_fit.json"  # in a fitted checkpoint: the options it was fitted with
 
 
 @dataclass
@@ -76,10 +78,12 @@ def load_samples(folders: list[Path]) -> list[dict[str, Tensor]]:
         part = load_saved(folder, "--samples")
         for point in saved_points(part, {}):
             claim(owner, point, folder)
-        shape, first = tuple(part["proposals"].shape[2:]), tuple((parts or [part])[0]["proposals"].shape[2:])
-        if shape != first:
-            raise SystemExit(f"{folder} holds chunks of shape {shape} (actions x action dim), {folders[0]} "
-                             f"{first}: pass branch points of one FM")
+        first = (parts or [part])[0]
+        shape, first_shape = tuple(part["proposals"].shape[2:]), tuple(first["proposals"].shape[2:])
+        if shape != first_shape or part["x"].shape[1] != first["x"].shape[1]:
+            raise SystemExit(f"{folder} holds chunks of shape {shape} (actions x action dim) and states of "
+                             f"width {part['x'].shape[1]}, {folders[0]} {first_shape} and "
+                             f"{first['x'].shape[1]}: pass branch points of one FM")
         parts.append(part)
     return parts
 
@@ -122,12 +126,18 @@ def flowmpc_config(policy_path: str, chunk_shape: tuple[int, ...]) -> dict:
     return config
 
 
-def write_checkpoint(policy_path: str, config: dict, weights: Tensor, output_dir: Path) -> None:
-    """A copy of the checkpoint whose config holds the preference's weights (step-major)."""
-    with atomic_dir(output_dir) as tmp:
-        shutil.copytree(policy_path, tmp, dirs_exist_ok=True)
+def record_fit(folder: Path, cfg: BranchFitConfig) -> None:
+    """Write how a checkpoint was fitted (the script's options: samples, steps, ...) as FIT_RECORD in it."""
+    (folder / FIT_RECORD).write_text(json.dumps(asdict(cfg), default=str, indent=2))
+
+
+def write_checkpoint(cfg: FitPreferenceConfig, config: dict, weights: Tensor) -> None:
+    """A copy of the checkpoint whose config holds the preference's weights (step-major), and FIT_RECORD."""
+    with atomic_dir(cfg.output_dir) as tmp:
+        shutil.copytree(cfg.policy_path, tmp, dirs_exist_ok=True)
         config["rerank_preference"] = weights.flatten().tolist()
         (tmp / "config.json").write_text(json.dumps(config, indent=4))
+        record_fit(tmp, cfg)
 
 
 def main(argv: list[str] | None = None) -> Tensor:
@@ -140,6 +150,7 @@ def main(argv: list[str] | None = None) -> Tensor:
         raise SystemExit(f"--steps={cfg.steps} is longer than the saved chunks ({chunk_shape[0]} actions): "
                          "lower it")
     config = flowmpc_config(cfg.policy_path, chunk_shape) if cfg.output_dir is not None else None
+
     def fit_and_score(train: dict[str, Tensor], test: dict[str, Tensor]) -> dict[str, Tensor]:
         w = fit_preference(train["proposals"], train["end"], cfg.steps, cfg.l2)  # (n, A)
         return {"preference": preference_scores(test["proposals"], w)}  # (P, K)
@@ -154,7 +165,7 @@ def main(argv: list[str] | None = None) -> Tensor:
         raise SystemExit(str(e)) from None
     print(f"weights (first {cfg.steps} actions x action dim), fitted on all {len(parts)} folders:\n{weights}")
     if cfg.output_dir is not None:
-        write_checkpoint(cfg.policy_path, config, weights, cfg.output_dir)
+        write_checkpoint(cfg, config, weights)
         print(f"wrote {cfg.output_dir}: evaluate with --policy.mode=rerank --policy.rerank_score=preference")
     return weights
 

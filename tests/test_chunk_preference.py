@@ -120,7 +120,8 @@ def test_fit_script_prints_held_out_rows_and_writes_a_checkpoint_that_ranks(fm_c
     loaded = FlowMPCPolicy.from_pretrained(out)
     assert torch.equal(loaded.preference, weights) and weights.shape == (2, A)
     assert json.loads((out / "config.json").read_text())["rerank_preference"] == weights.flatten().tolist()
-    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in ckpt.iterdir())
+    assert {p.name for p in out.iterdir()} == {fit.FIT_RECORD} | {p.name for p in ckpt.iterdir()}
+    assert json.loads((out / fit.FIT_RECORD).read_text())["steps"] == 2  # how it was fitted
     # chunk_ranking.py --rescore ranks the saved chunks by it too: exactly the preference's own scores
     points = cr.rescore_points(cr.parse_cli(cr.ChunkRankingConfig, [
         f"--policy_path={out}", "--env.obs_mode=state", "--score_lengths=[1]", f"--rescore=[{folders[0]}]"]))
@@ -147,7 +148,7 @@ def test_fit_script_prints_held_out_rows_and_writes_a_checkpoint_that_ranks(fm_c
         _save_samples(short, chunks[:, :, :3], end, 5000, d_s)
         fit.main([f"--policy_path={ckpt}", f"--samples=[{short}]", "--steps=2",
                   f"--output_dir={tmp_path / 'o'}"])
-    with pytest.raises(SystemExit, match=r"short holds chunks of shape \(3, 4\) .*part0 \(4, 4\): pass"):
+    with pytest.raises(SystemExit, match=r"short holds chunks of shape \(3, 4\) .*part0 \(4, 4\) and 7"):
         fit.main([f"--samples=[{folders[0]},{short}]"])
     with pytest.raises(SystemExit, match=f"--output_dir={out} exists and is not empty"):  # before any work
         fit.main([*args, f"--output_dir={out}"])
@@ -171,9 +172,9 @@ def test_q_fine_tuned_on_branch_points_ranks_them_and_changes_nothing_else(fm_ch
         _save_samples(folders[-1], chunks, end, 100 * i, d_s)
     args = [f"--policy_path={ckpt}", f"--samples=[{','.join(map(str, folders))}]", "--steps=60", "--lr=3e-3"]
     tuned = ft.main([*args, f"--output_dir={tmp_path / 'tuned'}"])
-    rows = {line.split("|")[1].strip() for line in capsys.readouterr().out.splitlines()
-            if line.startswith("| q")}
-    assert rows == {"q", "q before"}  # the held-out table ranks by the fine-tuned and the original Q
+    rows = {cells[1].strip(): float(cells[-2]) for line in capsys.readouterr().out.splitlines()
+            if line.startswith("| q") and (cells := line.split("|"))[2].strip() == "all"}  # score: AUC
+    assert rows.keys() == {"q", "q before"} and rows["q"] > rows["q before"] + 0.1  # held out, folds apart
     points = ft.joined(ft.load_samples(folders))
     mixed = [i for i in range(80) if 0 < points["end"][i].sum() < 8]
 
@@ -188,6 +189,12 @@ def test_q_fine_tuned_on_branch_points_ranks_them_and_changes_nothing_else(fm_ch
     assert moved and all(k.startswith("world_model._q.") for k in moved)  # the Q heads only, targets kept
     written = FlowMPCPolicy.from_pretrained(tmp_path / "tuned")
     assert torch.equal(ft.q_scores(written, points), ft.q_scores(tuned, points))
+    record = load_benchmark("fit_chunk_preference.py").FIT_RECORD  # how it was fitted, beside every file
+    assert {p.name for p in (tmp_path / "tuned").iterdir()} == {p.name for p in ckpt.iterdir()} | {record}
+    with pytest.raises(SystemExit, match="exists and is not empty"):  # before any fit; what is there is kept
+        ft.main([*args, f"--output_dir={tmp_path / 'tuned'}"])
+    assert torch.equal(ft.q_scores(FlowMPCPolicy.from_pretrained(tmp_path / "tuned"), points),
+                       ft.q_scores(tuned, points))
     alike = tmp_path / "alike"
     _save_samples(alike, torch.zeros(3, 8, hf, A), torch.ones(3, 8, dtype=torch.bool), 900, d_s)
     with pytest.raises(SystemExit, match="no branch point has both a successful and a failed chunk"):
