@@ -36,10 +36,9 @@ from lerobot_flowmpc.atomic import atomic_dir
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.paths import check_new_output_dir
 from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
-from lerobot_flowmpc.policies.flowmpc.rerank import rank_proposals
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the branch points and their table
-from chunk_ranking import print_table  # noqa: E402
+from chunk_ranking import print_table, score_chunks  # noqa: E402
 from fit_chunk_preference import (  # noqa: E402
     BranchFitConfig,
     flowmpc_config,
@@ -94,10 +93,8 @@ def finetune_q(flowmpc: FlowMPCPolicy, points: dict[str, Tensor], steps: int, lr
 
 
 def q_scores(flowmpc: FlowMPCPolicy, points: dict[str, Tensor]) -> Tensor:
-    """Rerank's ``q`` score of every saved chunk: (P, K)."""
-    device = next(flowmpc.world_model.parameters()).device
-    return rank_proposals(flowmpc.world_model, points["x"].to(device), points["proposals"].to(device),
-                          flowmpc.rerank_config(), score="q")[1].cpu()
+    """Rerank's ``q`` score of every saved chunk (``chunk_ranking.score_chunks``): (P, K)."""
+    return score_chunks(flowmpc, points["x"], points["proposals"], [], score_q=True)["q"].cpu()
 
 
 def main(argv: list[str] | None = None) -> FlowMPCPolicy:
