@@ -94,6 +94,17 @@ CASES = [
      [(["--policy_path=p"], "error: FinetuneQConfig: pass --samples=[<chunk_ranking.py output folders>]"),
       (["--policy_path=p", "--samples=[a]", "--lr=0"], "error: FinetuneQConfig: steps=300, lr=0.0, "
        "anchor=1.0: need steps >= 1, lr > 0 and anchor >= 0; fix --steps / --lr / --anchor")]),
+    ("bench_branched_q.py", "BranchedQConfig", ["--run_dir=r", "--output_dir=o", "--branch_points=10"],
+     {"run_dir": Path("r"), "output_dir": Path("o"), "branch_points": 10, "branch_seed": 201_000,
+      "num_chunks": 16, "eval_episodes": 200, "eval_seed": 100_000, "jobs": 0},
+     [(["--output_dir=o"], "error: BranchedQConfig: pass --run_dir=<bench_fm_vs_flowmpc.py output folder> "
+       "and a new --output_dir"),
+      (["--run_dir=r", "--output_dir=o", "--branch_seed=100150"], "error: BranchedQConfig: branch seeds "
+       "100150-100519 overlap the evaluation seeds 100000-100199: the fine-tune would train on the seeds it "
+       "is judged on; move --branch_seed"),
+      (["--run_dir=r", "--output_dir=o", "--num_chunks=1"], "error: BranchedQConfig: branch_points=370, "
+       "num_chunks=1, eval_episodes=200, eval_batch=10: need num_chunks >= 2 and the others >= 1; fix those "
+       "flags")]),
     ("paired_runs.py", "PairedRunsConfig", ["--runs=[a,b]", "--label=[x,y]", "--baseline=x/FM"],
      {"runs": [Path("a"), Path("b")], "label": ["x", "y"], "baseline": "x/FM"},
      [(["--runs=[a,b]", "--label=[x]"], "error: PairedRunsConfig: got 2 --runs and 1 --label: give one name "

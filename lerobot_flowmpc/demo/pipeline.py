@@ -117,9 +117,12 @@ def fm_camera_args(size: DemoSize) -> list[str]:
             *([f"--policy.aux_env_state_coef={size.fm_aux_coef}"] if size.fm_aux_coef > 0 else [])]
 
 
-def _env_args(task: str, obs_mode: str, size: DemoSize) -> list[str]:
+def env_args(task: str, obs_mode: str, episode_length: int, camera_size: int) -> list[str]:
+    """The ``--env.*`` flags of the pipeline's CPU-sim envs (the camera's size only for obs_mode=rgb)."""
+    cam = [] if obs_mode == "state" else [f"--env.camera_width={camera_size}",
+                                          f"--env.camera_height={camera_size}"]
     return ["--env.type=maniskill", f"--env.task={task}", f"--env.obs_mode={obs_mode}",
-            f"--env.episode_length={size.episode_length}", "--env.sim_backend=cpu", "--env.render=false"]
+            f"--env.episode_length={episode_length}", "--env.sim_backend=cpu", "--env.render=false", *cam]
 
 
 def run_demo(
@@ -200,8 +203,7 @@ def run_demo(
           f"{res.seconds:.0f}s", flush=True)
     stage_done("collect", t)
     data_args = [f"--dataset.repo_id={repo_id}", f"--dataset.root={data_root}"]
-    cam = [] if obs_mode == "state" else [f"--env.camera_width={size.camera_size}",
-                                          f"--env.camera_height={size.camera_size}"]
+    envs = env_args(task, obs_mode, size.episode_length, size.camera_size)
 
     _banner(i + 1, n, f"Flow Matching policy: lerobot-train ({size.fm_steps} steps)", t0)
     t = time.perf_counter()
@@ -234,7 +236,7 @@ def run_demo(
     t = time.perf_counter()
     online_dir = output_dir / "flowmpc_online"
     run_stage([py, "-m", "lerobot_flowmpc.online.train_online", f"--policy.path={wm_dir / CKPT}", *data_args,
-               *_env_args(task, obs_mode, size), *cam, f"--env.reward_mode={reward_mode}",
+               *envs, f"--env.reward_mode={reward_mode}",
                f"--online_steps={size.online_steps}",
                f"--warmup_updates={size.online_warmup}", f"--batch_size={size.online_batch}",
                f"--n_envs={size.online_envs}",
@@ -263,13 +265,12 @@ def run_demo(
             evaluate.Variant("no online data", offline),
             evaluate.Variant("no constraint", online, unconstrained),
         ]
-    env_args = [*_env_args(task, obs_mode, size), *cam]
-    env_cfg = evaluate.parse_env_config(env_args)
+    env_cfg = evaluate.parse_env_config(envs)
     n_abl = min(size.ablation_episodes, size.eval_episodes)
     workers = eval_jobs or os.cpu_count() or 1
     if workers > 1:
         groups = [(variants, size.eval_episodes), (ablation_variants, n_abl)]
-        results = evaluate_in_processes(groups, env_args, size.eval_batch, EVAL_SEED,
+        results = evaluate_in_processes(groups, envs, size.eval_batch, EVAL_SEED,
                                         output_dir / "eval_parts", logs, workers)
     else:
         results = evaluate.evaluate_variants(variants, env_cfg, size.eval_episodes, size.eval_batch,
