@@ -420,6 +420,31 @@ def test_trust_radius_zero_executes_the_fm_chunks_as_the_fm_does(fm_dirs):
     assert policy._anchor is None and policy._anchor_step == 0
 
 
+def test_anchor_choice_rerank_centres_the_trust_region_on_reranks_chunk(fm_dirs):
+    """With anchor_choice=rerank the planner's anchor is the chunk rerank would execute (here by Q, for the
+    first chunk), the FM's own draw after it; trust_radius=0 executes the anchor exactly."""
+    policy = FlowMPCPolicy(small_cfg(fm_dirs[False], mode="flowmpc", num_fm_samples=5, trust_radius=0.0,
+                                     anchor_choice="rerank", rerank_score="q", rerank_chunks=1)).eval()
+    n, hf = policy.fm_config.n_action_steps, policy.fm_config.horizon
+    g = torch.Generator().manual_seed(0)
+    draws = [torch.rand(2, 5, hf, ACTION_DIM, generator=g) * 2 - 1 for _ in range(2 * n)]  # one per step
+    policy.fm.sample_action_chunks = lambda batch, num_samples, generator=None, z_viz=None: draws.pop(0)
+    first, second = draws[0], draws[n]
+    policy.world_model.q = lambda z, a: torch.stack([a[..., 1], a[..., 1] + 1])  # Q_min: a_0's 2nd entry
+    actions = torch.stack([policy.select_action(obs(False, seed=i)) for i in range(2 * n)])  # (2n, B, A)
+    best = first[:, :, 0, 1].argmax(1)  # (B,): the chunk whose first action has the highest Q
+    assert not torch.equal(best, torch.zeros(2, dtype=torch.long))  # not the FM's own draw (chunk 0)
+    torch.testing.assert_close(actions[:n], first[torch.arange(2), best, :n].transpose(0, 1), atol=0, rtol=0)
+    torch.testing.assert_close(actions[n:], second[:, 0, :n].transpose(0, 1), atol=0, rtol=0)
+    assert policy._chunks_ranked == 1
+    policy.reset()
+    assert (policy._anchor, policy._chunks_ranked) == (None, 0)
+    with pytest.raises(ValueError, match="anchor_choice='rerank'.*the anchor is only used by a constraint"):
+        small_cfg(fm_dirs[False], mode="flowmpc", anchor_choice="rerank")
+    with pytest.raises(ValueError, match="anchor_choice='best'.*must be one of"):
+        small_cfg(fm_dirs[False], anchor_choice="best")
+
+
 def test_flowmpc_encodes_and_saves_through_the_fms_ema(fm_checkpoint, tmp_path):
     """On an FM with an EMA, FlowMPC's z_viz (training mode included: the FM stays in eval mode) is the EMA
     encoder's, the latent cache's hash names that encoder, and FlowMPC's checkpoint keeps the EMA exactly."""

@@ -24,6 +24,8 @@ from .rerank import RERANK_SCORES
 
 WORLD_MODELS = ("state", "latent")
 MODES = ("flowmpc", "mppi", "fm_only", "rerank")
+# The trust region's anchor chunk: the FM's own draw, or the chunk rerank mode would choose.
+ANCHOR_CHOICES = ("fm", "rerank")
 
 
 def load_fm_config_dict(fm_policy_path: str) -> dict[str, Any]:
@@ -141,6 +143,10 @@ class FlowMPCConfig(PreTrainedConfig):
     # Keep the FM's own action unless the planned sequence's J beats the FM plan's J by this margin
     # (mode flowmpc; a conservative improvement step; null = off).
     anchor_margin: float | None = None
+    # The chunk the trust region and margin keep the planner near (mode flowmpc): "fm" (the FM's first draw,
+    # its own chunk) or "rerank" (the chunk rerank mode would execute: rerank_score, rerank_top_k, for the
+    # episode's first rerank_chunks chunks, the FM's draw after them).
+    anchor_choice: str = "fm"
     # Hold a success the FM already has: execute the FM's own action where the model predicts its reward
     # r_hat(x_t, a_t) >= hold_reward (mode flowmpc; null = off).
     hold_reward: float | None = None
@@ -160,8 +166,8 @@ class FlowMPCConfig(PreTrainedConfig):
     # Weights of a chunk preference fitted on branched rollouts (first n actions x action dim, step-major;
     # written by benchmarks/fit_chunk_preference.py; null = none).
     rerank_preference: list[float] | None = None
-    # Rerank mode: chunks per episode the world model chooses (0: all; n: the first n, then the FM's own
-    # draw).
+    # Rerank mode (and anchor_choice=rerank): chunks per episode the world model chooses (0: all; n: the
+    # first n, then the FM's own draw).
     rerank_chunks: int = 0
     # Std of the Gaussian noise on executed actions in rerank mode during online collection.
     explore_std: float = 0.1
@@ -207,6 +213,13 @@ class FlowMPCConfig(PreTrainedConfig):
             ),
             (self.rerank_score in RERANK_SCORES, ("rerank_score",), f"must be one of {RERANK_SCORES}"),
             (self.rerank_chunks >= 0, ("rerank_chunks",), "must be >= 0 (0: every chunk)"),
+            (self.anchor_choice in ANCHOR_CHOICES, ("anchor_choice",), f"must be one of {ANCHOR_CHOICES}"),
+            (
+                self.anchor_choice == "fm" or self.has_anchor,
+                ("anchor_choice", "trust_radius", "trust_scale", "anchor_margin", "hold_reward"),
+                "the anchor is only used by a constraint: set trust_radius, trust_scale, anchor_margin or "
+                "hold_reward",
+            ),
             (
                 self.rerank_score != "preference" or bool(self.rerank_preference),
                 ("rerank_score", "rerank_preference"),
@@ -270,6 +283,12 @@ class FlowMPCConfig(PreTrainedConfig):
     def train_horizon(self) -> int:
         """Transitions per training sample: 1 for the state model (one-step tuples), H for the latent one."""
         return 1 if self.world_model == "state" else self.horizon
+
+    @property
+    def has_anchor(self) -> bool:
+        """Whether a constraint keeps the planner near an anchor chunk (trust region, margin, hold)."""
+        return any(v is not None for v in (self.trust_radius, self.trust_scale, self.anchor_margin,
+                                           self.hold_reward))
 
     @property
     def effective_num_fm_samples(self) -> int:

@@ -163,7 +163,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
         self._anchor: Tensor | None = None  # trust region: the FM chunk (B, Hf, A) the FM would execute
         self._anchor_step = 0  # actions of the anchor chunk already executed
         self._queue: deque = deque()  # rerank mode: actions (B, A) of the chosen chunk still to execute
-        self._chunks_ranked = 0  # rerank mode: chunks the world model chose since reset() (all envs together)
+        self._chunks_ranked = 0  # chunks rerank chose (executed or anchored) since reset(), all envs together
         self._history: deque = deque(maxlen=self.fm_config.n_obs_steps)
         self.fm.reset()
 
@@ -290,10 +290,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
             proposals = self.fm.sample_action_chunks(
                 hist, k_pi, generator=gen, z_viz=hist_z
             )  # (B, K_pi, Hf, A)
-            constraint = (self.config.trust_radius, self.config.trust_scale, self.config.anchor_margin,
-                          self.config.hold_reward)
-            if self.config.mode == "flowmpc" and any(v is not None for v in constraint):
-                proposals = self._with_anchor(proposals)
+            if self.config.mode == "flowmpc" and self.config.has_anchor:
+                proposals = self._with_anchor(x, proposals, gen)
         if self.config.mode == "rerank":
             if fm_draw:
                 chunk = proposals[:, 0].clamp(-1.0, 1.0)  # (B, Hf, A), bounded as ranked chunks are
@@ -317,13 +315,22 @@ class FlowMPCPolicy(PreTrainedPolicy):
         extra = plan_length(cfg) - cfg.horizon  # 1 with the paper's J: H+1 actions for horizon H
         return replace(cfg, horizon=min(n_scored, self.fm_config.horizon) - extra)
 
-    def _with_anchor(self, proposals: Tensor) -> Tensor:
+    def _with_anchor(self, x: Tensor, proposals: Tensor, gen: torch.Generator | None) -> Tensor:
         """Put the FM policy's own plan first: its current chunk, advanced by the actions already executed and
         resampled (from the fresh proposals) every n_action_steps, as the FM executes its chunks (its first
-        action is exactly the FM's; planned steps past the executed part use the rest of the same chunk)."""
+        action is exactly the FM's; planned steps past the executed part use the rest of the same chunk).
+        With anchor_choice="rerank" a fresh chunk is the one rerank mode would execute (x (B, Dx))."""
         n_exec = self.fm_config.n_action_steps
-        if self._anchor is None or self._anchor_step >= n_exec or self._anchor.shape[0] != proposals.shape[0]:
+        if self._anchor is not None and self._anchor.shape[0] != proposals.shape[0]:
+            self._anchor, self._chunks_ranked = None, 0  # the number of envs changed: a new start
+        if self._anchor is None or self._anchor_step >= n_exec:
             self._anchor, self._anchor_step = proposals[:, 0], 0  # (B, Hf, A): a fresh FM chunk
+            ranked = self.config.rerank_chunks == 0 or self._chunks_ranked < self.config.rerank_chunks
+            if self.config.anchor_choice == "rerank" and ranked:
+                self._anchor, _ = rank_proposals(self.world_model, x, proposals, self.rerank_config(),
+                                                 self.config.rerank_top_k, gen, self.config.rerank_score,
+                                                 self.preference)  # (B, Hf, A)
+                self._chunks_ranked += 1
         step = self._anchor_step
         rest = self._anchor[:, step:]  # (B, Hf - step, A)
         anchored = proposals.clone()
