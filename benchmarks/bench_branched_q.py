@@ -2,12 +2,14 @@
 FM's first chunk at many training seeds, fine-tune the online world model's Q heads on the real outcomes, then
 evaluate ``rerank`` by that Q at the episode's first chunk beside the FM, paired on the same seeds.
 
-Stages (subprocesses, one per core at a time; ``logs/`` keeps their output):
+Stages (the rollouts in subprocesses, one per core at a time, ``logs/`` keeping their output; the fine-tune in
+this process):
 
 1. branched rollouts (``chunk_ranking.py``, one seed range per process, into ``branches/NN``): at each
    seed ``branch_seed`` .. ``branch_seed + branch_points - 1`` the FM proposes ``num_chunks`` chunks at
    t = 0, env k executes chunk k, then the FM runs every env to the end: one real outcome per chunk;
-2. ``finetune_q_on_branches.py`` on all of them (its leave-one-folder-out table first) -> ``q_on_branches/``;
+2. ``finetune_q_on_branches.py`` on all of them -> ``q_on_branches/`` (first, with two or more processes, its
+   table of each process's points scored by Q fine-tuned on the others' points);
 3. ``flowmpc-eval`` of the run's FM and of ``q_on_branches`` with ``--policy.mode=rerank
    --policy.rerank_score=q --policy.rerank_chunks=1`` on ``eval_episodes`` seeds from ``eval_seed`` ->
    ``results.md`` (paired sign test against the FM), ``results.json``, ``comparison.png``.
@@ -26,15 +28,14 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from lerobot_flowmpc import compat
 from lerobot_flowmpc.cli_config import parse_cli
-from lerobot_flowmpc.demo.pipeline import CKPT, env_args
+from lerobot_flowmpc.demo.pipeline import CKPT, env_args, write_results
 from lerobot_flowmpc.demo.processes import evaluate_in_processes, run_parallel, seed_ranges
 from lerobot_flowmpc.eval import evaluate
 from lerobot_flowmpc.paths import check_new_output_dir
@@ -42,7 +43,7 @@ from lerobot_flowmpc.paths import check_new_output_dir
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))  # the branch points' table and the fine-tune
 from chunk_ranking import load_parts, print_table  # noqa: E402
-from finetune_q_on_branches import main as finetune_q  # noqa: E402
+from finetune_q_on_branches import main as finetune_q_main  # noqa: E402
 
 # The evaluated policy: rerank by the fine-tuned Q, at the episode's first chunk only (where it was fitted).
 LABEL = "FlowMPC rerank-q fine-tuned on branches (first chunk)"  # no comma: flowmpc-eval splits labels on it
@@ -79,7 +80,8 @@ class BranchedQConfig:
         if min(self.branch_points, self.eval_episodes, self.eval_batch) < 1 or self.num_chunks < 2:
             raise ValueError(f"branch_points={self.branch_points}, num_chunks={self.num_chunks}, "
                              f"eval_episodes={self.eval_episodes}, eval_batch={self.eval_batch}: need "
-                             "num_chunks >= 2 and the others >= 1; fix those flags")
+                             "num_chunks >= 2 and the others >= 1; fix --branch_points / --num_chunks / "
+                             "--eval_episodes / --eval_batch")
         if self.jobs < 0:
             raise ValueError(f"jobs={self.jobs}: must be >= 0 (0: one per core); fix --jobs")
         branch = range(self.branch_seed, self.branch_seed + self.branch_points)
@@ -102,7 +104,11 @@ def run_env_args(run_dir: Path) -> list[str]:
             raise SystemExit(f"{run_dir / stage / CKPT} not found: --run_dir must hold the benchmark's "
                              "checkpoints")
     s = json.loads(summary.read_text())
-    return env_args(s["task"], s["obs_mode"], s["size"]["episode_length"], s["size"]["camera_size"])
+    try:
+        return env_args(s["task"], s["obs_mode"], s["size"]["episode_length"], s["size"]["camera_size"])
+    except (KeyError, TypeError):
+        raise SystemExit(f"{summary} does not name the task, obs_mode and sizes: pass --run_dir=<an output "
+                         "folder of bench_fm_vs_flowmpc.py>") from None
 
 
 def main(argv: list[str] | None = None) -> dict[str, dict]:
@@ -118,6 +124,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
     print(f"=== [1/3] branched rollouts: {cfg.branch_points} points x {cfg.num_chunks} chunks, seeds "
           f"{cfg.branch_seed}+ ===", flush=True)
     ranges = seed_ranges(cfg.branch_points, workers, 1, cfg.branch_seed)
+    print(f"{len(ranges)} processes; their progress bars: {logs}/branches_*.log", flush=True)
     parts = [out / "branches" / f"{k:02d}" for k in range(len(ranges))]
     branch = [sys.executable, str(HERE / "chunk_ranking.py"), f"--policy_path={online}", *envs,
               f"--num_chunks={cfg.num_chunks}", "--branch_steps=[0]"]
@@ -130,20 +137,16 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
           flush=True)
     tuned = out / "q_on_branches"
     samples = ",".join(map(str, parts))
-    finetune_q([f"--policy_path={online}", f"--samples=[{samples}]", f"--output_dir={tuned}"])
+    finetune_q_main([f"--policy_path={online}", f"--samples=[{samples}]", f"--output_dir={tuned}"])
 
     print(f"\n=== [3/3] evaluation: FM vs {LABEL}, {cfg.eval_episodes} seeds from {cfg.eval_seed}  (elapsed "
           f"{time.perf_counter() - t0:.0f}s) ===", flush=True)
     variants = [evaluate.Variant("FM", str(fm)), evaluate.Variant(LABEL, str(tuned), RERANK_FIRST)]
     results = evaluate_in_processes([(variants, cfg.eval_episodes)], envs, cfg.eval_batch, cfg.eval_seed,
                                     out / "eval_parts", logs, workers)
-    meta = {"env": evaluate.config_metadata(evaluate.parse_env_config(envs)), "n_episodes": cfg.eval_episodes,
-            "seeds": [cfg.eval_seed, cfg.eval_seed + cfg.eval_episodes - 1], "confidence": 0.95,
-            "interval": "wilson", "run_dir": str(cfg.run_dir), "branch_points": cfg.branch_points,
-            "branch_seed": cfg.branch_seed, "num_chunks": cfg.num_chunks}
-    evaluate.write_outputs(out / "eval", results, None, meta)
-    for name in ("results.md", "results.json", "comparison.png"):
-        shutil.copy2(out / "eval" / name, out / name)
+    options = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}
+    write_results(out, results, evaluate.parse_env_config(envs), cfg.eval_episodes, cfg.eval_seed,
+                  options=options, workers=workers)  # seed ranges, hence episodes, depend on workers
     print(f"\nDone in {(time.perf_counter() - t0) / 60:.1f} min; {out}/results.md:\n")
     print((out / "results.md").read_text())
     return results

@@ -81,7 +81,8 @@ def test_branch_finetune_and_paired_evaluation_from_a_benchmark_folder(fm_checkp
     assert {k.split(".")[1] for k in before if not torch.equal(before[k], after[k])} == {"_q"}
     md = (out / "results.md").read_text()
     assert "Env seeds 50-51" in md and bb.LABEL in md and (out / "comparison.png").is_file()
-    assert json.loads((out / "results.json").read_text())["meta"]["branch_points"] == 3
+    meta = json.loads((out / "results.json").read_text())["meta"]
+    assert (meta["options"]["branch_points"], meta["workers"], meta["seeds"]) == (3, 2, [50, 51])
     with pytest.raises(SystemExit, match=f"--output_dir={out} exists and is not empty"):
         bb.main([*args, f"--output_dir={out}"])
 
@@ -91,5 +92,10 @@ def test_refusals_before_any_work(tmp_path):
         bb.main([f"--run_dir={tmp_path}", f"--output_dir={tmp_path / 'o'}"])
     (tmp_path / "summary.json").write_text("{}")
     with pytest.raises(SystemExit, match="fm/checkpoints/last/pretrained_model not found"):
+        bb.main([f"--run_dir={tmp_path}", f"--output_dir={tmp_path / 'o'}"])
+    (tmp_path / "summary.json").write_text('{"task": "PickCube-v1"}')
+    for stage in ("fm", "flowmpc_online"):
+        (tmp_path / stage / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
+    with pytest.raises(SystemExit, match="summary.json does not name the task, obs_mode and sizes"):
         bb.main([f"--run_dir={tmp_path}", f"--output_dir={tmp_path / 'o'}"])
     assert not (tmp_path / "o").exists()

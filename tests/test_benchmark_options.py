@@ -103,8 +103,10 @@ CASES = [
        "100150-100519 overlap the evaluation seeds 100000-100199: the fine-tune would train on the seeds it "
        "is judged on; move --branch_seed"),
       (["--run_dir=r", "--output_dir=o", "--num_chunks=1"], "error: BranchedQConfig: branch_points=370, "
-       "num_chunks=1, eval_episodes=200, eval_batch=10: need num_chunks >= 2 and the others >= 1; fix those "
-       "flags")]),
+       "num_chunks=1, eval_episodes=200, eval_batch=10: need num_chunks >= 2 and the others >= 1; fix "
+       "--branch_points / --num_chunks / --eval_episodes / --eval_batch"),
+      (["--run_dir=r", "--output_dir=o", "--jobs=-1"], "error: BranchedQConfig: jobs=-1: must be >= 0 (0: "
+       "one per core); fix --jobs")]),
     ("paired_runs.py", "PairedRunsConfig", ["--runs=[a,b]", "--label=[x,y]", "--baseline=x/FM"],
      {"runs": [Path("a"), Path("b")], "label": ["x", "y"], "baseline": "x/FM"},
      [(["--runs=[a,b]", "--label=[x]"], "error: PairedRunsConfig: got 2 --runs and 1 --label: give one name "

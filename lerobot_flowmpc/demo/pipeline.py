@@ -125,6 +125,22 @@ def env_args(task: str, obs_mode: str, episode_length: int, camera_size: int) ->
             f"--env.episode_length={episode_length}", "--env.sim_backend=cpu", "--env.render=false", *cam]
 
 
+def write_results(output_dir: Path, results: dict[str, dict], env_cfg, n_episodes: int, first_seed: int,
+                  baselines: list[str] | None = None, **extra) -> None:
+    """The evaluation's files (``evaluate.write_outputs``: results.md pairing every policy with each of
+    ``baselines``, results.json, comparison.png) into ``output_dir/eval`` and copies of them in
+    ``output_dir``; the metadata names the env, the seeds ``first_seed``+, the 95% Wilson intervals and
+    ``extra``."""
+    from lerobot_flowmpc.eval import evaluate
+
+    meta = {"env": evaluate.config_metadata(env_cfg), "n_episodes": n_episodes,
+            "seeds": [first_seed, first_seed + n_episodes - 1], "confidence": 0.95, "interval": "wilson",
+            **extra}
+    evaluate.write_outputs(output_dir / "eval", results, None, meta, baselines)
+    for name in ("results.md", "results.json", "comparison.png"):
+        shutil.copy2(output_dir / "eval" / name, output_dir / name)
+
+
 def run_demo(
     output_dir: Path,
     size: DemoSize,
@@ -278,15 +294,10 @@ def run_demo(
         if ablation_variants:
             results.update(evaluate.evaluate_variants(ablation_variants, env_cfg, n_abl, size.eval_batch,
                                                       EVAL_SEED))
-    meta = {"env": evaluate.config_metadata(env_cfg), "n_episodes": size.eval_episodes,
-            "seeds": [EVAL_SEED, EVAL_SEED + size.eval_episodes - 1], "confidence": 0.95,
-            "interval": "wilson"}
     baselines = ["FM", CONTROL_LABEL] if CONTROL_LABEL in results else None  # the control's own pairs
-    evaluate.write_outputs(eval_dir, results, None, meta, baselines)
+    write_results(output_dir, results, env_cfg, size.eval_episodes, EVAL_SEED, baselines)
     out = {"results": results, "output_dir": str(eval_dir)}
     stage_done("eval", t)
-    for name in ("results.md", "results.json", "comparison.png"):
-        shutil.copy2(eval_dir / name, output_dir / name)
     if (online_dir / "curve.png").is_file():
         shutil.copy2(online_dir / "curve.png", output_dir / "curve.png")
     total = time.perf_counter() - t0

@@ -135,33 +135,34 @@ class FlowMPCConfig(PreTrainedConfig):
     # Penalty on Q-ensemble disagreement in J: J -= uncertainty_coef * std over heads (0: off).
     uncertainty_coef: float = 0.0
     # Trust region (mode flowmpc): every candidate stays within +-trust_radius (normalized actions) of the
-    # FM policy's own chunk, executed as the FM executes it; 0 = the FM policy exactly, null = off.
+    # anchor chunk (anchor_choice), executed as the FM executes its chunks; 0 = the anchor exactly, null =
+    # off.
     trust_radius: float | None = None
     # Trust region from the FM's own uncertainty: radius = trust_scale * std of the K_pi proposals per step
     # and coordinate (capped by trust_radius when set); null = off.
     trust_scale: float | None = None
-    # Keep the FM's own action unless the planned sequence's J beats the FM plan's J by this margin
+    # Keep the anchor's action unless the planned sequence's J beats the anchor plan's J by this margin
     # (mode flowmpc; a conservative improvement step; null = off).
     anchor_margin: float | None = None
-    # The chunk the trust region and margin keep the planner near (mode flowmpc): "fm" (the FM's first draw,
-    # its own chunk) or "rerank" (the chunk rerank mode would execute: rerank_score, rerank_top_k, for the
-    # episode's first rerank_chunks chunks, the FM's draw after them).
+    # The anchor chunk of trust_radius, trust_scale, anchor_margin and hold_reward (mode flowmpc): "fm" (the
+    # FM's first draw, its own chunk) or "rerank" (the chunk rerank mode would execute: rerank_score,
+    # rerank_top_k, for the episode's first rerank_chunks chunks, the FM's draw after them).
     anchor_choice: str = "fm"
-    # Hold a success the FM already has: execute the FM's own action where the model predicts its reward
+    # Hold a success the anchor already has: execute the anchor's action where the model predicts its reward
     # r_hat(x_t, a_t) >= hold_reward (mode flowmpc; null = off).
     hold_reward: float | None = None
     # Normalized model-state entries are clipped to [-state_clip, state_clip] (MIN_MAX maps the
     # demonstrations to [-1, 1]; off-data states, e.g. a tilted gripper, can reach 100s); 0 disables.
     state_clip: float = 5.0
-    # Rerank mode: actions of each FM chunk rolled out and scored by J (then Q); 0 = the FM's
-    # n_action_steps, i.e. exactly the part of the chunk that will be executed.
+    # Rerank mode (and anchor_choice=rerank): actions of each FM chunk rolled out and scored by J (then Q);
+    # 0 = the FM's n_action_steps, i.e. exactly the part of the chunk that will be executed.
     rerank_horizon: int = 1
-    # Rerank mode: the executed chunk is drawn uniformly from the rerank_top_k best by rerank_score (1: the
-    # best; a hedge against a noisy ranking, whose single best is often noise).
+    # Rerank mode (and anchor_choice=rerank): the chunk is drawn uniformly from the rerank_top_k best by
+    # rerank_score (1: the best; a hedge against a noisy ranking, whose single best is often noise).
     rerank_top_k: int = 1
-    # Rerank mode: what ranks the chunks: "j" (J over rerank_horizon actions), "q" (the Q ensemble at the
-    # current state and the chunk's first action, Q_min(x_t, a_t) with value_form=paper; no model rollout)
-    # or "preference" (rerank_preference; no world model).
+    # Rerank mode (and anchor_choice=rerank): what ranks the chunks: "j" (J over rerank_horizon actions),
+    # "q" (the Q ensemble at the current state and the chunk's first action, Q_min(x_t, a_t) with
+    # value_form=paper; no model rollout) or "preference" (rerank_preference; no world model).
     rerank_score: str = "j"
     # Weights of a chunk preference fitted on branched rollouts (first n actions x action dim, step-major;
     # written by benchmarks/fit_chunk_preference.py; null = none).
@@ -215,10 +216,10 @@ class FlowMPCConfig(PreTrainedConfig):
             (self.rerank_chunks >= 0, ("rerank_chunks",), "must be >= 0 (0: every chunk)"),
             (self.anchor_choice in ANCHOR_CHOICES, ("anchor_choice",), f"must be one of {ANCHOR_CHOICES}"),
             (
-                self.anchor_choice == "fm" or self.has_anchor,
+                self.anchor_choice == "fm" or self.mode != "flowmpc" or self.has_anchor,
                 ("anchor_choice", "trust_radius", "trust_scale", "anchor_margin", "hold_reward"),
                 "the anchor is only used by a constraint: set trust_radius, trust_scale, anchor_margin or "
-                "hold_reward",
+                "hold_reward, or leave anchor_choice=fm",
             ),
             (
                 self.rerank_score != "preference" or bool(self.rerank_preference),

@@ -160,7 +160,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         self._prev_mean: Tensor | None = None
-        self._anchor: Tensor | None = None  # trust region: the FM chunk (B, Hf, A) the FM would execute
+        self._anchor: Tensor | None = None  # trust region: the anchor chunk (B, Hf, A) (anchor_choice)
         self._anchor_step = 0  # actions of the anchor chunk already executed
         self._queue: deque = deque()  # rerank mode: actions (B, A) of the chosen chunk still to execute
         self._chunks_ranked = 0  # chunks rerank chose (executed or anchored) since reset(), all envs together
@@ -319,7 +319,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
         """Put the FM policy's own plan first: its current chunk, advanced by the actions already executed and
         resampled (from the fresh proposals) every n_action_steps, as the FM executes its chunks (its first
         action is exactly the FM's; planned steps past the executed part use the rest of the same chunk).
-        With anchor_choice="rerank" a fresh chunk is the one rerank mode would execute (x (B, Dx))."""
+        With anchor_choice="rerank" a fresh chunk is the one rerank mode would execute (x (B, Dx)); it then
+        stands first and also keeps its own place among the proposals (the FM's first draw is left out)."""
         n_exec = self.fm_config.n_action_steps
         if self._anchor is not None and self._anchor.shape[0] != proposals.shape[0]:
             self._anchor, self._chunks_ranked = None, 0  # the number of envs changed: a new start

@@ -22,8 +22,9 @@ Choices (documented here, as the paper leaves them open):
   elites, N(centre, residual_std^2), so every sample stays next to an FM chunk (SAILOR's residual around the
   base policy's plan). All samples are clamped to the action bounds [-1, 1].
 - ``trust_radius`` r (a policy constraint, as SAILOR's clipped residual around the base policy's plan):
-  proposals[:, 0] is the anchor, the FM chunk the FM policy itself would execute now, and every candidate
-  is clamped to [anchor - r, anchor + r]; r = 0 gives exactly the FM policy, None turns the constraint off.
+  proposals[:, 0] is the anchor, the chunk the FM policy itself would execute now (or another the policy
+  chose: its ``anchor_choice``), and every candidate is clamped to [anchor - r, anchor + r]; r = 0 executes
+  the anchor exactly, None turns the constraint off.
   ``trust_scale`` k makes the region the FM's own uncertainty: r = k * std over the proposals, per step and
   action coordinate (capped by ``trust_radius`` when both are set), so the planner may move where the FM
   proposals disagree and follows the FM where they agree (e.g. holding still at the goal).
