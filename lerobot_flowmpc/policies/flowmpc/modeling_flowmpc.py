@@ -262,6 +262,8 @@ class FlowMPCPolicy(PreTrainedPolicy):
         if self.config.mode == "fm_only":
             return self.fm.select_action(batch)
         checks.check_observation(batch, self.config.input_features, self.name)
+        if self._history and self._history[-1][0][OBS_STATE].shape[0] != batch[OBS_STATE].shape[0]:
+            self.reset()  # another number of envs without reset(): a new start (history, queue, anchor, mean)
         frame = {k: batch[k].unsqueeze(1) for k in [OBS_STATE, *self.image_keys]}  # (B, 1, ...)
         z_viz = self.encode_viz(frame)  # (B, 1, viz) or None
         if not self._history:
@@ -272,10 +274,6 @@ class FlowMPCPolicy(PreTrainedPolicy):
         x = state if z_viz is None else torch.cat([state, z_viz[:, 0].to(state.dtype)], -1)  # (B, Dx)
         x = self.clip_states(x)
 
-        if self._prev_mean is not None and self._prev_mean.shape[0] != x.shape[0]:
-            self._prev_mean = None  # the number of envs changed: no warm start
-        if self._queue and self._queue[0].shape[0] != x.shape[0]:
-            self._queue, self._chunks_ranked = deque(), 0  # rerank, the number of envs changed: a new start
         gen = self._get_generator()
         if self.config.mode == "rerank" and self._queue:
             return self._explore_noise(self._queue.popleft(), gen)
@@ -322,8 +320,6 @@ class FlowMPCPolicy(PreTrainedPolicy):
         With anchor_choice="rerank" a fresh chunk is the one rerank mode would execute (x (B, Dx)); it then
         stands first and also keeps its own place among the proposals (the FM's first draw is left out)."""
         n_exec = self.fm_config.n_action_steps
-        if self._anchor is not None and self._anchor.shape[0] != proposals.shape[0]:
-            self._anchor, self._chunks_ranked = None, 0  # the number of envs changed: a new start
         if self._anchor is None or self._anchor_step >= n_exec:
             self._anchor, self._anchor_step = proposals[:, 0], 0  # (B, Hf, A): a fresh FM chunk
             ranked = self.config.rerank_chunks == 0 or self._chunks_ranked < self.config.rerank_chunks
