@@ -446,27 +446,30 @@ def test_anchor_choice_rerank_centres_the_trust_region_on_reranks_chunk(fm_dirs)
 
 
 @pytest.mark.parametrize("mode", ["rerank", "flowmpc"])
-def test_another_number_of_envs_without_reset_is_a_new_start(fm_dirs, mode):
-    """A batch of 3 envs after a whole chunk for 2 (a chunk boundary, no reset()) is planned as by a fresh
-    policy: its first chunk is ranked again (rerank_chunks=1), the history holds only its own frames."""
+@pytest.mark.parametrize("at", ["mid_chunk", "chunk_boundary"])
+def test_another_number_of_envs_without_reset_is_a_new_start(fm_dirs, mode, at):
+    """A batch of 3 envs after some steps for 2 (mid-chunk or at a chunk boundary, no reset()) is planned as
+    by a fresh policy: its first chunk ranked again (rerank_chunks=1), its history its own frames only."""
     kw = dict(mode=mode, num_fm_samples=5, rerank_score="q", rerank_chunks=1)
-    kw.update(trust_radius=0.0, anchor_choice="rerank") if mode == "flowmpc" else None
+    if mode == "flowmpc":
+        kw.update(trust_radius=0.0, anchor_choice="rerank")
     used, fresh = (FlowMPCPolicy(small_cfg(fm_dirs[False], **kw)).eval() for _ in range(2))
-    n, hf = used.fm_config.n_action_steps, used.fm_config.horizon
+    n, hf = used.fm_config.n_action_steps, used.fm_config.horizon  # n = 2
+    steps_before = 1 if at == "mid_chunk" else n
     g = torch.Generator().manual_seed(0)
-    calls = 1 if mode == "rerank" else n  # FM draws in the first chunk: rerank draws once per chunk
+    calls = 1 if mode == "rerank" else steps_before  # FM draws before the switch: rerank draws once a chunk
     two = [torch.rand(2, 5, hf, ACTION_DIM, generator=g) * 2 - 1 for _ in range(calls)]
     three = torch.rand(3, 5, hf, ACTION_DIM, generator=g) * 2 - 1
-    seen = []
+    histories = {}
     for policy, draws in ((used, [*two, three]), (fresh, [three])):
         policy.world_model.q = lambda z, a: torch.stack([a[..., 1], a[..., 1] + 1])  # Q_min: a_0's 2nd entry
 
-        def sample(batch, num_samples, generator=None, z_viz=None, draws=draws):
-            seen.append(batch[STATE].shape[:2])  # (B, n_obs_steps)
+        def sample(batch, num_samples, generator=None, z_viz=None, draws=draws, policy=policy):
+            histories[id(policy)] = batch[STATE]  # (B, n_obs_steps, Ds): the frames the FM conditions on
             return draws.pop(0)
 
         policy.fm.sample_action_chunks = sample
-    for i in range(n):
+    for i in range(steps_before):
         used.select_action(obs(False, seed=i))
     frame = {STATE: torch.rand(3, D_S, generator=g) * 2 - 1}
     action = used.select_action(frame)
@@ -474,9 +477,8 @@ def test_another_number_of_envs_without_reset_is_a_new_start(fm_dirs, mode):
     assert not torch.equal(best, torch.zeros(3, dtype=torch.long))
     torch.testing.assert_close(action, three[torch.arange(3), best, 0], atol=0, rtol=0)
     torch.testing.assert_close(action, fresh.select_action(frame), atol=0, rtol=0)
+    torch.testing.assert_close(histories[id(used)], histories[id(fresh)], atol=0, rtol=0)
     assert used._chunks_ranked == fresh._chunks_ranked == 1
-    n_obs = used.fm_config.n_obs_steps
-    assert seen[-2] == seen[-1] == (3, n_obs) and seen[0] == (2, n_obs)
 
 
 def test_flowmpc_encodes_and_saves_through_the_fms_ema(fm_checkpoint, tmp_path):
