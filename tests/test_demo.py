@@ -49,6 +49,12 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
          "0: no EMA); fix --size.fm_ema_decay"),
         (["--size.fm_pool=avg"], "error: FullSize: size.fm_pool='avg': choose one of ('spatial_softmax', "
          "'flatten'); fix --size.fm_pool"),
+        (["--eval_seed=200"], "error: DemoConfig: eval_seed=200: the evaluation seeds 200-299 must lie in "
+         "100000-299999, apart from the demonstrations' and the online phase's (10000+, 300000+); fix "
+         "--eval_seed"),
+        (["--eval_seed=299950"], "error: DemoConfig: eval_seed=299950: the evaluation seeds 299950-300049 "
+         "must lie in 100000-299999, apart from the demonstrations' and the online phase's (10000+, "
+         "300000+); fix --eval_seed"),
     ]:
         with pytest.raises(SystemExit) as err:
             parse_cli(DemoConfig, argv)
@@ -133,7 +139,7 @@ def test_demo_toy_pipeline_with_a_sac_expert_and_the_latent_world_model(tmp_path
     size = dataclasses.replace(TOY, eval_batch=1)  # two seed ranges of one episode per policy
     # eval_jobs=2: flowmpc-eval processes (the toy pipeline above evaluates in-process)
     result = run_demo(out, size, quiet=True, expert="sac", world_model="latent", horizon=2, eval_jobs=2,
-                      reward_mode="normalized_dense")  # ManiSkill's shaped reward
+                      reward_mode="normalized_dense", eval_seed=150_000)  # ManiSkill's shaped reward
     printed = capsys.readouterr().out
     for stage in range(1, 7):
         assert f"=== [{stage}/6]" in printed  # the SAC expert is trained first
@@ -150,7 +156,7 @@ def test_demo_toy_pipeline_with_a_sac_expert_and_the_latent_world_model(tmp_path
     assert ((rewards > 0) & (rewards < 1)).any()  # shaped, not binary
     summary = json.loads((out / "summary.json").read_text())
     assert (summary["expert"], summary["expert_path"]) == ("sac", str(out / "sac"))
-    assert summary["reward_mode"] == "normalized_dense"
+    assert (summary["reward_mode"], summary["eval_seed"]) == ("normalized_dense", 150_000)
     online_cfg = json.loads((out / "flowmpc_online" / "checkpoints" / "last" / "pretrained_model" /
                              "config.json").read_text())
     assert (online_cfg["world_model"], online_cfg["horizon"]) == ("latent", 2)  # the paper's YCB variant
@@ -162,7 +168,7 @@ def test_demo_toy_pipeline_with_a_sac_expert_and_the_latent_world_model(tmp_path
     parts = [json.loads((out / "eval_parts" / f"{k:02d}" / "results.json").read_text())["results"]
              for k in range(6)]
     for label, res in result["results"].items():  # the two ranges merged back in seed order
-        assert [e["seed"] for e in res["episodes"]] == [100_000, 100_001] and res["n_episodes"] == 2, label
+        assert [e["seed"] for e in res["episodes"]] == [150_000, 150_001] and res["n_episodes"] == 2, label
         part_s = [part[label]["eval_s"] for part in parts if label in part]
         assert len(part_s) == 2 and res["eval_s"] == sum(part_s)
 

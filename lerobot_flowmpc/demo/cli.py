@@ -27,7 +27,7 @@ def run_config(cfg: DemoConfig) -> dict:
                     flowmpc_mode=cfg.flowmpc_mode, ablations=cfg.ablations, rerank=cfg.rerank,
                     control=cfg.control, expert=cfg.expert, expert_path=cfg.expert_path,
                     world_model=cfg.world_model, horizon=cfg.horizon, task=cfg.task, eval_jobs=cfg.eval_jobs,
-                    reward_mode=cfg.reward_mode)
+                    reward_mode=cfg.reward_mode, eval_seed=cfg.eval_seed)
 
 
 def main(argv: Sequence[str] | None = None) -> dict:

@@ -21,6 +21,9 @@ from lerobot_flowmpc.envs.configuration_maniskill import OBS_MODES
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import SMALL_CONV_POOLS
 from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import WORLD_MODELS
 
+# Seeds: demonstrations seed .. seed + episodes - 1, online collection 10000+, online evaluation 300000+,
+# the reported evaluation 100000+ (validation runs use 200000+).
+ONLINE_SEED, ONLINE_EVAL_SEED, EVAL_SEED = 10_000, 300_000, 100_000
 # The planner modes the demo trains and evaluates with (a subset of configuration_flowmpc.MODES).
 FLOWMPC_MODES = ("flowmpc", "rerank")
 # The ManiSkill rewards the world model can learn (its reward head is a BCE on values in [0, 1]).
@@ -289,6 +292,8 @@ class DemoConfig:
     quiet: bool = False
     # flowmpc-eval processes at once, each policy's seeds split over them (0: one per core; 1: in-process).
     eval_jobs: int = 0
+    # First seed of the evaluation episodes (the held-out range 100000-299999: its own seed, seed + 1, ...).
+    eval_seed: int = EVAL_SEED
 
     @reports_errors
     def __post_init__(self) -> None:
@@ -306,6 +311,11 @@ class DemoConfig:
                              f"{self.flowmpc_mode!r}: add --flowmpc_mode=flowmpc or drop --control")
         if self.eval_jobs < 0:
             raise ValueError(f"eval_jobs={self.eval_jobs}: must be >= 0; fix --eval_jobs")
+        last = self.eval_seed + self.size.eval_episodes - 1
+        if self.eval_seed < EVAL_SEED or last >= ONLINE_EVAL_SEED:
+            raise ValueError(f"eval_seed={self.eval_seed}: the evaluation seeds {self.eval_seed}-{last} must "
+                             f"lie in {EVAL_SEED}-{ONLINE_EVAL_SEED - 1}, apart from the demonstrations' and "
+                             f"the online phase's ({ONLINE_SEED}+, {ONLINE_EVAL_SEED}+); fix --eval_seed")
         if self.size.fm_aux_coef > 0 and self.obs_mode != "rgb":
             raise ValueError(f"size.fm_aux_coef={self.size.fm_aux_coef} regresses the privileged state from "
                              "the camera latent: add --obs_mode=rgb or drop --size.fm_aux_coef")

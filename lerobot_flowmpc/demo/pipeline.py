@@ -33,7 +33,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from lerobot_flowmpc.demo.config import DemoSize
+from lerobot_flowmpc.demo.config import EVAL_SEED, ONLINE_EVAL_SEED, ONLINE_SEED, DemoSize
 from lerobot_flowmpc.demo.processes import evaluate_in_processes, run_stage
 from lerobot_flowmpc.paths import check_new_output_dir
 
@@ -57,9 +57,6 @@ SAC_RECIPE = (
 )
 # The planner's control row (``control``): the FM's chunks executed through the planner, trust_radius = 0.
 CONTROL_LABEL = "FM through the planner (trust_radius=0)"
-# Seeds: demonstrations seed .. seed + episodes - 1, online collection 10000+, online evaluation 300000+,
-# the reported evaluation 100000+.
-ONLINE_SEED, ONLINE_EVAL_SEED, EVAL_SEED = 10_000, 300_000, 100_000
 
 
 def cpu_seconds() -> float:
@@ -158,6 +155,7 @@ def run_demo(
     task: str = "PickCube-v1",
     eval_jobs: int = 0,
     reward_mode: str = "sparse",
+    eval_seed: int = EVAL_SEED,
 ) -> dict:
     """Run all stages into ``output_dir`` (must be new); returns the evaluation results.
 
@@ -174,7 +172,8 @@ def run_demo(
     ``eval_jobs``: ``flowmpc-eval`` processes at once, each policy's seeds split into that many ranges (0: one
     per CPU core; 1: one policy after the other in this process). ``reward_mode``: the demonstrations' and
     the online phase's ManiSkill reward, which the world model learns (``sparse``: binary, the paper's;
-    ``normalized_dense``: ManiSkill's shaped reward in [0, 1]); the evaluation measures success either way."""
+    ``normalized_dense``: ManiSkill's shaped reward in [0, 1]); the evaluation measures success either way.
+    ``eval_seed``: the first evaluation seed (every policy on the ``size.eval_episodes`` seeds from it)."""
     import lerobot_flowmpc  # noqa: F401
     from lerobot_flowmpc.datasets.collect import collect_demos
     from lerobot_flowmpc.datasets.writing import quiet_writer_logs
@@ -286,16 +285,16 @@ def run_demo(
     workers = eval_jobs or os.cpu_count() or 1
     if workers > 1:
         groups = [(variants, size.eval_episodes), (ablation_variants, n_abl)]
-        results = evaluate_in_processes(groups, envs, size.eval_batch, EVAL_SEED,
+        results = evaluate_in_processes(groups, envs, size.eval_batch, eval_seed,
                                         output_dir / "eval_parts", logs, workers)
     else:
         results = evaluate.evaluate_variants(variants, env_cfg, size.eval_episodes, size.eval_batch,
-                                             EVAL_SEED)
+                                             eval_seed)
         if ablation_variants:
             results.update(evaluate.evaluate_variants(ablation_variants, env_cfg, n_abl, size.eval_batch,
-                                                      EVAL_SEED))
+                                                      eval_seed))
     baselines = ["FM", CONTROL_LABEL] if CONTROL_LABEL in results else None  # the control's own pairs
-    write_results(output_dir, results, env_cfg, size.eval_episodes, EVAL_SEED, baselines)
+    write_results(output_dir, results, env_cfg, size.eval_episodes, eval_seed, baselines)
     out = {"results": results, "output_dir": str(eval_dir)}
     stage_done("eval", t)
     if (online_dir / "curve.png").is_file():
@@ -303,7 +302,7 @@ def run_demo(
     total = time.perf_counter() - t0
     summary = {"size": asdict(size), "task": task, "obs_mode": obs_mode, "seed": seed,
                "flowmpc_mode": flowmpc_mode, "reward_mode": reward_mode,
-               "world_model": world_model, "horizon": horizon, "eval_jobs": eval_jobs,
+               "world_model": world_model, "horizon": horizon, "eval_jobs": eval_jobs, "eval_seed": eval_seed,
                "expert": expert, "expert_path": None if expert_path is None else str(expert_path),
                "stage_seconds": stage_s,
                "stage_cpu_seconds": stage_cpu,
