@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+from pathlib import Path
 
 import draccus
 import numpy as np
@@ -163,10 +164,12 @@ def test_demo_toy_pipeline_with_a_sac_expert_and_the_latent_world_model(tmp_path
     assert set(summary["stage_seconds"]) == {"sac_train", "collect", "fm_train", "flowmpc_offline_train",
                                              "flowmpc_online", "eval"}
     assert list(result["results"]) == ["FM", "FlowMPC", "FlowMPC rerank"]
-    eval_logs = sorted(p.name for p in (out / "logs").glob("eval_*.log"))  # one flowmpc-eval per seed range
-    assert eval_logs == [f"eval_{k:02d}.log" for k in range(6)]
+    # one flowmpc-eval per seed range and set of overrides: FM and FlowMPC share theirs, rerank has its own
+    eval_logs = sorted(p.name for p in (out / "logs").glob("eval_*.log"))
+    assert eval_logs == [f"eval_{k:02d}.log" for k in range(4)]
     parts = [json.loads((out / "eval_parts" / f"{k:02d}" / "results.json").read_text())["results"]
-             for k in range(6)]
+             for k in range(4)]
+    assert [sorted(part) for part in parts] == [["FM", "FlowMPC"]] * 2 + [["FlowMPC rerank"]] * 2
     for label, res in result["results"].items():  # the two ranges merged back in seed order
         assert [e["seed"] for e in res["episodes"]] == [150_000, 150_001] and res["n_episodes"] == 2, label
         part_s = [part[label]["eval_s"] for part in parts if label in part]
@@ -191,3 +194,40 @@ def test_merged_seed_ranges_equal_one_evaluation_of_all_seeds():
     variant = Variant("FlowMPC", "ckpt", ["--mode=rerank"])
     parts = [variant_result(variant, episodes[:3], 2.0), variant_result(variant, episodes[3:], 1.5)]
     assert merge_parts(variant, parts) == variant_result(variant, episodes, 3.5)
+
+
+def test_variants_with_the_same_overrides_share_a_process_per_seed_range(tmp_path, monkeypatch):
+    """evaluate_in_processes: one flowmpc-eval per seed range and set of overrides, each result merged back
+    from its own ranges in seed order, in the variants' order."""
+    from lerobot_flowmpc.demo import processes
+
+    def fake_run(jobs, workers):  # each job writes what flowmpc-eval would: one result per --label
+        assert workers == 2
+        for cmd, _ in jobs:
+            flag = {a.partition("=")[0]: a.partition("=")[2] for a in cmd if "=" in a}
+            seed, n = int(flag["--seed"]), int(flag["--n_episodes"])
+            episodes = [EpisodeResult(seed=s, anytime=True, end=s % 2 == 0, sum_reward=0.0, length=5)
+                        for s in range(seed, seed + n)]
+            labels = [a.removeprefix("--label=") for a in cmd if a.startswith("--label=")]
+            out = Path(flag["--output_dir"])
+            out.mkdir(parents=True)
+            (out / "results.json").write_text(json.dumps({"results": {
+                label: variant_result(Variant(label, "p"), episodes, 1.0) for label in labels}}))
+            jobs_seen.append(cmd[3:])
+
+    jobs_seen: list[list[str]] = []
+    monkeypatch.setattr(processes, "run_parallel", fake_run)
+    fm, planner = Variant("FM", "fm"), Variant("FlowMPC", "wm")
+    rerank, abl = Variant("rerank", "wm", ["--mode=rerank"]), Variant("offline", "off")
+    results = processes.evaluate_in_processes([([fm, planner, rerank], 20), ([abl], 10)], ["--env.task=T"], 5,
+                                              100, tmp_path, tmp_path, workers=2)
+    assert [job[:4] for job in jobs_seen] == [
+        ["--env.task=T", "--policy.path=fm", "--policy.path=wm", "--label=FM"]] * 2 + [
+        ["--env.task=T", "--policy.path=wm", "--label=rerank", "--policy.mode=rerank"]] * 2 + [
+        ["--env.task=T", "--policy.path=off", "--label=offline", "--n_episodes=5"]] * 2
+    seeds = [next(a for a in job if a.startswith("--seed=")) for job in jobs_seen]
+    assert seeds == ["--seed=100", "--seed=110"] * 2 + ["--seed=100", "--seed=105"]  # 10 ablation episodes
+    assert list(results) == ["FM", "FlowMPC", "rerank", "offline"]
+    for label, n in (("FM", 20), ("FlowMPC", 20), ("rerank", 20), ("offline", 10)):
+        assert [e["seed"] for e in results[label]["episodes"]] == list(range(100, 100 + n))
+        assert results[label]["eval_s"] == 2.0 and results[label]["end"]["successes"] == n // 2

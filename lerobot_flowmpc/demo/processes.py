@@ -3,7 +3,9 @@
 
 Every stage gets one torch thread (``stage_env``), so on an N-core machine N evaluation processes fill it.
 An evaluation is split by seed ranges, not by policy: the planner costs several times the FM per episode, so
-one process per policy would leave the cores idle while the slowest one finishes.
+one process per policy would leave the cores idle while the slowest one finishes. Policies evaluated with
+the same overrides (the FM and the planner) share each range's process, which saves a start-up (about 10 s
+of imports and env creation on a 2-core CPU) per range.
 """
 
 from __future__ import annotations
@@ -96,22 +98,25 @@ def evaluate_in_processes(groups: list[tuple[list, int]], env_args: list[str], b
                           parts_dir: Path, logs: Path, workers: int) -> dict[str, dict]:
     """``flowmpc-eval`` on ``workers`` seed ranges of each variant (groups: variants and their episode count,
     seeds ``start_seed``+), ``workers`` processes at a time; returns ``{label: result}`` in the variants'
-    order, as ``evaluate_variants``. Each process seeds torch with its range's first env seed."""
-    jobs, outs = [], []
+    order, as ``evaluate_variants``. Variants with the same overrides share a process per seed range (one
+    start-up, one env), each evaluated after ``set_seed(first seed of the range)``, so the episodes do not
+    depend on what shares its process."""
+    jobs, outs = [], {}
     for variants, n_episodes in groups:
+        same_overrides: dict[tuple[str, ...], list] = {}
         for variant in variants:
-            overrides = [f"--policy.{o.removeprefix('--')}" for o in variant.overrides]
-            variant_outs = []
+            same_overrides.setdefault(tuple(variant.overrides), []).append(variant)
+        for overrides, shared in same_overrides.items():
+            flags = [*(f"--policy.path={v.path}" for v in shared), *(f"--label={v.label}" for v in shared),
+                     *(f"--policy.{o.removeprefix('--')}" for o in overrides)]
             for first, n in seed_ranges(n_episodes, workers, batch, start_seed):
-                k = len(jobs)
-                out = parts_dir / f"{k:02d}"
-                jobs.append(([sys.executable, "-m", "lerobot_flowmpc.eval.cli", *env_args,
-                              f"--policy.path={variant.path}", f"--label={variant.label}", *overrides,
+                out = parts_dir / f"{len(jobs):02d}"
+                jobs.append(([sys.executable, "-m", "lerobot_flowmpc.eval.cli", *env_args, *flags,
                               f"--n_episodes={n}", f"--batch_size={batch}", f"--seed={first}",
-                              f"--output_dir={out}"], logs / f"eval_{k:02d}.log"))
-                variant_outs.append(out)
-            outs.append((variant, variant_outs))
+                              f"--output_dir={out}"], logs / f"eval_{len(jobs):02d}.log"))
+                for v in shared:
+                    outs.setdefault(v.label, []).append(out)
     run_parallel(jobs, workers)
-    return {variant.label: merge_parts(variant, [json.loads((out / "results.json").read_text())["results"]
-                                                 [variant.label] for out in variant_outs])
-            for variant, variant_outs in outs}
+    return {v.label: merge_parts(v, [json.loads((out / "results.json").read_text())["results"][v.label]
+                                     for out in outs[v.label]])
+            for variants, _ in groups for v in variants}
