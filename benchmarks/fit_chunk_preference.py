@@ -108,9 +108,9 @@ def held_out_points(parts: list[dict[str, Tensor]], folders: list[Path],
     return points
 
 
-def flowmpc_config(policy_path: str, chunk_shape: tuple[int, ...]) -> dict:
+def flowmpc_config(policy_path: str, chunk_shape: tuple[int, ...] | None = None) -> dict:
     """The checkpoint's config.json, after checking that it is a FlowMPC one whose FM makes chunks of
-    ``chunk_shape`` (horizon, action dim), those of the branch points."""
+    ``chunk_shape`` (horizon, action dim), those of the branch points (None: any)."""
     path = Path(policy_path) / "config.json"
     if not path.is_file():
         raise SystemExit(f"--policy_path={policy_path} is no local checkpoint folder (no config.json): pass "
@@ -120,15 +120,15 @@ def flowmpc_config(policy_path: str, chunk_shape: tuple[int, ...]) -> dict:
         raise SystemExit(f"{policy_path} is a {config.get('type')!r} checkpoint: pass a FlowMPC one")
     fm = config["fm_config"]
     shape = (fm["horizon"], fm["output_features"]["action"]["shape"][0])
-    if shape != tuple(chunk_shape):
+    if chunk_shape is not None and shape != tuple(chunk_shape):
         raise SystemExit(f"{policy_path}'s FM makes chunks of shape {shape} (actions x action dim), the "
                          f"branch points hold {tuple(chunk_shape)}: pass the checkpoint whose FM made them")
     return config
 
 
-def record_fit(folder: Path, cfg: BranchFitConfig) -> None:
-    """Write how a checkpoint was fitted (the script's options: samples, steps, ...) as FIT_RECORD in it."""
-    (folder / FIT_RECORD).write_text(json.dumps(asdict(cfg), default=str, indent=2))
+def record_fit(folder: Path, cfg, name: str = FIT_RECORD) -> None:
+    """Write how a checkpoint was fitted (the script's options: samples, steps, ...) as ``name`` in it."""
+    (folder / name).write_text(json.dumps(asdict(cfg), default=str, indent=2))
 
 
 def write_checkpoint(cfg: FitPreferenceConfig, config: dict, weights: Tensor) -> None:

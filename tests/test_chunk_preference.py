@@ -6,7 +6,7 @@ import json
 
 import pytest
 import torch
-from conftest import load_benchmark
+from conftest import load_benchmark, save_flowmpc_checkpoint
 from safetensors.torch import save_file
 
 from lerobot_flowmpc.policies.flowmpc.chunk_preference import (
@@ -15,7 +15,6 @@ from lerobot_flowmpc.policies.flowmpc.chunk_preference import (
     fit_preference,
     preference_scores,
 )
-from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
 from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
 from lerobot_flowmpc.policies.flowmpc.planner import PlannerConfig
 from lerobot_flowmpc.policies.flowmpc.rerank import rank_proposals
@@ -87,23 +86,11 @@ def _save_samples(folder, chunks, end, first_seed, x_dim):
               folder / "branch_samples.safetensors")
 
 
-def _flowmpc_checkpoint(fm_checkpoint, d_s: int, ckpt):
-    """A small FlowMPC checkpoint (untrained world model, processors saved) over a state-only toy FM."""
-    from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors
-
-    cfg = FlowMPCConfig(fm_policy_path=str(fm_checkpoint(state_dim=d_s, with_camera=False)), device="cpu",
-                        hidden_dim=32, num_layers=1, num_q=2, push_to_hub=False)
-    FlowMPCPolicy(cfg).save_pretrained(ckpt)
-    for processor in make_flowmpc_pre_post_processors(cfg):
-        processor.save_pretrained(ckpt)
-    return cfg, ckpt
-
-
 def test_fit_script_prints_held_out_rows_and_writes_a_checkpoint_that_ranks(fm_checkpoint, tmp_path, capsys):
     fit = load_benchmark("fit_chunk_preference.py")
     cr = load_benchmark("chunk_ranking.py")
     d_s = 7
-    cfg, ckpt = _flowmpc_checkpoint(fm_checkpoint, d_s, tmp_path / "flowmpc")
+    cfg, ckpt = save_flowmpc_checkpoint(fm_checkpoint, d_s, tmp_path / "flowmpc")
     hf = cfg.fm_config["horizon"]
     folders = []
     for i in range(3):
@@ -162,7 +149,7 @@ def test_q_fine_tuned_on_branch_points_ranks_them_and_changes_nothing_else(fm_ch
     from lerobot_flowmpc.eval.metrics import auc
 
     d_s = 7
-    cfg, ckpt = _flowmpc_checkpoint(fm_checkpoint, d_s, tmp_path / "flowmpc")
+    cfg, ckpt = save_flowmpc_checkpoint(fm_checkpoint, d_s, tmp_path / "flowmpc")
     hf, folders = cfg.fm_config["horizon"], []
     g = torch.Generator().manual_seed(0)
     for i in range(2):

@@ -127,6 +127,12 @@ class _WorldModelBase(nn.Module):
         for online, target in self._target_pairs():
             lerp_parameters_(target, online, self.tau)
 
+    @torch.no_grad()
+    def sync_targets(self) -> None:
+        """Set every target network to its online network (after refitting the heads outside TD training)."""
+        for online, target in self._target_pairs():
+            target.load_state_dict(online.state_dict())
+
     def _target_pairs(self) -> list[tuple[nn.Module, nn.Module]]:
         return [(self._q, self._q_target)]
 
