@@ -26,7 +26,7 @@ object pose; FlowMPC's model state x = [s, z_viz] with the frozen FM's visual la
 camera stored as PNG, 200 demos, FM 64 x 8000 without random crop, its encoder resizing to 64x64 and
 flattening the feature map, 8000 online env steps (no success curve unless ``--size.online_eval_freq=2000``),
 200 evaluation episodes per policy. The evaluation stage splits each policy's seeds into one range per core,
-one ``flowmpc-eval`` process each (``--eval_jobs``), shared by the policies evaluated without overrides.
+one ``flowmpc-eval`` process each (``--eval_jobs``), shared by the FM and the planner (no overrides).
 
 ``--reward_mode=normalized_dense`` has the world model learn ManiSkill's shaped reward in [0, 1] (reach,
 grasp, place; 1 at success) instead of the paper's binary success, in the demonstrations and the online

@@ -22,6 +22,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -126,7 +127,7 @@ def flowmpc_config(policy_path: str, chunk_shape: tuple[int, ...] | None = None)
     return config
 
 
-def record_fit(folder: Path, cfg, name: str = FIT_RECORD) -> None:
+def record_fit(folder: Path, cfg: Any, name: str = FIT_RECORD) -> None:
     """Write how a checkpoint was fitted (the script's options: samples, steps, ...) as ``name`` in it."""
     (folder / name).write_text(json.dumps(asdict(cfg), default=str, indent=2))
 

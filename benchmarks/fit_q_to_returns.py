@@ -10,8 +10,11 @@ head is regressed on
     G_t = sum_{k >= 0} gamma^k r_{t+k}   (to the episode's last frame; gamma from the checkpoint)
 
 by MSE, Adam on the Q heads alone (everything else frozen), and the target heads are set to the refitted
-ones. Every ``held_out_every``-th episode is left out of the fit and scored before and after (MSE, and how
-well Q_min at an online episode's first frame tells its end success apart: AUC):
+ones. The returns stop at each episode's end (the time limit counts as terminal, where TD training
+bootstraps through it), so Q is lowered on an episode's last ~1/(1 - gamma) frames, after the grasp where the
+trust region leaves the planner almost no room; early frames, where it has room, keep their full returns.
+Every ``held_out_every``-th episode is left out of the fit and scored before and after (MSE, and how well
+Q_min at an online episode's first frame tells its end success apart: AUC):
 
     python benchmarks/fit_q_to_returns.py \\
         --policy_path=<run>/flowmpc_online/checkpoints/last/pretrained_model --output_dir=outputs/q_on_returns
@@ -31,7 +34,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from lerobot.policies.factory import make_pre_post_processors
-from lerobot.utils.constants import ACTION, OBS_STATE, REWARD
+from lerobot.utils.constants import ACTION, OBS_STATE, REWARD, SUCCESS
 
 from lerobot_flowmpc import compat
 from lerobot_flowmpc.atomic import atomic_dir
@@ -75,7 +78,11 @@ class FitQReturnsConfig:
         if self.steps < 1 or self.lr <= 0 or self.batch_size < 1 or self.held_out_every < 0:
             raise ValueError(f"steps={self.steps}, lr={self.lr}, batch_size={self.batch_size}, "
                              f"held_out_every={self.held_out_every}: need steps >= 1, lr > 0, batch_size "
-                             ">= 1 and held_out_every >= 0; fix the flag")
+                             ">= 1 and held_out_every >= 0; fix --steps / --lr / --batch_size / "
+                             "--held_out_every")
+        if self.held_out_every == 1:
+            raise ValueError("held_out_every=1 holds every episode out of the fit: pass 0 (none) or 2 or "
+                             "more; fix --held_out_every")
 
 
 def discounted_returns(reward: np.ndarray, bounds: list[tuple[int, int]], gamma: float) -> np.ndarray:
@@ -111,7 +118,7 @@ def fit_q_to_returns(flowmpc: FlowMPCPolicy, x: Tensor, action: Tensor, returns:
         opt.zero_grad()
         loss.backward()
         opt.step()
-    wm.sync_targets()
+    wm.sync_q_targets()
 
 
 @torch.no_grad()
@@ -135,9 +142,23 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
                          ) from None
     flowmpc = FlowMPCPolicy.from_pretrained(cfg.policy_path)
     preprocessor, _ = make_pre_post_processors(policy_cfg=flowmpc.config, pretrained_path=cfg.policy_path)
+    missing = [k for k in (OBS_STATE, ACTION, REWARD, SUCCESS) if k not in replay.keys]
+    if missing:
+        raise SystemExit(f"the replay in {replay_dir} lacks {missing}: pass the replay of a "
+                         "flowmpc-train-online run on a dataset recorded with next.success (flowmpc-collect "
+                         "records it)")
+    if replay.n_expert_episodes == len(replay.episode_bounds):
+        raise SystemExit(f"the replay in {replay_dir} holds no online episode, so no return of the planner's "
+                         "own: pass the replay of a flowmpc-train-online run")
+    widths = (replay.column(OBS_STATE).shape[-1],
+              replay.column(FM_LATENT).shape[-1] if FM_LATENT in replay.keys else 0)  # (Ds, viz_dim)
+    if sum(widths) != flowmpc.x_dim or widths[1] != flowmpc.viz_dim:
+        wanted = (flowmpc.x_dim - flowmpc.viz_dim, flowmpc.viz_dim)
+        raise SystemExit(f"the replay's state and FM latent have widths {widths}, the world model of "
+                         f"{cfg.policy_path} takes {wanted}: pass the replay of that checkpoint's run")
     x, action = replay_inputs(flowmpc, preprocessor, replay)
     returns_np = discounted_returns(replay.column(REWARD), replay.episode_bounds, flowmpc.config.gamma)
-    returns = torch.from_numpy(returns_np)
+    returns = torch.from_numpy(returns_np).to(x.device)
 
     n_ep = len(replay.episode_bounds)
     held = {e for e in range(n_ep) if cfg.held_out_every and e % cfg.held_out_every == cfg.held_out_every - 1}
@@ -147,13 +168,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     online = [e for e in sorted(held) if e >= replay.n_expert_episodes] or list(
         range(replay.n_expert_episodes, n_ep))  # held-out online episodes, else all of them
     first = torch.tensor([replay.episode_bounds[e][0] for e in online])
-    success = torch.tensor([bool(replay.column("next.success")[replay.episode_bounds[e][1] - 1])
-                            for e in online])
+    success = torch.tensor([bool(replay.column(SUCCESS)[replay.episode_bounds[e][1] - 1]) for e in online])
 
     def scores() -> tuple[float, float]:  # MSE on the held-out frames, AUC at the scored first frames
         q_min, _ = q_min_and_mse(flowmpc, x[first], action[first], returns[first])
         mse = q_min_and_mse(flowmpc, x[held_idx], action[held_idx], returns[held_idx])[1]
-        return mse, auc(q_min.numpy(), success.numpy())
+        return mse, auc(q_min.cpu().numpy(), success.numpy())
 
     mse_before, auc_before = scores()
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -165,7 +185,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     print(f"{len(replay)} frames in {n_ep} episodes ({replay.n_expert_episodes} demonstrations), returns in "
           f"[{returns_np.min():.2f}, {returns_np.max():.2f}]; {len(held)} episodes held out, "
           f"{len(online)} online episodes scored ({int(success.sum())} successful)")
-    print("| Q heads | MSE to G_t, held-out frames | AUC of Q_min at the first frame for end success |")
+    scored = "held-out" if any(e >= replay.n_expert_episodes for e in held) else "fitted (none held out)"
+    print(f"| Q heads | MSE to G_t, {'held-out' if held else 'fitted (none held out)'} frames | AUC of Q_min "
+          f"at the first frame for end success, {scored} online episodes |")
     print("| --- | ---: | ---: |")
     print(f"| TD (the checkpoint's) | {mse_before:.3f} | {auc_before:.3f} |")
     print(f"| refitted to G_t ({cfg.steps} steps) | {mse_after:.3f} | {auc_after:.3f} |")

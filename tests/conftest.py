@@ -232,14 +232,15 @@ def save_fm_checkpoint(
 
 
 # ------------------------------------------------------------------------------------------------ fixtures
-def save_flowmpc_checkpoint(fm_checkpoint, d_s: int, ckpt: Path):
-    """A small FlowMPC checkpoint (untrained world model, processors saved) over a state-only toy FM."""
+def save_flowmpc_checkpoint(fm_checkpoint, d_s: int, ckpt: Path, **overrides):
+    """A small FlowMPC checkpoint (untrained world model, processors saved) over a state-only toy FM;
+    ``overrides``: other FlowMPCConfig fields."""
     from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
     from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
     from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors
 
     cfg = FlowMPCConfig(fm_policy_path=str(fm_checkpoint(state_dim=d_s, with_camera=False)), device="cpu",
-                        hidden_dim=32, num_layers=1, num_q=2, push_to_hub=False)
+                        hidden_dim=32, num_layers=1, num_q=2, push_to_hub=False, **overrides)
     FlowMPCPolicy(cfg).save_pretrained(ckpt)
     for processor in make_flowmpc_pre_post_processors(cfg):
         processor.save_pretrained(ckpt)

@@ -7,11 +7,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import load_benchmark
+from conftest import load_benchmark, save_flowmpc_checkpoint
 from safetensors.torch import load_file, save_file
 
 from lerobot_flowmpc.demo.pipeline import CKPT
-from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
 from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
 
 bb = load_benchmark("bench_branched_q.py")
@@ -22,16 +21,9 @@ K = 3
 def _run_dir(fm_checkpoint, root):
     """A benchmark output folder as bench_fm_vs_flowmpc.py leaves it: summary.json, the FM, an online
     FlowMPC checkpoint (untrained world model; state obs, 8-step episodes)."""
-    from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors
-
     fm = fm_checkpoint(state_dim=42, with_camera=False)
     shutil.copytree(fm, root / "fm" / CKPT)
-    cfg = FlowMPCConfig(fm_policy_path=str(fm), device="cpu", hidden_dim=32, num_layers=1, num_q=2,
-                        num_fm_samples=K, push_to_hub=False)
-    online = root / "flowmpc_online" / CKPT
-    FlowMPCPolicy(cfg).save_pretrained(online)
-    for processor in make_flowmpc_pre_post_processors(cfg):
-        processor.save_pretrained(online)
+    save_flowmpc_checkpoint(fm_checkpoint, 42, root / "flowmpc_online" / CKPT, num_fm_samples=K)
     (root / "summary.json").write_text(json.dumps({"task": "PickCube-v1", "obs_mode": "state",
                                                    "size": {"episode_length": 8, "camera_size": 64}}))
     return root

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import load_benchmark
+from conftest import load_benchmark, save_flowmpc_checkpoint
 from safetensors.torch import load_file
 
 from lerobot.utils.constants import OBS_STATE
@@ -108,14 +108,7 @@ def test_envs_copy_env_0_until_the_branch_then_each_executes_its_own_scored_chun
 def test_branched_rollouts_on_real_maniskill(fm_checkpoint, tmp_path):
     """The script end to end on the CPU sim (state obs, 8-step episodes, 3 chunks): identical envs up to the
     branch, one outcome and one J per chunk, the JSON and the chunks written, and scored again offline."""
-    from lerobot_flowmpc.policies.flowmpc.processor_flowmpc import make_flowmpc_pre_post_processors
-
-    cfg = FlowMPCConfig(fm_policy_path=str(fm_checkpoint(state_dim=42, with_camera=False)), device="cpu",
-                        hidden_dim=32, num_layers=1, num_q=2, num_fm_samples=K, push_to_hub=False)
-    ckpt = tmp_path / "flowmpc"
-    FlowMPCPolicy(cfg).save_pretrained(ckpt)
-    for processor in make_flowmpc_pre_post_processors(cfg):
-        processor.save_pretrained(ckpt)
+    cfg, ckpt = save_flowmpc_checkpoint(fm_checkpoint, 42, tmp_path / "flowmpc", num_fm_samples=K)
     out = tmp_path / "out"
     rows = cr.main([f"--policy_path={ckpt}", "--env.obs_mode=state", "--env.episode_length=8", "--seed=3",
                     "--n_seeds=1", f"--num_chunks={K}", "--branch_steps=[4]", "--score_lengths=[1]",

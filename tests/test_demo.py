@@ -231,3 +231,6 @@ def test_variants_with_the_same_overrides_share_a_process_per_seed_range(tmp_pat
     for label, n in (("FM", 20), ("FlowMPC", 20), ("rerank", 20), ("offline", 10)):
         assert [e["seed"] for e in results[label]["episodes"]] == list(range(100, 100 + n))
         assert results[label]["eval_s"] == 2.0 and results[label]["end"]["successes"] == n // 2
+    with pytest.raises(ValueError, match=r"variant labels must be unique, got \['FM', 'FM'\]"):
+        processes.evaluate_in_processes([([fm], 4), ([Variant("FM", "other")], 4)], [], 2, 0, tmp_path,
+                                        tmp_path, 2)  # refused before any process starts

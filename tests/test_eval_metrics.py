@@ -267,3 +267,33 @@ def test_auc_exact_values():
     assert auc(np.array([0.1, 0.4, 0.35, 0.8]), label) == 0.75  # 3 of the 4 pairs ordered
     assert auc(np.array([0.1, 0.4, 0.4, 0.8]), label) == 0.875  # one tie counts half
     assert np.isnan(auc(np.ones(2), np.array([True, True])))
+
+
+@pytest.mark.slow
+def test_checkpoints_sharing_one_evaluation_get_the_episodes_each_gets_first(tmp_path, fm_checkpoint):
+    """What evaluate_in_processes relies on when policies share a flowmpc-eval: each checkpoint starts from
+    set_seed(seed) on the same env, so a stochastic planner evaluated after the FM and after itself gives the
+    same episodes (ManiSkill's shaped reward makes their returns differ from one episode to the next)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from conftest import save_flowmpc_checkpoint
+
+    _, planner = save_flowmpc_checkpoint(fm_checkpoint, 42, tmp_path / "flowmpc", num_samples=32,
+                                         num_fm_samples=4, iterations=2, num_elites=8)
+    fm = fm_checkpoint(state_dim=42, with_camera=False)
+    out = tmp_path / "eval"
+    cmd = [sys.executable, "-m", "lerobot_flowmpc.eval.cli", "--env.type=maniskill", "--env.obs_mode=state",
+           "--env.episode_length=8", "--env.sim_backend=cpu", "--env.reward_mode=normalized_dense",
+           f"--policy.path={fm}", "--label=FM", f"--policy.path={planner}", "--label=P1",
+           f"--policy.path={planner}", "--label=P2", "--n_episodes=2", "--batch_size=2", "--seed=11",
+           f"--output_dir={out}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env={**os.environ,
+                                                                                 "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads((out / "results.json").read_text())["results"]
+    returns = {label: [e["sum_reward"] for e in res[label]["episodes"]] for label in res}
+    assert returns["P1"] == returns["P2"] and len(set(returns["P1"])) == 2  # bit for bit, and not constant
+    assert returns["FM"] != returns["P1"]  # the planner acts otherwise than the FM it wraps

@@ -3,9 +3,9 @@
 
 Every stage gets one torch thread (``stage_env``), so on an N-core machine N evaluation processes fill it.
 An evaluation is split by seed ranges, not by policy: the planner costs several times the FM per episode, so
-one process per policy would leave the cores idle while the slowest one finishes. Policies evaluated with
-the same overrides (the FM and the planner) share each range's process, which saves a start-up (about 10 s
-of imports and env creation on a 2-core CPU) per range.
+one process per policy would leave the cores idle while the slowest one finishes. Policies of one group
+(the same episodes) evaluated with the same overrides, e.g. the FM and the planner, share each range's
+process, which saves a start-up (about 10 s of imports and env creation on a 2-core CPU) per range.
 """
 
 from __future__ import annotations
@@ -98,9 +98,13 @@ def evaluate_in_processes(groups: list[tuple[list, int]], env_args: list[str], b
                           parts_dir: Path, logs: Path, workers: int) -> dict[str, dict]:
     """``flowmpc-eval`` on ``workers`` seed ranges of each variant (groups: variants and their episode count,
     seeds ``start_seed``+), ``workers`` processes at a time; returns ``{label: result}`` in the variants'
-    order, as ``evaluate_variants``. Variants with the same overrides share a process per seed range (one
-    start-up, one env), each evaluated after ``set_seed(first seed of the range)``, so the episodes do not
-    depend on what shares its process."""
+    order, as ``evaluate_variants``. Variants of one group with the same overrides share a process per seed
+    range (one start-up, one env), each evaluated after ``set_seed(first seed of the range)``, so the
+    episodes do not depend on what shares its process. Labels must be unique (results are merged by
+    label)."""
+    labels = [v.label for variants, _ in groups for v in variants]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"variant labels must be unique, got {labels}: give each variant its own label")
     jobs, outs = [], {}
     for variants, n_episodes in groups:
         same_overrides: dict[tuple[str, ...], list] = {}

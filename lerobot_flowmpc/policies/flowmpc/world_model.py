@@ -128,10 +128,10 @@ class _WorldModelBase(nn.Module):
             lerp_parameters_(target, online, self.tau)
 
     @torch.no_grad()
-    def sync_targets(self) -> None:
-        """Set every target network to its online network (after refitting the heads outside TD training)."""
-        for online, target in self._target_pairs():
-            target.load_state_dict(online.state_dict())
+    def sync_q_targets(self) -> None:
+        """Set the target Q heads to the Q heads (after refitting them outside TD training); a latent model's
+        target encoder is left as it is."""
+        self._q_target.load_state_dict(self._q.state_dict())
 
     def _target_pairs(self) -> list[tuple[nn.Module, nn.Module]]:
         return [(self._q, self._q_target)]
