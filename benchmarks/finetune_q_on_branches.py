@@ -22,7 +22,6 @@ checkpoint's own), then fine-tunes on all of them and, with ``--output_dir``, wr
 
 from __future__ import annotations
 
-import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +31,6 @@ from torch import Tensor
 from tqdm import tqdm
 
 from lerobot_flowmpc import compat
-from lerobot_flowmpc.atomic import atomic_dir
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.paths import check_new_output_dir
 from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
@@ -45,7 +43,7 @@ from fit_chunk_preference import (  # noqa: E402
     held_out_points,
     joined,
     load_samples,
-    record_fit,
+    write_fitted_policy,
 )
 
 
@@ -123,10 +121,7 @@ def main(argv: list[str] | None = None) -> FlowMPCPolicy:
     except ValueError as e:
         raise SystemExit(str(e)) from None
     if cfg.output_dir is not None:
-        with atomic_dir(cfg.output_dir) as tmp:
-            shutil.copytree(cfg.policy_path, tmp, dirs_exist_ok=True)  # processors, the online run's config
-            flowmpc.save_pretrained(tmp)  # config.json and model.safetensors: the fine-tuned Q heads
-            record_fit(tmp, cfg)
+        write_fitted_policy(cfg, flowmpc)  # the fine-tuned Q heads in a copy of the checkpoint
         print(f"wrote {cfg.output_dir}: evaluate with --policy.mode=rerank --policy.rerank_score=q")
     return flowmpc
 

@@ -132,6 +132,15 @@ def record_fit(folder: Path, cfg: Any, name: str = FIT_RECORD) -> None:
     (folder / name).write_text(json.dumps(asdict(cfg), default=str, indent=2))
 
 
+def write_fitted_policy(cfg: Any, policy: Any, name: str = FIT_RECORD) -> None:
+    """A copy of ``cfg.policy_path`` (processors, the online run's config) with ``policy``'s config.json and
+    model.safetensors and the fit's record ``name``, written to ``cfg.output_dir`` at once."""
+    with atomic_dir(cfg.output_dir) as tmp:
+        shutil.copytree(cfg.policy_path, tmp, dirs_exist_ok=True)
+        policy.save_pretrained(tmp)
+        record_fit(tmp, cfg, name)
+
+
 def write_checkpoint(cfg: FitPreferenceConfig, config: dict, weights: Tensor) -> None:
     """A copy of the checkpoint whose config holds the preference's weights (step-major), and FIT_RECORD."""
     with atomic_dir(cfg.output_dir) as tmp:

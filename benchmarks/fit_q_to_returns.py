@@ -23,7 +23,6 @@ Q_min at an online episode's first frame tells its end success apart: AUC):
 
 from __future__ import annotations
 
-import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +36,6 @@ from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import ACTION, OBS_STATE, REWARD, SUCCESS
 
 from lerobot_flowmpc import compat
-from lerobot_flowmpc.atomic import atomic_dir
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.eval.metrics import auc
 from lerobot_flowmpc.online.replay import ReplayBuffer
@@ -46,7 +44,7 @@ from lerobot_flowmpc.policies.flowmpc.latent_cache import FM_LATENT
 from lerobot_flowmpc.policies.flowmpc.modeling_flowmpc import FlowMPCPolicy
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_chunk_preference import flowmpc_config, record_fit  # noqa: E402
+from fit_chunk_preference import flowmpc_config, write_fitted_policy  # noqa: E402
 
 FIT_RECORD = "returns_fit.json"  # in a refitted checkpoint: the options it was fitted with
 
@@ -192,10 +190,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     print(f"| TD (the checkpoint's) | {mse_before:.3f} | {auc_before:.3f} |")
     print(f"| refitted to G_t ({cfg.steps} steps) | {mse_after:.3f} | {auc_after:.3f} |")
     if cfg.output_dir is not None:
-        with atomic_dir(cfg.output_dir) as tmp:
-            shutil.copytree(cfg.policy_path, tmp, dirs_exist_ok=True)  # processors, the online run's config
-            flowmpc.save_pretrained(tmp)  # config.json and model.safetensors: the refitted Q heads
-            record_fit(tmp, cfg, FIT_RECORD)
+        write_fitted_policy(cfg, flowmpc, FIT_RECORD)  # the refitted Q heads in a copy of the checkpoint
         print(f"wrote {cfg.output_dir}")
     return figures
 
