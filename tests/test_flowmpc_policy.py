@@ -226,7 +226,7 @@ def test_config_validation_delta_indices_and_presets(fm_dirs):
         ({"world_model": "pixels"}, "world_model='pixels'"),
         ({"rerank_top_k": 9}, r"rerank_top_k=9, num_fm_samples=8: need 1 <= rerank_top_k <= num_fm_samples"),
         ({"rerank_top_k": 0}, "rerank_top_k=0"),
-        ({"rerank_score": "v"}, r"rerank_score='v': must be one of \('j', 'q', 'preference'\)"),
+        ({"rerank_score": "v"}, r"rerank_score='v': must be one of \('j', 'q', 'preference', 'consensus'\)"),
         ({"rerank_score": "preference"}, r"rerank_score='preference', rerank_preference=None: needs the "
          "weights: use a checkpoint written by benchmarks/fit_chunk_preference.py; fix "
          "--policy.rerank_score / --policy.rerank_preference"),
@@ -443,6 +443,31 @@ def test_anchor_choice_rerank_centres_the_trust_region_on_reranks_chunk(fm_dirs)
         small_cfg(fm_dirs[False], mode="flowmpc", anchor_choice="rerank")
     with pytest.raises(ValueError, match="anchor_choice='best'.*must be one of"):
         small_cfg(fm_dirs[False], anchor_choice="best")
+
+
+@pytest.mark.parametrize("mode", ["rerank", "flowmpc"])
+def test_consensus_executes_the_medoid_of_the_fm_chunks(fm_dirs, mode):
+    """rerank_score=consensus over the executed actions (rerank_horizon=0): rerank mode executes, and the
+    planner with trust_radius=0 anchored on it (anchor_choice=rerank) executes, the proposals' medoid chunk at
+    every chunk boundary; rerank mode reads no world model for it."""
+    kw = dict(mode=mode, num_fm_samples=5, rerank_score="consensus", rerank_horizon=0)
+    if mode == "flowmpc":
+        kw.update(trust_radius=0.0, anchor_choice="rerank")
+    policy = FlowMPCPolicy(small_cfg(fm_dirs[False], **kw)).eval()
+    n, hf = policy.fm_config.n_action_steps, policy.fm_config.horizon
+    g = torch.Generator().manual_seed(0)
+    draws = [torch.rand(2, 5, hf, ACTION_DIM, generator=g) * 2 - 1 for _ in range(2 * n)]
+    boundaries = [draws[0], draws[1 if mode == "rerank" else n]]  # rerank: a draw a chunk, flowmpc a step
+    policy.fm.sample_action_chunks = lambda batch, num_samples, generator=None, z_viz=None: draws.pop(0)
+    if mode == "rerank":
+        policy.world_model.encode = policy.world_model.q = policy.world_model.reward = None
+    actions = torch.stack([policy.select_action(obs(False, seed=i)) for i in range(2 * n)])  # (2n, B, A)
+    for c, chunks in enumerate(boundaries):
+        flat = chunks[:, :, :n].flatten(2)  # (B, K_pi, n*A)
+        medoid = torch.cdist(flat, flat).sum(2).argmin(1)  # (B,)
+        assert medoid.tolist() != [0, 0]  # not the FM's own first draw
+        expected = chunks[torch.arange(2), medoid, :n].transpose(0, 1)  # (n, B, A)
+        torch.testing.assert_close(actions[c * n:(c + 1) * n], expected, atol=0, rtol=0)
 
 
 @pytest.mark.parametrize("mode", ["rerank", "flowmpc"])

@@ -154,15 +154,16 @@ class FlowMPCConfig(PreTrainedConfig):
     # Normalized model-state entries are clipped to [-state_clip, state_clip] (MIN_MAX maps the
     # demonstrations to [-1, 1]; off-data states, e.g. a tilted gripper, can reach 100s); 0 disables.
     state_clip: float = 5.0
-    # Rerank mode (and anchor_choice=rerank): actions of each FM chunk rolled out and scored by J (then Q);
-    # 0 = the FM's n_action_steps, i.e. exactly the part of the chunk that will be executed.
+    # Rerank mode (and anchor_choice=rerank): actions of each FM chunk rolled out and scored by J (then Q),
+    # or compared (consensus); 0 = the FM's n_action_steps, i.e. exactly the part that will be executed.
     rerank_horizon: int = 1
     # Rerank mode (and anchor_choice=rerank): the chunk is drawn uniformly from the rerank_top_k best by
     # rerank_score (1: the best; a hedge against a noisy ranking, whose single best is often noise).
     rerank_top_k: int = 1
     # Rerank mode (and anchor_choice=rerank): what ranks the chunks: "j" (J over rerank_horizon actions),
     # "q" (the Q ensemble at the current state and the chunk's first action, Q_min(x_t, a_t) with
-    # value_form=paper; no model rollout) or "preference" (rerank_preference; no world model).
+    # value_form=paper; no model rollout), "preference" (rerank_preference; no world model) or "consensus"
+    # (the chunks' medoid over rerank_horizon actions; no world model).
     rerank_score: str = "j"
     # Weights of a chunk preference fitted on branched rollouts (first n actions x action dim, step-major;
     # written by benchmarks/fit_chunk_preference.py; null = none).

@@ -4,7 +4,8 @@
 ``rerank_top_k``), for open-loop execution of its first actions like the FM policy's own chunking. Scores:
 ``"j"``, the planner's J over the chunk's first actions (``planner.evaluate_trajectories``); ``"q"``, the Q
 ensemble at the current state and the chunk's first action, no model rollout; ``"preference"``, a
-preference among the FM's chunks fitted on branched rollouts, no world model (``chunk_preference.py``).
+preference among the FM's chunks fitted on branched rollouts, no world model (``chunk_preference.py``);
+``"consensus"``, the chunks' geometric medoid (the chunk nearest the others), no world model.
 """
 
 from __future__ import annotations
@@ -22,8 +23,20 @@ from .planner import (
     plan_length,
 )
 
-# rank_proposals: J over a model rollout, Q(x, a_0) at the current state, or a fitted chunk preference
-RERANK_SCORES = ("j", "q", "preference")
+# rank_proposals: J over a model rollout, Q(x, a_0) at the current state, a fitted chunk preference, or the
+# chunks' consensus (their medoid)
+RERANK_SCORES = ("j", "q", "preference", "consensus")
+
+
+def consensus_scores(chunks: Tensor) -> Tensor:
+    """Minus each chunk's summed Euclidean distance to the K other chunks of its env: the highest-scoring
+    chunk is the proposals' geometric medoid, the FM's most typical draw (robust to a minority mode, where
+    the chunk nearest the mean would be pulled toward it).
+
+    chunks (B, K, L, A) -> (B, K).
+    """
+    flat = chunks.flatten(2)  # (B, K, L*A)
+    return -torch.cdist(flat, flat).sum(2)  # (B, K, K) -> (B, K)
 
 
 @torch.no_grad()
@@ -40,7 +53,9 @@ def rank_proposals(
     """Score whole FM chunks with J over their first ``plan_length(cfg)`` actions (``score="j"``), with the
     Q ensemble at the current state and each chunk's first action, no model rollout (``"q"``: Q_min(x, a_0)
     in the paper's value form), or with the learned chunk preference of weights ``preference`` (n, A)
-    (``"preference"``, ``chunk_preference.preference_scores``); pick the best per env, or with ``top_k`` > 1
+    (``"preference"``, ``chunk_preference.preference_scores``), or by how close each chunk's first
+    ``plan_length(cfg)`` actions lie to the other chunks' (``"consensus"``, ``consensus_scores``: the
+    medoid ranks first); pick the best per env, or with ``top_k`` > 1
     one of the ``top_k`` best, uniformly (drawn from ``generator``).
 
     x (B, Dx), proposals (B, K_pi, H_p >= L, A) -> (chosen chunk (B, H_p, A), every chunk's score (B, K_pi)).
@@ -59,6 +74,8 @@ def rank_proposals(
     chunks = proposals.clamp(-1.0, 1.0)  # (B, K_pi, H_p, A)
     if score == "preference":
         value = preference_scores(chunks, preference)  # (B, K_pi)
+    elif score == "consensus":
+        value = consensus_scores(chunks[:, :, : plan_length(cfg)])  # (B, K_pi)
     else:
         z = world_model.encode(x).unsqueeze(1).expand(b, k, -1)  # (B, K_pi, Z)
         if score == "q":
