@@ -19,7 +19,9 @@ scored against its J:
 With ``--score_q`` (the default) the chunks are also ranked by the Q ensemble at their first action and the
 branch state (Q_min(x, a_0) in the paper's value form), no model rollout (what ``--policy.rerank_score=q``
 executes), and, for a checkpoint written by ``fit_chunk_preference.py``, by its chunk preference
-(``--policy.rerank_score=preference``); the table's ``score`` column says which ranking a row is about.
+(``--policy.rerank_score=preference``); they are always ranked by their consensus over the FM's executed
+actions (the chunks' medoid first, no world model: ``--policy.rerank_score=consensus
+--policy.rerank_horizon=0``); the table's ``score`` column says which ranking a row is about.
 
 Its outcome after the branch is one FM rollout, so a chunk's outcome is a noisy label and a perfect ranker
 would have AUC below 1; a ranker no better than chance has AUC 0.5 and ``top-J`` equal to ``FM`` up to noise.
@@ -111,7 +113,8 @@ class BranchingFM(torch.nn.Module):
 
     Takes and returns what a policy does in LeRobot's ``rollout`` (normalized observations of the K envs,
     normalized actions (K, A)). After the branch step, ``scores`` holds {n: J over n actions (K,)} (and
-    {"q": the Q ensemble at a_0 (K,)} with ``score_q``, {"preference": (K,)} if the checkpoint has one),
+    {"q": the Q ensemble at a_0 (K,)} with ``score_q``, {"preference": (K,)} if the checkpoint has one,
+    {"consensus": (K,)} always),
     ``spread`` the largest difference between the K envs' observations at the branch (0: identical) and
     ``sample`` the model state x (Dx,) and the K normalized chunks (K, Hf, A) the outcomes belong to."""
 
@@ -175,8 +178,9 @@ class BranchingFM(torch.nn.Module):
 def score_chunks(flowmpc, x: Tensor, proposals: Tensor, score_lengths: list[int], score_q: bool
                  ) -> dict[int | str, Tensor]:
     """Each ranking of the chunks: {n: J over n actions, "q": the Q ensemble at (x, a_0), Q_min(x, a_0) in
-    the paper's value form, "preference": the checkpoint's chunk preference if it has one}: x (P, Dx),
-    proposals (P, K, Hf, A) (any device) -> (P, K) each."""
+    the paper's value form, "preference": the checkpoint's chunk preference if it has one, "consensus": how
+    near each chunk's executed actions lie to the others'}: x (P, Dx), proposals (P, K, Hf, A) (any device)
+    -> (P, K) each."""
     wm = flowmpc.world_model
     device = next(wm.parameters()).device
     x, proposals = x.to(device), proposals.to(device)
@@ -186,14 +190,16 @@ def score_chunks(flowmpc, x: Tensor, proposals: Tensor, score_lengths: list[int]
     if flowmpc.preference is not None:
         scores["preference"] = rank_proposals(wm, x, proposals, flowmpc.rerank_config(), score="preference",
                                               preference=flowmpc.preference)[1]
+    executed = flowmpc.rerank_config(flowmpc.fm_config.n_action_steps)
+    scores["consensus"] = rank_proposals(wm, x, proposals, executed, score="consensus")[1]
     return scores
 
 
 def summarize(points: list[dict]) -> list[dict]:
     """One row per (score, branch step) and one per score over all steps (score: "n" for J over n actions,
-    "q" for the Q ensemble at a_0, "preference"; only scores every point has): branch points, mixed ones,
-    the FM's mean outcome, the share of points where some chunk succeeds, the top chunk's outcome, its gain
-    over the FM with a 95% normal interval over the points, and the pooled within-point AUC."""
+    "q" for the Q ensemble at a_0, "preference", "consensus"; only scores every point has): branch points,
+    mixed ones, the FM's mean outcome, the share of points where some chunk succeeds, the top chunk's outcome,
+    its gain over the FM with a 95% normal interval over the points, and the pooled within-point AUC."""
     rows = []
     steps = sorted({p["t"] for p in points})
     shared = set.intersection(*(set(p["scores"]) for p in points))  # parts may have scored other rankings
@@ -228,7 +234,8 @@ def print_table(points: list[dict], source: str) -> list[dict]:
           f"{seeds[-1]}; largest observation difference between the envs before they branch: "
           f"{f'{max(spreads):.2g}' if spreads else 'not recorded'}")
     print("score n: J over n actions; q: the Q ensemble at the chunk's first action, Q_min(x, a_0) in the "
-          "paper's value form; preference: the checkpoint's fitted chunk preference (no world model)")
+          "paper's value form; preference: the checkpoint's fitted chunk preference (no world model); "
+          "consensus: the chunks' medoid over the executed actions (no world model)")
     print("| score | branch step | points | mixed | FM (mean of the chunks) | some chunk succeeds | "
           "top chunk | top - FM [95% CI] | AUC within mixed points |")
     print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")

@@ -94,6 +94,10 @@ def test_envs_copy_env_0_until_the_branch_then_each_executes_its_own_scored_chun
     torch.testing.assert_close(policy.scores[1], torch.sigmoid(-torch.arange(K).float()), atol=1e-6, rtol=0)
     # Q_min(x, a_0) of each proposal's first action: its first entry
     torch.testing.assert_close(policy.scores["q"], (200.0 + torch.arange(K)) / 1000, atol=1e-6, rtol=0)
+    # consensus over the n executed actions: chunk k is |k - j| / 1000 per entry (n x A) from chunk j
+    gaps = (torch.arange(K)[:, None] - torch.arange(K)[None]).abs().sum(1).float()  # (K,)
+    expected = -gaps * (n * a_dim) ** 0.5 / 1000  # (K,)
+    torch.testing.assert_close(policy.scores["consensus"], expected, atol=1e-6, rtol=0)
     assert policy.spread == 0.0
     assert torch.equal(policy.sample["proposals"], ((200.0 + torch.arange(K)) / 1000)[:, None, None].expand(
         K, hf, a_dim))  # the K chunks the outcomes belong to, as proposed (K, Hf, A)
@@ -116,8 +120,9 @@ def test_branched_rollouts_on_real_maniskill(fm_checkpoint, tmp_path):
     points = json.loads((out / "chunk_ranking.json").read_text())["points"]
     assert [(p["seed"], p["t"], p["spread"], len(p["end"]), len(p["scores"]["1"]), len(p["scores"]["q"]))
             for p in points] == [(3, 4, 0.0, K, K, K)]
-    assert [(r["score"], r["t"], r["points"]) for r in rows] == [("1", 4, 1), ("1", "all", 1), ("q", 4, 1),
-                                                                 ("q", "all", 1)]
+    assert [(r["score"], r["t"], r["points"]) for r in rows] == [
+        ("1", 4, 1), ("1", "all", 1), ("consensus", 4, 1), ("consensus", "all", 1), ("q", 4, 1),
+        ("q", "all", 1)]
     samples = load_file(out / cr.SAMPLES)  # the tensors a chunk scorer is trained on, one row per point
     assert {k: tuple(v.shape) for k, v in samples.items()} == {
         "x": (1, 42), "proposals": (1, K, cfg.fm_config["horizon"], 4), "end": (1, K), "seed": (1,),

@@ -455,19 +455,25 @@ def test_consensus_executes_the_medoid_of_the_fm_chunks(fm_dirs, mode):
         kw.update(trust_radius=0.0, anchor_choice="rerank")
     policy = FlowMPCPolicy(small_cfg(fm_dirs[False], **kw)).eval()
     n, hf = policy.fm_config.n_action_steps, policy.fm_config.horizon
-    g = torch.Generator().manual_seed(0)
+    g = torch.Generator().manual_seed(4)
     draws = [torch.rand(2, 5, hf, ACTION_DIM, generator=g) * 2 - 1 for _ in range(2 * n)]
     boundaries = [draws[0], draws[1 if mode == "rerank" else n]]  # rerank: a draw a chunk, flowmpc a step
     policy.fm.sample_action_chunks = lambda batch, num_samples, generator=None, z_viz=None: draws.pop(0)
     if mode == "rerank":
         policy.world_model.encode = policy.world_model.q = policy.world_model.reward = None
     actions = torch.stack([policy.select_action(obs(False, seed=i)) for i in range(2 * n)])  # (2n, B, A)
+    def medoid(chunks, length):  # (B, K_pi, Hf, A) -> (B,): the medoid over the first `length` actions
+        flat = chunks[:, :, :length].flatten(2)  # (B, K_pi, length*A)
+        return torch.cdist(flat, flat).sum(2).argmin(1)
+
     for c, chunks in enumerate(boundaries):
-        flat = chunks[:, :, :n].flatten(2)  # (B, K_pi, n*A)
-        medoid = torch.cdist(flat, flat).sum(2).argmin(1)  # (B,)
-        assert medoid.tolist() != [0, 0]  # not the FM's own first draw
-        expected = chunks[torch.arange(2), medoid, :n].transpose(0, 1)  # (n, B, A)
+        best = medoid(chunks, n)  # (B,)
+        assert best.tolist() != [0, 0]  # not the FM's own first draw
+        expected = chunks[torch.arange(2), best, :n].transpose(0, 1)  # (n, B, A)
         torch.testing.assert_close(actions[c * n:(c + 1) * n], expected, atol=0, rtol=0)
+    # the seed makes the executed part (n actions) tell apart from the first action and the whole chunk
+    for other in (1, hf):
+        assert any(not torch.equal(medoid(ch, n), medoid(ch, other)) for ch in boundaries)
 
 
 @pytest.mark.parametrize("mode", ["rerank", "flowmpc"])

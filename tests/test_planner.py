@@ -444,23 +444,32 @@ def test_hold_reward_keeps_the_fm_action_where_it_already_earns_reward():
 
 
 def test_consensus_ranks_the_medoid_first_not_the_chunk_nearest_the_mean():
-    """Four chunks at -1.0, -0.8, -0.6, -0.4 and one at 1.0 (an outlier): the mean (-0.36) is nearest the -0.4
-    chunk, the medoid (least summed distance: 0.4 + 0.2 + 0.2 + 1.6 = 2.4, against 2.6 for -0.4) is -0.6."""
-    levels = torch.tensor([1.0, -1.0, -0.6, -0.4, -0.8])
+    """Four chunks at -1.0, -0.8, -0.6, -0.4 and one at 3.0 (an outlier, clamped to 1.0 as every ranked chunk
+    is): the mean (-0.36) is nearest the -0.4 chunk, the medoid (least summed distance: 0.4 + 0.2 + 0.2 + 1.6
+    = 2.4, against 2.6 for -0.4) is -0.6."""
+    levels = torch.tensor([3.0, -1.0, -0.6, -0.4, -0.8])
     chunks = levels.view(1, 5, 1, 1).expand(2, 5, 3, 2).clone()  # (B, K_pi, Hf, A)
     chunks[1] = chunks[1, [2, 3, 4, 0, 1]]  # env 1: the same chunks in another order, medoid at index 0
     cfg = PlannerConfig(horizon=0)  # plan_length 1: the first action only
     chosen, value = rank_proposals(None, torch.zeros(2, 3), chunks, cfg, score="consensus")  # no world model
     assert value.argmax(1).tolist() == [2, 0] and torch.equal(chosen, chunks[[0, 1], [2, 0]])
-    mean_nearest = (chunks[:, :, 0] - chunks[:, :, 0].mean(1, keepdim=True)).norm(dim=-1).argmin(1)  # (B,)
+    clamped = chunks[:, :, 0].clamp(-1.0, 1.0)  # (B, K_pi, A)
+    mean_nearest = (clamped - clamped.mean(1, keepdim=True)).norm(dim=-1).argmin(1)  # (B,)
     assert mean_nearest.tolist() == [3, 1]  # the chunk nearest the mean is another one
     step = 2 ** 0.5  # one step of the first action: L2 over A = 2 coordinates at equal offsets
     torch.testing.assert_close(value[0], -step * torch.tensor([6.8, 3.2, 2.4, 2.6, 2.6]), atol=1e-6, rtol=0)
-    loop = torch.stack([torch.stack([-sum((c_i - c_j).norm() for c_j in env) for c_i in env])
-                        for env in chunks[:, :, :2].flatten(2)])  # (B, K_pi) by hand, over 2 actions
-    torch.testing.assert_close(consensus_scores(chunks[:, :, :2]), loop, atol=1e-6, rtol=0)
     later = chunks.clone()
     later[:, :, 1:] = torch.rand(2, 5, 2, 2, generator=G()) * 2 - 1
+    loop = torch.stack([torch.stack([-sum((c_i - c_j).norm() for c_j in env) for c_i in env])
+                        for env in later[:, :, :2].flatten(2)])  # (B, K_pi) by hand, over 2 actions
+    torch.testing.assert_close(consensus_scores(later[:, :, :2]), loop, atol=1e-6, rtol=0)
     assert torch.equal(rank_proposals(None, torch.zeros(2, 3), later, cfg, score="consensus")[1], value)
     assert not torch.equal(rank_proposals(None, torch.zeros(2, 3), later, PlannerConfig(horizon=1),
                                           score="consensus")[1], value)  # plan_length 2: a_1 counts
+    broken = chunks.clone()
+    broken[0, 2, 0, 1] = float("nan")  # env 0's medoid: NaN; the others rank as without it
+    chosen, value = rank_proposals(None, torch.zeros(2, 3), broken, cfg, score="consensus")
+    without = consensus_scores(chunks[:1, [0, 1, 3, 4], :1].clamp(-1.0, 1.0))  # (1, 4)
+    assert value[0, 2].isnan() and torch.equal(value[0, [0, 1, 3, 4]], without[0])
+    assert torch.equal(chosen[0], chunks[0, 3])  # -0.4 and -0.8 tie as medoid of the rest: the first wins
+    assert torch.equal(value[1], consensus_scores(chunks[1:, :, :1].clamp(-1.0, 1.0))[0])  # env 1 untouched

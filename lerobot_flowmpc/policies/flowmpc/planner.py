@@ -38,7 +38,8 @@ Choices (documented here, as the paper leaves them open):
 - MPPI update: softmax(temperature * (J_elite - max J)) weights over the ``num_elites`` best samples;
   std clamped to [min_std, max_std].
 - ``rerank.rank_proposals`` (the policy's ``mode="rerank"``) scores whole FM chunks with this module's J (or
-  Q, or a fitted preference) and returns the best one, for open-loop execution like the FM's own chunking.
+  Q, a fitted preference, or their consensus) and returns the best one, for open-loop execution like the
+  FM's own chunking.
 - Executed action: ``action_selection="sample_elite"`` (TD-MPC2 at evaluation) draws one elite with
   probability equal to its MPPI weight and executes its first action; ``"best"`` executes the first action of
   the highest-scoring sample; ``"mean"`` executes the first action of the MPPI mean. The returned mean is

@@ -29,14 +29,19 @@ RERANK_SCORES = ("j", "q", "preference", "consensus")
 
 
 def consensus_scores(chunks: Tensor) -> Tensor:
-    """Minus each chunk's summed Euclidean distance to the K other chunks of its env: the highest-scoring
-    chunk is the proposals' geometric medoid, the FM's most typical draw (robust to a minority mode, where
-    the chunk nearest the mean would be pulled toward it).
+    """Minus each chunk's summed Euclidean distance to all K chunks of its env (itself at 0): the highest
+    score is the proposals' geometric medoid, the FM's most typical draw (robust to a minority mode, which
+    would pull the chunk nearest the mean toward it). A chunk with a NaN entry scores NaN and is left out of
+    the others' sums, so it neither wins nor spoils the ranking.
 
     chunks (B, K, L, A) -> (B, K).
     """
     flat = chunks.flatten(2)  # (B, K, L*A)
-    return -torch.cdist(flat, flat).sum(2)  # (B, K, K) -> (B, K)
+    bad = flat.isnan().any(-1)  # (B, K)
+    clean = flat.nan_to_num(0.0)  # (B, K, L*A)
+    dist = torch.cdist(clean, clean, compute_mode="donot_use_mm_for_euclid_dist")  # (B, K, K), exact
+    dist = dist.masked_fill(bad.unsqueeze(1), 0.0)  # a NaN chunk is no one's neighbour
+    return (-dist.sum(2)).masked_fill(bad, float("nan"))  # (B, K)
 
 
 @torch.no_grad()
@@ -54,9 +59,9 @@ def rank_proposals(
     Q ensemble at the current state and each chunk's first action, no model rollout (``"q"``: Q_min(x, a_0)
     in the paper's value form), or with the learned chunk preference of weights ``preference`` (n, A)
     (``"preference"``, ``chunk_preference.preference_scores``), or by how close each chunk's first
-    ``plan_length(cfg)`` actions lie to the other chunks' (``"consensus"``, ``consensus_scores``: the
-    medoid ranks first); pick the best per env, or with ``top_k`` > 1
-    one of the ``top_k`` best, uniformly (drawn from ``generator``).
+    ``plan_length(cfg)`` actions lie to the other chunks' (``"consensus"``, ``consensus_scores``: the medoid
+    ranks first); pick the best per env, or with ``top_k`` > 1 one of the ``top_k`` best, uniformly (drawn
+    from ``generator``).
 
     x (B, Dx), proposals (B, K_pi, H_p >= L, A) -> (chosen chunk (B, H_p, A), every chunk's score (B, K_pi)).
     The caller executes the chunk's first actions open-loop, as the FM policy itself does; choosing a chunk at
