@@ -473,3 +473,27 @@ def test_consensus_ranks_the_medoid_first_not_the_chunk_nearest_the_mean():
     assert value[0, 2].isnan() and torch.equal(value[0, [0, 1, 3, 4]], without[0])
     assert torch.equal(chosen[0], chunks[0, 3])  # -0.4 and -0.8 tie as medoid of the rest: the first wins
     assert torch.equal(value[1], consensus_scores(chunks[1:, :, :1].clamp(-1.0, 1.0))[0])  # env 1 untouched
+
+
+def test_rerank_pool_chooses_by_the_score_among_the_most_typical_chunks():
+    """Q prefers the first action nearest the goal 0.9: chunk 0 (an outlier at 0.9) wins over all, chunk 3
+    (0.2) wins among the 2 most typical ones (0.1 and 0.2, beside 0.0, 0.3 and the outlier)."""
+    goal = torch.tensor([0.9, 0.9])
+    wm = FirstActionQToy(goal, num_q=2)
+    levels = torch.tensor([0.9, 0.0, 0.1, 0.2, 0.3])
+    proposals = levels.view(1, 5, 1, 1).expand(2, 5, 3, 2).clone()  # (B, K_pi, Hf, A)
+    cfg = PlannerConfig(horizon=0)
+    chosen, value = rank_proposals(wm, torch.zeros(2, 2), proposals, cfg, score="q")
+    assert torch.equal(chosen, proposals[:, 0])
+    pooled, pooled_value = rank_proposals(wm, torch.zeros(2, 2), proposals, cfg, score="q", pool=2)
+    assert torch.equal(pooled, proposals[:, 3]) and torch.equal(pooled_value, value)  # the scores: unmasked
+    typical = consensus_scores(proposals[:, :, :1]).topk(2, dim=1).indices.sort(1).values  # (B, 2)
+    assert typical.tolist() == [[2, 3], [2, 3]]
+    assert torch.equal(rank_proposals(wm, torch.zeros(2, 2), proposals, cfg, score="q", pool=5)[0], chosen)
+    nan_q = FirstActionQToy(goal, num_q=2)
+    nan_q.q = lambda z, a: torch.full((2, *a.shape[:-1]), float("nan"))  # every score NaN
+    assert torch.equal(rank_proposals(nan_q, torch.zeros(2, 2), proposals, cfg, score="q", pool=2)[0],
+                       proposals[:, 2])  # still a pool chunk: the first of the pool's
+    for bad in (6, 1):
+        with pytest.raises(ValueError, match=f"pool={bad}, top_k=2, 5 proposals: need top_k <= pool <= 5"):
+            rank_proposals(wm, torch.zeros(2, 2), proposals, cfg, top_k=2, generator=G(), score="q", pool=bad)

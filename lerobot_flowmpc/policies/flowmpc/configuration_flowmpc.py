@@ -160,6 +160,9 @@ class FlowMPCConfig(PreTrainedConfig):
     # Rerank mode (and anchor_choice=rerank): the chunk is drawn uniformly from the rerank_top_k best by
     # rerank_score (1: the best; a hedge against a noisy ranking, whose single best is often noise).
     rerank_top_k: int = 1
+    # Rerank mode (and anchor_choice=rerank): rerank_score chooses among the rerank_pool chunks that rank
+    # highest by consensus over rerank_horizon actions (the FM's most typical draws; 0: among all).
+    rerank_pool: int = 0
     # Rerank mode (and anchor_choice=rerank): what ranks the chunks: "j" (J over rerank_horizon actions),
     # "q" (the Q ensemble at the current state and the chunk's first action, Q_min(x_t, a_t) with
     # value_form=paper; no model rollout), "preference" (rerank_preference; no world model) or "consensus"
@@ -212,6 +215,11 @@ class FlowMPCConfig(PreTrainedConfig):
                 1 <= self.rerank_top_k <= max(self.num_fm_samples, 1),
                 ("rerank_top_k", "num_fm_samples"),
                 "need 1 <= rerank_top_k <= num_fm_samples",
+            ),
+            (
+                self.rerank_pool == 0 or self.rerank_top_k <= self.rerank_pool <= self.num_fm_samples,
+                ("rerank_pool", "rerank_top_k", "num_fm_samples"),
+                "need rerank_top_k <= rerank_pool <= num_fm_samples (0: off)",
             ),
             (self.rerank_score in RERANK_SCORES, ("rerank_score",), f"must be one of {RERANK_SCORES}"),
             (self.rerank_chunks >= 0, ("rerank_chunks",), "must be >= 0 (0: every chunk)"),

@@ -294,9 +294,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
             if fm_draw:
                 chunk = proposals[:, 0].clamp(-1.0, 1.0)  # (B, Hf, A), bounded as ranked chunks are
             else:
-                chunk, _ = rank_proposals(self.world_model, x, proposals, self.rerank_config(),
-                                          self.config.rerank_top_k, gen, self.config.rerank_score,
-                                          self.preference)
+                chunk = self._rank(x, proposals, gen)  # (B, Hf, A)
                 self._chunks_ranked += 1
             self._queue = deque(chunk[:, : self.fm_config.n_action_steps].transpose(0, 1))  # n_exec x (B, A)
             return self._explore_noise(self._queue.popleft(), gen)
@@ -313,6 +311,13 @@ class FlowMPCPolicy(PreTrainedPolicy):
         extra = plan_length(cfg) - cfg.horizon  # 1 with the paper's J: H+1 actions for horizon H
         return replace(cfg, horizon=min(n_scored, self.fm_config.horizon) - extra)
 
+    def _rank(self, x: Tensor, proposals: Tensor, gen: torch.Generator | None) -> Tensor:
+        """The chunk rerank executes (or anchors on): x (B, Dx), proposals (B, K_pi, Hf, A) -> (B, Hf, A)."""
+        c = self.config
+        chunk, _ = rank_proposals(self.world_model, x, proposals, self.rerank_config(), c.rerank_top_k, gen,
+                                  c.rerank_score, self.preference, c.rerank_pool)
+        return chunk
+
     def _with_anchor(self, x: Tensor, proposals: Tensor, gen: torch.Generator | None) -> Tensor:
         """Put the FM policy's own plan first: its current chunk, advanced by the actions already executed and
         resampled (from the fresh proposals) every n_action_steps, as the FM executes its chunks (its first
@@ -324,9 +329,7 @@ class FlowMPCPolicy(PreTrainedPolicy):
             self._anchor, self._anchor_step = proposals[:, 0], 0  # (B, Hf, A): a fresh FM chunk
             ranked = self.config.rerank_chunks == 0 or self._chunks_ranked < self.config.rerank_chunks
             if self.config.anchor_choice == "rerank" and ranked:
-                self._anchor, _ = rank_proposals(self.world_model, x, proposals, self.rerank_config(),
-                                                 self.config.rerank_top_k, gen, self.config.rerank_score,
-                                                 self.preference)  # (B, Hf, A)
+                self._anchor = self._rank(x, proposals, gen)  # (B, Hf, A)
                 self._chunks_ranked += 1
         step = self._anchor_step
         rest = self._anchor[:, step:]  # (B, Hf - step, A)

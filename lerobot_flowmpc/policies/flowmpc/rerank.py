@@ -54,6 +54,7 @@ def rank_proposals(
     generator: torch.Generator | None = None,
     score: str = "j",
     preference: Tensor | None = None,
+    pool: int = 0,
 ) -> tuple[Tensor, Tensor]:
     """Score whole FM chunks with J over their first ``plan_length(cfg)`` actions (``score="j"``), with the
     Q ensemble at the current state and each chunk's first action, no model rollout (``"q"``: Q_min(x, a_0)
@@ -61,7 +62,8 @@ def rank_proposals(
     (``"preference"``, ``chunk_preference.preference_scores``), or by how close each chunk's first
     ``plan_length(cfg)`` actions lie to the other chunks' (``"consensus"``, ``consensus_scores``: the medoid
     ranks first); pick the best per env, or with ``top_k`` > 1 one of the ``top_k`` best, uniformly (drawn
-    from ``generator``).
+    from ``generator``). With ``pool`` > 0 the choice is among the ``pool`` chunks that rank highest by
+    consensus over the same actions (the FM's most typical draws); the scores returned are the chunks' own.
 
     x (B, Dx), proposals (B, K_pi, H_p >= L, A) -> (chosen chunk (B, H_p, A), every chunk's score (B, K_pi)).
     The caller executes the chunk's first actions open-loop, as the FM policy itself does; choosing a chunk at
@@ -72,6 +74,8 @@ def rank_proposals(
     b, k = proposals.shape[:2]
     if not 1 <= top_k <= k or (top_k > 1 and generator is None):
         raise ValueError(f"top_k={top_k} with {k} proposals: need 1 <= top_k <= {k}, and a generator if > 1")
+    if pool and not top_k <= pool <= k:
+        raise ValueError(f"pool={pool}, top_k={top_k}, {k} proposals: need top_k <= pool <= {k} (0: off)")
     if score not in RERANK_SCORES:
         raise ValueError(f"score={score!r}: must be one of {RERANK_SCORES}")
     if score == "preference" and preference is None:
@@ -89,6 +93,12 @@ def rank_proposals(
             value = evaluate_trajectories(world_model, z, chunks[:, :, : plan_length(cfg)], cfg)  # (B, K_pi)
     ranked = torch.nan_to_num(value, nan=-torch.inf)  # (B, K_pi)
     rows = torch.arange(b, device=x.device)
+    if pool:
+        typical = consensus_scores(chunks[:, :, : plan_length(cfg)])  # (B, K_pi)
+        kept = torch.nan_to_num(typical, nan=-torch.inf).topk(pool, dim=1).indices  # (B, pool)
+        in_pool = torch.zeros_like(ranked, dtype=torch.bool).scatter_(1, kept, True)  # (B, K_pi)
+        floor = torch.finfo(ranked.dtype).min  # a pool chunk scored NaN still ranks above every other chunk
+        ranked = torch.where(in_pool, ranked.clamp_min(floor), -torch.inf)  # (B, K_pi)
     if top_k == 1:
         chosen = ranked.argmax(1)  # (B,)
     else:
