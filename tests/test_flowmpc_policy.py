@@ -227,7 +227,8 @@ def test_config_validation_delta_indices_and_presets(fm_dirs):
         ({"rerank_top_k": 9}, r"rerank_top_k=9, num_fm_samples=8: need 1 <= rerank_top_k <= num_fm_samples"),
         ({"rerank_top_k": 0}, "rerank_top_k=0"),
         ({"rerank_pool": 9}, r"rerank_pool=9, rerank_top_k=1, num_fm_samples=8: need rerank_top_k <= "),
-        ({"rerank_pool": 2, "rerank_top_k": 3}, "rerank_pool=2, rerank_top_k=3"),
+        ({"rerank_pool": 2, "rerank_top_k": 3}, "rerank_pool=2, rerank_top_k=3.*fix --policy.rerank_pool"),
+        ({"rerank_pool": -1}, "rerank_pool=-1"),
         ({"rerank_score": "v"}, r"rerank_score='v': must be one of \('j', 'q', 'preference', 'consensus'\)"),
         ({"rerank_score": "preference"}, r"rerank_score='preference', rerank_preference=None: needs the "
          "weights: use a checkpoint written by benchmarks/fit_chunk_preference.py; fix "
@@ -485,11 +486,16 @@ def test_rerank_pool_ranks_by_q_among_the_most_typical_chunks(fm_dirs):
     chunks = torch.rand(2, 5, hf, ACTION_DIM, generator=torch.Generator().manual_seed(2)) * 2 - 1
     policy.fm.sample_action_chunks = lambda batch, num_samples, generator=None, z_viz=None: chunks
     policy.world_model.q = lambda z, a: torch.stack([a[..., 1], a[..., 1] + 1])  # Q_min: a_0's 2nd entry
-    flat = chunks[:, :, :n].flatten(2)  # (B, K_pi, n*A)
-    typical = torch.cdist(flat, flat).sum(2).topk(2, dim=1, largest=False).indices  # (B, 2)
     rows = torch.arange(2)
-    best = typical[rows[:, None], chunks[rows[:, None], typical, 0, 1].argmax(1, keepdim=True)][:, 0]  # (B,)
+
+    def pooled_best(length):  # (B,): Q's choice among the 2 most typical chunks over `length` actions
+        flat = chunks[:, :, :length].flatten(2)  # (B, K_pi, length*A)
+        typical = torch.cdist(flat, flat).sum(2).topk(2, dim=1, largest=False).indices  # (B, 2)
+        return typical[rows[:, None], chunks[rows[:, None], typical, 0, 1].argmax(1, keepdim=True)][:, 0]
+
+    best = pooled_best(n)  # (B,)
     assert (best != chunks[:, :, 0, 1].argmax(1)).all()  # in both envs not Q's choice among all five
+    assert not torch.equal(best, pooled_best(1)) and not torch.equal(best, pooled_best(hf))  # n actions count
     torch.testing.assert_close(policy.select_action(obs(False)), chunks[rows, best, 0], atol=0, rtol=0)
 
 

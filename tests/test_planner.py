@@ -477,23 +477,37 @@ def test_consensus_ranks_the_medoid_first_not_the_chunk_nearest_the_mean():
 
 def test_rerank_pool_chooses_by_the_score_among_the_most_typical_chunks():
     """Q prefers the first action nearest the goal 0.9: chunk 0 (an outlier at 0.9) wins over all, chunk 3
-    (0.2) wins among the 2 most typical ones (0.1 and 0.2, beside 0.0, 0.3 and the outlier)."""
+    (0.2) wins among the 2 most typical ones (0.2 and 0.1; summed distances 1.2 and 1.3, against 1.4 for 0.4,
+    1.6 for 0.0 and 2.9 for 0.9, times sqrt(2))."""
     goal = torch.tensor([0.9, 0.9])
     wm = FirstActionQToy(goal, num_q=2)
-    levels = torch.tensor([0.9, 0.0, 0.1, 0.2, 0.3])
+    levels = torch.tensor([0.9, 0.0, 0.1, 0.2, 0.4])
     proposals = levels.view(1, 5, 1, 1).expand(2, 5, 3, 2).clone()  # (B, K_pi, Hf, A)
     cfg = PlannerConfig(horizon=0)
     chosen, value = rank_proposals(wm, torch.zeros(2, 2), proposals, cfg, score="q")
     assert torch.equal(chosen, proposals[:, 0])
     pooled, pooled_value = rank_proposals(wm, torch.zeros(2, 2), proposals, cfg, score="q", pool=2)
     assert torch.equal(pooled, proposals[:, 3]) and torch.equal(pooled_value, value)  # the scores: unmasked
-    typical = consensus_scores(proposals[:, :, :1]).topk(2, dim=1).indices.sort(1).values  # (B, 2)
-    assert typical.tolist() == [[2, 3], [2, 3]]
+    torch.testing.assert_close(consensus_scores(proposals[:1, :, :1])[0],
+                               -(2 ** 0.5) * torch.tensor([2.9, 1.6, 1.3, 1.2, 1.4]), atol=1e-6, rtol=0)
     assert torch.equal(rank_proposals(wm, torch.zeros(2, 2), proposals, cfg, score="q", pool=5)[0], chosen)
+    drawn = {int(rank_proposals(wm, torch.zeros(2, 2), proposals, cfg, top_k=2, generator=torch.Generator(
+        ).manual_seed(s), score="q", pool=2)[0][0, 0, 0].mul(10).round()) for s in range(20)}
+    assert drawn == {1, 2}  # top_k = 2 within a pool of 2: both pool chunks drawn, nothing else
     nan_q = FirstActionQToy(goal, num_q=2)
     nan_q.q = lambda z, a: torch.full((2, *a.shape[:-1]), float("nan"))  # every score NaN
     assert torch.equal(rank_proposals(nan_q, torch.zeros(2, 2), proposals, cfg, score="q", pool=2)[0],
                        proposals[:, 2])  # still a pool chunk: the first of the pool's
+    broken = proposals.clone()
+    broken[:, 2, 0, 0] = float("nan")  # 0.1 has a NaN: out of the pool, which is then 0.2, 0.4 and 0.0
+    low = FirstActionQToy(-goal, num_q=2)  # Q prefers the lowest first action: 0.0, the pool's third
+    chosen = rank_proposals(low, torch.zeros(2, 2), broken, cfg, score="q", pool=3)[0]
+    assert torch.equal(chosen, proposals[:, 1])
+    time_varying = proposals.clone()
+    time_varying[:, 3, 1] = 5.0  # chunk 3's 2nd action (clamped to 1.0) is far off: out of a 2-action pool
+    two = PlannerConfig(horizon=1)  # plan_length 2
+    chosen = rank_proposals(wm, torch.zeros(2, 2), time_varying, two, score="q", pool=2)[0]
+    assert torch.equal(chosen, time_varying[:, 4].clamp(-1.0, 1.0))
     for bad in (6, 1):
         with pytest.raises(ValueError, match=f"pool={bad}, top_k=2, 5 proposals: need top_k <= pool <= 5"):
             rank_proposals(wm, torch.zeros(2, 2), proposals, cfg, top_k=2, generator=G(), score="q", pool=bad)

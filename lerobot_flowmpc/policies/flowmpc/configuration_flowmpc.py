@@ -146,7 +146,7 @@ class FlowMPCConfig(PreTrainedConfig):
     anchor_margin: float | None = None
     # The anchor chunk of trust_radius, trust_scale, anchor_margin and hold_reward (mode flowmpc): "fm" (the
     # FM's first draw, its own chunk) or "rerank" (the chunk rerank mode would execute: rerank_score,
-    # rerank_top_k, for the episode's first rerank_chunks chunks, the FM's draw after them).
+    # rerank_top_k, rerank_pool, for the episode's first rerank_chunks chunks, the FM's draw after them).
     anchor_choice: str = "fm"
     # Hold a success the anchor already has: execute the anchor's action where the model predicts its reward
     # r_hat(x_t, a_t) >= hold_reward (mode flowmpc; null = off).

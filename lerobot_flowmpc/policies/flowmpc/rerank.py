@@ -5,7 +5,8 @@
 ``"j"``, the planner's J over the chunk's first actions (``planner.evaluate_trajectories``); ``"q"``, the Q
 ensemble at the current state and the chunk's first action, no model rollout; ``"preference"``, a
 preference among the FM's chunks fitted on branched rollouts, no world model (``chunk_preference.py``);
-``"consensus"``, the chunks' geometric medoid (the chunk nearest the others), no world model.
+``"consensus"``, the chunks' geometric medoid (the chunk nearest the others), no world model. ``pool``
+(``rerank_pool``) restricts the choice to the chunks most typical by consensus.
 """
 
 from __future__ import annotations
