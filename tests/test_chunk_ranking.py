@@ -121,8 +121,8 @@ def test_branched_rollouts_on_real_maniskill(fm_checkpoint, tmp_path):
     assert [(p["seed"], p["t"], p["spread"], len(p["end"]), len(p["scores"]["1"]), len(p["scores"]["q"]))
             for p in points] == [(3, 4, 0.0, K, K, K)]
     assert [(r["score"], r["t"], r["points"]) for r in rows] == [
-        ("1", 4, 1), ("1", "all", 1), ("consensus", 4, 1), ("consensus", "all", 1), ("q", 4, 1),
-        ("q", "all", 1)]
+        ("1", 4, 1), ("1", "all", 1), ("q", 4, 1), ("q", "all", 1), ("consensus", 4, 1),
+        ("consensus", "all", 1)]
     samples = load_file(out / cr.SAMPLES)  # the tensors a chunk scorer is trained on, one row per point
     assert {k: tuple(v.shape) for k, v in samples.items()} == {
         "x": (1, 42), "proposals": (1, K, cfg.fm_config["horizon"], 4), "end": (1, K), "seed": (1,),
