@@ -95,7 +95,8 @@ def rank_proposals(
     ranked = torch.nan_to_num(value, nan=-torch.inf)  # (B, K_pi)
     rows = torch.arange(b, device=x.device)
     if pool:
-        typical = consensus_scores(chunks[:, :, : plan_length(cfg)])  # (B, K_pi)
+        scored = chunks[:, :, : plan_length(cfg)]  # (B, K_pi, L, A)
+        typical = value if score == "consensus" else consensus_scores(scored)  # (B, K_pi), once
         kept = torch.nan_to_num(typical, nan=-torch.inf).topk(pool, dim=1).indices  # (B, pool)
         in_pool = torch.zeros_like(ranked, dtype=torch.bool).scatter_(1, kept, True)  # (B, K_pi)
         floor = torch.finfo(ranked.dtype).min  # a pool chunk scored NaN still ranks above every other chunk
