@@ -88,6 +88,20 @@ ensure_ffmpeg
 if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$(hash_inputs)" ] && "$VENV/bin/python" -c 'import lerobot_flowmpc' 2>/dev/null; then
   say "up to date ($VENV)"; exit 0
 fi
+ensure_disk() {
+  # A first install writes about 7 GiB (torch with its CUDA libraries); refuse before writing anything.
+  [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c 'import torch' 2>/dev/null && return
+  local need_gib=${SETUP_MIN_FREE_GIB:-8} dir free_kib
+  dir=$(dirname "$(realpath -m "$VENV")")
+  while [ ! -d "$dir" ]; do dir=$(dirname "$dir"); done
+  free_kib=$(df -Pk "$dir" | awk 'NR == 2 {print $4}')
+  if [ "$free_kib" -lt $((need_gib * 1024 * 1024)) ]; then
+    echo "setup: only $((free_kib / 1024 / 1024)) GiB free under $dir, the venv needs about $need_gib GiB; free disk space or set VENV=/a/larger/disk/venv" >&2
+    return 1
+  fi
+}
+
+ensure_disk
 PY=$(find_python)
 if [ ! -x "$VENV/bin/python" ]; then
   say "creating $VENV with $("$PY" --version)"

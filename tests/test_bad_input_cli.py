@@ -4,7 +4,9 @@ NaN/inf training data or losses (see docs/failure_cases.md for the whole table).
 
 from __future__ import annotations
 
+import os
 import shutil
+import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +31,7 @@ from lerobot_flowmpc.policies.checks import (
 )
 
 ARTIFACTS = Path(__file__).parent / "artifacts"
+REPO = Path(__file__).parent.parent
 
 
 # ------------------------------------------------------------------ messages draccus would swallow
@@ -351,3 +354,16 @@ def test_planning_on_an_observation_without_the_camera_names_what_is_missing():
         "flowmpc: the observation lacks ['observation.images.base_camera'] that the policy reads (it "
         "has ['observation.state']): evaluate on an env that gives them"
     )
+
+
+def test_setup_on_a_disk_without_room_for_the_venv_stops_before_writing(tmp_path):
+    venv = tmp_path / "new" / ".venv"  # a folder that does not exist yet: setup.sh must not create it
+    env = {**os.environ, "VENV": str(venv), "SETUP_MIN_FREE_GIB": "1000000"}
+    proc = subprocess.run(["bash", "setup.sh"], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode != 0
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("setup: only ")
+    assert last.endswith(f" GiB free under {tmp_path}, the venv needs about 1000000 GiB; "
+                         "free disk space or set VENV=/a/larger/disk/venv")
+    assert not (tmp_path / "new").exists()
