@@ -79,15 +79,6 @@ ensure_ffmpeg() {
   apt_install ffmpeg
 }
 
-# ---------------------------------------------------------------- main
-hash_inputs() { cat pyproject.toml setup.sh | sha256sum | cut -d' ' -f1; }
-
-ensure_vulkan
-ensure_ffmpeg
-
-if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$(hash_inputs)" ] && "$VENV/bin/python" -c 'import lerobot_flowmpc' 2>/dev/null; then
-  say "up to date ($VENV)"; exit 0
-fi
 ensure_disk() {
   # A first install writes about 7 GiB (torch with its CUDA libraries); refuse before writing anything.
   [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c 'import torch' 2>/dev/null && return
@@ -101,6 +92,15 @@ ensure_disk() {
   fi
 }
 
+# ---------------------------------------------------------------- main
+hash_inputs() { cat pyproject.toml setup.sh | sha256sum | cut -d' ' -f1; }
+
+ensure_vulkan
+ensure_ffmpeg
+
+if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$(hash_inputs)" ] && "$VENV/bin/python" -c 'import lerobot_flowmpc' 2>/dev/null; then
+  say "up to date ($VENV)"; exit 0
+fi
 ensure_disk
 PY=$(find_python)
 if [ ! -x "$VENV/bin/python" ]; then
