@@ -4,7 +4,9 @@ The demo pipeline (``lerobot_flowmpc.demo``) with a longer online phase (8000 en
 collects with the paper's planner (``--policy.mode=flowmpc`` plus ``PLANNER_FLAGS``) and a success curve
 against online env steps (20 episodes on seeds 300000+ every 1000 steps, FM's level as a line), then
 evaluated on 400 held-out seeds (100000+; ``--eval_seed`` moves them, to measure again on new ones):
-FM, FlowMPC, FlowMPC in ``rerank`` mode, and the ablations (first ``ablation_episodes`` of the same seeds):
+FM, FlowMPC, FlowMPC in ``rerank`` mode (``--rerank_rule``: with the camera, Q_min(x, a_0) among the 4 most
+typical of the FM's 24 chunks, beside the medoid alone as its attribution row; with the state, the best of
+the 24 by J), and the ablations (first ``ablation_episodes`` of the same seeds):
 no FM proposals (``mppi``), no online data (the offline checkpoint), no constraint (trust region and gate
 off). ``results.md`` has the paired sign tests against FM; ``curve.png`` the online curve. ``--control=true``
 adds, on the same seeds, the FM through the planner (``--policy.trust_radius=0``: the FM's own chunks, the

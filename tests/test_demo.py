@@ -11,12 +11,20 @@ import pytest
 
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.demo import BENCH, FULL, TOY, DemoConfig, run_demo
-from lerobot_flowmpc.demo.config import BENCH_RGB, ToySize
-from lerobot_flowmpc.demo.pipeline import CONTROL_LABEL, fm_camera_args, fm_policy_args
+from lerobot_flowmpc.demo.config import BENCH_RGB, ToySize, default_rerank_rule
+from lerobot_flowmpc.demo.pipeline import (
+    CONTROL_LABEL,
+    MEDOID_LABEL,
+    RERANK_LABELS,
+    eval_variants,
+    fm_camera_args,
+    fm_policy_args,
+)
 from lerobot_flowmpc.demo.processes import merge_parts, seed_ranges
 from lerobot_flowmpc.eval.metrics import EpisodeResult, wilson_interval
-from lerobot_flowmpc.eval.rollouts import Variant, variant_result
+from lerobot_flowmpc.eval.rollouts import Variant, load_policy_config, variant_result
 from lerobot_flowmpc.policies.flow_matching.configuration_flow_matching import FlowMatchingConfig
+from lerobot_flowmpc.policies.flowmpc.configuration_flowmpc import FlowMPCConfig
 
 
 def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
@@ -50,6 +58,11 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
          "0: no EMA); fix --size.fm_ema_decay"),
         (["--size.fm_pool=avg"], "error: FullSize: size.fm_pool='avg': choose one of ('spatial_softmax', "
          "'flatten'); fix --size.fm_pool"),
+        (["--rerank_rule=q"], "error: DemoConfig: rerank_rule='q': choose one of ('j', 'pool_q'); fix "
+         "--rerank_rule"),
+        (["--rerank_rule=pool_q", "--rerank=false"], "error: DemoConfig: rerank_rule='pool_q' sets the "
+         "rerank row, which runs only with --flowmpc_mode=flowmpc --rerank=true: add those or drop "
+         "--rerank_rule"),
         (["--eval_seed=200"], "error: DemoConfig: eval_seed=200: the evaluation seeds 200-299 must lie in "
          "100000-299999, apart from the demonstrations' and the online phase's (10000+, 300000+); fix "
          "--eval_seed"),
@@ -65,6 +78,33 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
     with pytest.raises(SystemExit, match="exists and is not empty: pass a new --output_dir"):
         run_demo(tmp_path / "used", TOY, quiet=True)
     assert [f.name for f in (tmp_path / "used").iterdir()] == ["results.md"]  # nothing written, nothing lost
+
+
+def test_evaluation_rows_per_rerank_rule_and_their_policy_configs(tmp_path):
+    """The rerank row per rule, the medoid beside pool_q, and the overrides loaded onto a stored config."""
+    assert parse_cli(DemoConfig, []).rerank_rule is None  # resolved by obs_mode in run_demo
+    assert (default_rerank_rule("rgb"), default_rerank_rule("state")) == ("pool_q", "j")
+    ckpt = tmp_path / "online"
+    FlowMPCConfig(device="cpu").save_pretrained(ckpt)  # mode=flowmpc, rerank_score=j as trained
+
+    def rows(**kw):
+        variants, ablations = eval_variants(tmp_path / "fm", ckpt, tmp_path / "offline", **kw)
+        return [(v.label, v.overrides) for v in variants], [v.label for v in ablations]
+
+    fm_flowmpc = [("FM", []), ("FlowMPC", [])]
+    assert rows(rerank_rule=None) == (fm_flowmpc, [])
+    assert rows(rerank_rule="j") == (fm_flowmpc + [("FlowMPC rerank", ["--mode=rerank"])], [])
+    pool_q, abl = rows(rerank_rule="pool_q", control=True, ablations=True)
+    assert [label for label, _ in pool_q] == ["FM", "FlowMPC", RERANK_LABELS["pool_q"], MEDOID_LABEL,
+                                              CONTROL_LABEL]
+    assert abl == ["mppi (no FM proposals)", "no online data", "no constraint"]
+    assert rows(flowmpc_mode="rerank", rerank_rule="pool_q", control=True) == (fm_flowmpc, [])
+    loaded = {label: load_policy_config(Variant(label, str(ckpt), overrides)) for label, overrides in pool_q}
+    fields = ("mode", "rerank_score", "rerank_pool", "rerank_horizon")
+    got = {label: tuple(getattr(cfg, f) for f in fields) for label, cfg in loaded.items()}
+    assert got[RERANK_LABELS["pool_q"]] == ("rerank", "q", 4, 0)  # the 25th-28th runs' pool-Q checkpoint
+    assert got[MEDOID_LABEL] == ("rerank", "consensus", 0, 0)  # their medoid-alone checkpoint
+    assert got["FlowMPC"] == ("flowmpc", "j", 0, 1)  # the stored planner, untouched
 
 
 def test_fm_camera_flags_parse_to_the_preset_encoder():
@@ -96,7 +136,8 @@ def test_fm_policy_flags_parse_to_the_preset_fm():
 @pytest.mark.slow
 def test_demo_toy_pipeline(tmp_path, capsys):
     out = tmp_path / "demo"
-    result = run_demo(out, TOY, quiet=True, ablations=True, control=True, eval_jobs=1)  # in-process eval
+    result = run_demo(out, TOY, quiet=True, ablations=True, control=True, eval_jobs=1,  # in-process eval
+                      rerank_rule="pool_q")  # the camera benchmark's rows on the state toy
     printed = capsys.readouterr().out
     for stage in range(1, 6):
         assert f"=== [{stage}/5]" in printed  # progress through every stage
@@ -105,8 +146,10 @@ def test_demo_toy_pipeline(tmp_path, capsys):
     for ckpt in ("fm", "flowmpc_offline", "flowmpc_online"):
         assert (out / ckpt / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
     res = json.loads((out / "results.json").read_text())["results"]
-    assert list(res) == ["FM", "FlowMPC", "FlowMPC rerank", CONTROL_LABEL, "mppi (no FM proposals)",
-                         "no online data", "no constraint"]
+    assert list(res) == ["FM", "FlowMPC", RERANK_LABELS["pool_q"], MEDOID_LABEL, CONTROL_LABEL,
+                         "mppi (no FM proposals)", "no online data", "no constraint"]
+    assert res[MEDOID_LABEL]["overrides"] == ["--mode=rerank", "--rerank_score=consensus",
+                                              "--rerank_horizon=0"]
     assert res[CONTROL_LABEL]["overrides"] == ["--trust_radius=0.0"]  # the FM's chunks through the planner
     assert res["no constraint"]["overrides"] == ["--trust_radius=null", "--trust_scale=null",
                                                  "--anchor_margin=null"]
@@ -131,6 +174,7 @@ def test_demo_toy_pipeline(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     stages = {"collect", "fm_train", "flowmpc_offline_train", "flowmpc_online", "eval"}
     assert set(summary["stage_seconds"]) == stages == set(summary["stage_cpu_seconds"])
+    assert summary["rerank_rule"] == "pool_q"
     assert result["results"]["FM"]["n_episodes"] == TOY.eval_episodes
 
 
@@ -158,6 +202,7 @@ def test_demo_toy_pipeline_with_a_sac_expert_and_the_latent_world_model(tmp_path
     summary = json.loads((out / "summary.json").read_text())
     assert (summary["expert"], summary["expert_path"]) == ("sac", str(out / "sac"))
     assert (summary["reward_mode"], summary["eval_seed"]) == ("normalized_dense", 150_000)
+    assert summary["rerank_rule"] == "j"  # the default with the flat state
     online_cfg = json.loads((out / "flowmpc_online" / "checkpoints" / "last" / "pretrained_model" /
                              "config.json").read_text())
     assert (online_cfg["world_model"], online_cfg["horizon"]) == ("latent", 2)  # the paper's YCB variant

@@ -25,6 +25,7 @@ def run_config(cfg: DemoConfig) -> dict:
     output_dir = cfg.output_dir or Path("outputs/demo") / time.strftime("%Y-%m-%d_%H-%M-%S")
     return run_demo(output_dir, cfg.size, obs_mode=cfg.obs_mode, seed=cfg.seed, quiet=cfg.quiet,
                     flowmpc_mode=cfg.flowmpc_mode, ablations=cfg.ablations, rerank=cfg.rerank,
+                    rerank_rule=cfg.rerank_rule,
                     control=cfg.control, expert=cfg.expert, expert_path=cfg.expert_path,
                     world_model=cfg.world_model, horizon=cfg.horizon, task=cfg.task, eval_jobs=cfg.eval_jobs,
                     reward_mode=cfg.reward_mode, eval_seed=cfg.eval_seed)

@@ -9,7 +9,8 @@ Stages (each prints its progress; heavy ones run LeRobot's own CLIs as subproces
 3. FlowMPC world model, offline: ``lerobot-train --policy.type=flowmpc --policy.fm_policy_path=<FM>``;
 4. short online phase: ``flowmpc-train-online`` (replay preloaded with the demonstrations; collection
    in 10 parallel envs with the paper's planner and its exploration noise, interleaved with updates);
-5. evaluation of FM alone and FlowMPC on the same env seeds (``flowmpc-eval``): anytime and end success
+5. evaluation of FM alone and FlowMPC on the same env seeds (``flowmpc-eval``; also the online checkpoint
+   in ``rerank`` mode by ``--rerank_rule``, see ``eval_variants``): anytime and end success
    with 95% Wilson intervals -> ``results.md``, ``results.json``, ``comparison.png`` in the output folder.
 
 The default size targets about 20 minutes on a 2-core CPU with ``obs_mode=state`` (observation.state is
@@ -33,7 +34,13 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from lerobot_flowmpc.demo.config import EVAL_SEED, ONLINE_EVAL_SEED, ONLINE_SEED, DemoSize
+from lerobot_flowmpc.demo.config import (
+    EVAL_SEED,
+    ONLINE_EVAL_SEED,
+    ONLINE_SEED,
+    DemoSize,
+    default_rerank_rule,
+)
 from lerobot_flowmpc.demo.processes import evaluate_in_processes, run_stage
 from lerobot_flowmpc.paths import check_new_output_dir
 
@@ -57,6 +64,16 @@ SAC_RECIPE = (
 )
 # The planner's control row (``control``): the FM's chunks executed through the planner, trust_radius = 0.
 CONTROL_LABEL = "FM through the planner (trust_radius=0)"
+# The rerank row's overrides per rerank rule (config.RERANK_RULES): j ranks all 24 FM chunks by J over one
+# action; pool_q ranks the 4 most typical of them by Q_min(x, a_0) (chosen on validation seeds,
+# docs/results.md, twenty-fifth run); its attribution row is the medoid alone, which reads no world model.
+RERANK_RULE_FLAGS = {
+    "j": ("--mode=rerank",),
+    "pool_q": ("--mode=rerank", "--rerank_score=q", "--rerank_pool=4", "--rerank_horizon=0"),
+}
+RERANK_LABELS = {"j": "FlowMPC rerank", "pool_q": "FlowMPC rerank (Q among the medoid's 4)"}
+MEDOID_FLAGS = ("--mode=rerank", "--rerank_score=consensus", "--rerank_horizon=0")
+MEDOID_LABEL = "medoid of the FM's chunks (no world model)"
 
 
 def cpu_seconds() -> float:
@@ -138,6 +155,33 @@ def write_results(output_dir: Path, results: dict[str, dict], env_cfg, n_episode
         shutil.copy2(output_dir / "eval" / name, output_dir / name)
 
 
+def eval_variants(fm: Path, online: Path, offline: Path, flowmpc_mode: str = "flowmpc",
+                  rerank_rule: str | None = "j", control: bool = False, ablations: bool = False) -> tuple:
+    """The evaluation stage's policies: (rows on every seed, ablation rows on the first seeds).
+
+    FM and FlowMPC always; with ``flowmpc_mode="flowmpc"`` the same online checkpoint also as the rerank row
+    by ``rerank_rule`` (None: none; ``pool_q`` adds the medoid alone after it), then the control row."""
+    from lerobot_flowmpc.eval.evaluate import Variant
+
+    online, offline = str(online), str(offline)
+    variants = [Variant("FM", str(fm)), Variant("FlowMPC", online)]
+    if flowmpc_mode == "flowmpc" and rerank_rule is not None:  # the paper's planner and a reranker, one ckpt
+        variants.append(Variant(RERANK_LABELS[rerank_rule], online, list(RERANK_RULE_FLAGS[rerank_rule])))
+        if rerank_rule == "pool_q":  # its pool without the world model's choice within it
+            variants.append(Variant(MEDOID_LABEL, online, list(MEDOID_FLAGS)))
+    if flowmpc_mode == "flowmpc" and control:
+        variants.append(Variant(CONTROL_LABEL, online, ["--trust_radius=0.0"]))
+    ablation_variants = []
+    if ablations:
+        unconstrained = ["--trust_radius=null", "--trust_scale=null", "--anchor_margin=null"]
+        ablation_variants = [
+            Variant("mppi (no FM proposals)", online, ["--mode=mppi", *unconstrained]),
+            Variant("no online data", offline),
+            Variant("no constraint", online, unconstrained),
+        ]
+    return variants, ablation_variants
+
+
 def run_demo(
     output_dir: Path,
     size: DemoSize,
@@ -147,6 +191,7 @@ def run_demo(
     flowmpc_mode: str = "flowmpc",
     ablations: bool = False,
     rerank: bool = True,
+    rerank_rule: str | None = None,
     control: bool = False,
     expert: str = "scripted",
     expert_path: Path | None = None,
@@ -159,7 +204,8 @@ def run_demo(
 ) -> dict:
     """Run all stages into ``output_dir`` (must be new); returns the evaluation results.
 
-    With ``flowmpc_mode="flowmpc"`` and ``rerank`` the online checkpoint is also evaluated in ``rerank`` mode;
+    With ``flowmpc_mode="flowmpc"`` and ``rerank`` the online checkpoint is also evaluated in ``rerank`` mode
+    by ``rerank_rule`` (None: ``default_rerank_rule(obs_mode)``; ``pool_q`` adds the medoid alone);
     with ``control``, also with ``trust_radius=0``: every candidate clamped onto the FM's own chunk, so it
     executes the FM's chunks while drawing the planner's random numbers (the FM through the planner), and
     the planner's own effect is its paired difference to that row, without the FM's sampling noise.
@@ -180,6 +226,10 @@ def run_demo(
     from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
     from lerobot_flowmpc.eval import evaluate
 
+    if not (rerank and flowmpc_mode == "flowmpc"):
+        rerank_rule = None  # no rerank row
+    elif rerank_rule is None:
+        rerank_rule = default_rerank_rule(obs_mode)
     quiet_writer_logs()  # one progress bar for the collection, not one per saved episode
     output_dir = check_new_output_dir(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
@@ -265,21 +315,9 @@ def run_demo(
     _banner(i + 4, n, f"evaluation: FM vs FlowMPC on the same {size.eval_episodes} seeds", t0)
     t = time.perf_counter()
     eval_dir = output_dir / "eval"
-    variants = [evaluate.Variant("FM", str(fm_dir / CKPT)),
-                evaluate.Variant("FlowMPC", str(online_dir / CKPT))]
-    if flowmpc_mode == "flowmpc" and rerank:  # the paper's planner and the chunk reranker, one checkpoint
-        variants.append(evaluate.Variant("FlowMPC rerank", str(online_dir / CKPT), ["--mode=rerank"]))
-    if flowmpc_mode == "flowmpc" and control:
-        variants.append(evaluate.Variant(CONTROL_LABEL, str(online_dir / CKPT), ["--trust_radius=0.0"]))
-    ablation_variants = []
-    if ablations:
-        online, offline = str(online_dir / CKPT), str(wm_dir / CKPT)
-        unconstrained = ["--trust_radius=null", "--trust_scale=null", "--anchor_margin=null"]
-        ablation_variants = [
-            evaluate.Variant("mppi (no FM proposals)", online, ["--mode=mppi", *unconstrained]),
-            evaluate.Variant("no online data", offline),
-            evaluate.Variant("no constraint", online, unconstrained),
-        ]
+    variants, ablation_variants = eval_variants(
+        fm_dir / CKPT, online_dir / CKPT, wm_dir / CKPT, flowmpc_mode=flowmpc_mode,
+        rerank_rule=rerank_rule, control=control, ablations=ablations)
     env_cfg = evaluate.parse_env_config(envs)
     n_abl = min(size.ablation_episodes, size.eval_episodes)
     workers = eval_jobs or os.cpu_count() or 1
@@ -302,6 +340,7 @@ def run_demo(
     total = time.perf_counter() - t0
     summary = {"size": asdict(size), "task": task, "obs_mode": obs_mode, "seed": seed,
                "flowmpc_mode": flowmpc_mode, "reward_mode": reward_mode,
+               "rerank_rule": rerank_rule,
                "world_model": world_model, "horizon": horizon, "eval_jobs": eval_jobs, "eval_seed": eval_seed,
                "expert": expert, "expert_path": None if expert_path is None else str(expert_path),
                "stage_seconds": stage_s,
