@@ -11,7 +11,7 @@ import pytest
 
 from lerobot_flowmpc.cli_config import parse_cli
 from lerobot_flowmpc.demo import BENCH, FULL, TOY, DemoConfig, run_demo
-from lerobot_flowmpc.demo.config import BENCH_RGB, ToySize, default_rerank_rule
+from lerobot_flowmpc.demo.config import BENCH_RGB, ToySize, rerank_row_rule
 from lerobot_flowmpc.demo.pipeline import (
     CONTROL_LABEL,
     MEDOID_LABEL,
@@ -63,6 +63,10 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
         (["--rerank_rule=pool_q", "--rerank=false"], "error: DemoConfig: rerank_rule='pool_q' sets the "
          "rerank row, which runs only with --flowmpc_mode=flowmpc --rerank=true: add those or drop "
          "--rerank_rule"),
+        (["--flowmpc_mode=mpc", "--rerank_rule=j"], "error: DemoConfig: flowmpc_mode='mpc': choose one of "
+         "('flowmpc', 'rerank'); fix --flowmpc_mode"),
+        (["--obs_mode=rgb", "--size.num_fm_samples=2"], "error: DemoConfig: size.num_fm_samples=2: the "
+         "pool_q rerank row chooses among 4 FM chunks; raise --size.num_fm_samples or pass --rerank_rule=j"),
         (["--eval_seed=200"], "error: DemoConfig: eval_seed=200: the evaluation seeds 200-299 must lie in "
          "100000-299999, apart from the demonstrations' and the online phase's (10000+, 300000+); fix "
          "--eval_seed"),
@@ -83,7 +87,10 @@ def test_demo_options_presets_and_one_line_errors(tmp_path, capsys):
 def test_evaluation_rows_per_rerank_rule_and_their_policy_configs(tmp_path):
     """The rerank row per rule, the medoid beside pool_q, and the overrides loaded onto a stored config."""
     assert parse_cli(DemoConfig, []).rerank_rule is None  # resolved by obs_mode in run_demo
-    assert (default_rerank_rule("rgb"), default_rerank_rule("state")) == ("pool_q", "j")
+    assert [rerank_row_rule(None, obs, "flowmpc", True) for obs in ("rgb", "state")] == ["pool_q", "j"]
+    assert rerank_row_rule("j", "rgb", "flowmpc", True) == "j"  # given, it is kept
+    assert rerank_row_rule("pool_q", "rgb", "rerank", True) is None  # FlowMPC itself reranks: no row
+    assert rerank_row_rule(None, "rgb", "flowmpc", False) is None  # --rerank=false
     ckpt = tmp_path / "online"
     FlowMPCConfig(device="cpu").save_pretrained(ckpt)  # mode=flowmpc, rerank_score=j as trained
 
@@ -92,13 +99,13 @@ def test_evaluation_rows_per_rerank_rule_and_their_policy_configs(tmp_path):
         return [(v.label, v.overrides) for v in variants], [v.label for v in ablations]
 
     fm_flowmpc = [("FM", []), ("FlowMPC", [])]
-    assert rows(rerank_rule=None) == (fm_flowmpc, [])
-    assert rows(rerank_rule="j") == (fm_flowmpc + [("FlowMPC rerank", ["--mode=rerank"])], [])
-    pool_q, abl = rows(rerank_rule="pool_q", control=True, ablations=True)
+    assert rows(rerank_row=None) == (fm_flowmpc, [])
+    assert rows(rerank_row="j") == (fm_flowmpc + [("FlowMPC rerank", ["--mode=rerank"])], [])
+    pool_q, abl = rows(rerank_row="pool_q", control=True, ablations=True)
     assert [label for label, _ in pool_q] == ["FM", "FlowMPC", RERANK_LABELS["pool_q"], MEDOID_LABEL,
                                               CONTROL_LABEL]
     assert abl == ["mppi (no FM proposals)", "no online data", "no constraint"]
-    assert rows(flowmpc_mode="rerank", rerank_rule="pool_q", control=True) == (fm_flowmpc, [])
+    assert rows(flowmpc_mode="rerank", rerank_row=None, control=True) == (fm_flowmpc, [])  # FlowMPC reranks
     loaded = {label: load_policy_config(Variant(label, str(ckpt), overrides)) for label, overrides in pool_q}
     fields = ("mode", "rerank_score", "rerank_pool", "rerank_horizon")
     got = {label: tuple(getattr(cfg, f) for f in fields) for label, cfg in loaded.items()}
@@ -136,8 +143,7 @@ def test_fm_policy_flags_parse_to_the_preset_fm():
 @pytest.mark.slow
 def test_demo_toy_pipeline(tmp_path, capsys):
     out = tmp_path / "demo"
-    result = run_demo(out, TOY, quiet=True, ablations=True, control=True, eval_jobs=1,  # in-process eval
-                      rerank_rule="pool_q")  # the camera benchmark's rows on the state toy
+    result = run_demo(out, TOY, quiet=True, ablations=True, control=True, eval_jobs=1)  # in-process eval
     printed = capsys.readouterr().out
     for stage in range(1, 6):
         assert f"=== [{stage}/5]" in printed  # progress through every stage
@@ -146,10 +152,8 @@ def test_demo_toy_pipeline(tmp_path, capsys):
     for ckpt in ("fm", "flowmpc_offline", "flowmpc_online"):
         assert (out / ckpt / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
     res = json.loads((out / "results.json").read_text())["results"]
-    assert list(res) == ["FM", "FlowMPC", RERANK_LABELS["pool_q"], MEDOID_LABEL, CONTROL_LABEL,
-                         "mppi (no FM proposals)", "no online data", "no constraint"]
-    assert res[MEDOID_LABEL]["overrides"] == ["--mode=rerank", "--rerank_score=consensus",
-                                              "--rerank_horizon=0"]
+    assert list(res) == ["FM", "FlowMPC", "FlowMPC rerank", CONTROL_LABEL, "mppi (no FM proposals)",
+                         "no online data", "no constraint"]
     assert res[CONTROL_LABEL]["overrides"] == ["--trust_radius=0.0"]  # the FM's chunks through the planner
     assert res["no constraint"]["overrides"] == ["--trust_radius=null", "--trust_scale=null",
                                                  "--anchor_margin=null"]
@@ -174,7 +178,7 @@ def test_demo_toy_pipeline(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     stages = {"collect", "fm_train", "flowmpc_offline_train", "flowmpc_online", "eval"}
     assert set(summary["stage_seconds"]) == stages == set(summary["stage_cpu_seconds"])
-    assert summary["rerank_rule"] == "pool_q"
+    assert summary["rerank_rule"] == "j"  # the default with the flat state
     assert result["results"]["FM"]["n_episodes"] == TOY.eval_episodes
 
 
@@ -184,7 +188,8 @@ def test_demo_toy_pipeline_with_a_sac_expert_and_the_latent_world_model(tmp_path
     size = dataclasses.replace(TOY, eval_batch=1)  # two seed ranges of one episode per policy
     # eval_jobs=2: flowmpc-eval processes (the toy pipeline above evaluates in-process)
     result = run_demo(out, size, quiet=True, expert="sac", world_model="latent", horizon=2, eval_jobs=2,
-                      reward_mode="normalized_dense", eval_seed=150_000)  # ManiSkill's shaped reward
+                      reward_mode="normalized_dense", eval_seed=150_000,  # ManiSkill's shaped reward
+                      rerank_rule="pool_q")  # the camera benchmark's rerank rows on the state toy
     printed = capsys.readouterr().out
     for stage in range(1, 7):
         assert f"=== [{stage}/6]" in printed  # the SAC expert is trained first
@@ -202,19 +207,23 @@ def test_demo_toy_pipeline_with_a_sac_expert_and_the_latent_world_model(tmp_path
     summary = json.loads((out / "summary.json").read_text())
     assert (summary["expert"], summary["expert_path"]) == ("sac", str(out / "sac"))
     assert (summary["reward_mode"], summary["eval_seed"]) == ("normalized_dense", 150_000)
-    assert summary["rerank_rule"] == "j"  # the default with the flat state
+    assert summary["rerank_rule"] == "pool_q"
     online_cfg = json.loads((out / "flowmpc_online" / "checkpoints" / "last" / "pretrained_model" /
                              "config.json").read_text())
     assert (online_cfg["world_model"], online_cfg["horizon"]) == ("latent", 2)  # the paper's YCB variant
     assert set(summary["stage_seconds"]) == {"sac_train", "collect", "fm_train", "flowmpc_offline_train",
                                              "flowmpc_online", "eval"}
-    assert list(result["results"]) == ["FM", "FlowMPC", "FlowMPC rerank"]
-    # one flowmpc-eval per seed range and set of overrides: FM and FlowMPC share theirs, rerank has its own
+    pool_q = RERANK_LABELS["pool_q"]
+    assert list(result["results"]) == ["FM", "FlowMPC", pool_q, MEDOID_LABEL]
+    assert result["results"][MEDOID_LABEL]["overrides"] == ["--mode=rerank", "--rerank_score=consensus",
+                                                            "--rerank_horizon=0"]
+    # one flowmpc-eval per seed range and set of overrides: FM and FlowMPC share theirs, the others their own
     eval_logs = sorted(p.name for p in (out / "logs").glob("eval_*.log"))
-    assert eval_logs == [f"eval_{k:02d}.log" for k in range(4)]
+    assert eval_logs == [f"eval_{k:02d}.log" for k in range(6)]
     parts = [json.loads((out / "eval_parts" / f"{k:02d}" / "results.json").read_text())["results"]
-             for k in range(4)]
-    assert [sorted(part) for part in parts] == [["FM", "FlowMPC"]] * 2 + [["FlowMPC rerank"]] * 2
+             for k in range(6)]
+    assert [sorted(part) for part in parts] == [["FM", "FlowMPC"]] * 2 + [[pool_q]] * 2 + [[MEDOID_LABEL]] * 2
+    assert f"| vs {MEDOID_LABEL} | paired episodes |" in (out / "results.md").read_text()  # pool_q's pairs
     for label, res in result["results"].items():  # the two ranges merged back in seed order
         assert [e["seed"] for e in res["episodes"]] == [150_000, 150_001] and res["n_episodes"] == 2, label
         part_s = [part[label]["eval_s"] for part in parts if label in part]

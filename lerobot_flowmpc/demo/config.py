@@ -28,15 +28,21 @@ ONLINE_SEED, ONLINE_EVAL_SEED, EVAL_SEED = 10_000, 300_000, 100_000
 FLOWMPC_MODES = ("flowmpc", "rerank")
 # The ManiSkill rewards the world model can learn (its reward head is a BCE on values in [0, 1]).
 DEMO_REWARD_MODES = ("sparse", "normalized_dense")
-# What the "FlowMPC rerank" row ranks the FM's chunks by (pipeline.RERANK_RULE_FLAGS): j (J, the best of all
-# 24) or pool_q (Q_min(x, a_0) among the 4 most typical, beside the medoid alone as its attribution row).
+# What the "FlowMPC rerank" row ranks the FM's chunks by (pipeline.RERANK_RULE_FLAGS): j (the checkpoint's
+# rerank settings: J over all the FM's chunks) or pool_q (Q_min(x, a_0) among the POOL_Q_SIZE most typical,
+# beside the medoid alone as its attribution row).
 RERANK_RULES = ("j", "pool_q")
+# pool_q's pool: the FM's most typical chunks by consensus that Q chooses among.
+POOL_Q_SIZE = 4
 
 
-def default_rerank_rule(obs_mode: str) -> str:
-    """pool_q with the camera, where it was chosen on validation seeds and held on held-out ones
-    (docs/results.md, twenty-fifth to twenty-eighth runs); j with the flat state, where pool_q never ran."""
-    return "pool_q" if obs_mode == "rgb" else "j"
+def rerank_row_rule(rerank_rule: str | None, obs_mode: str, flowmpc_mode: str, rerank: bool) -> str | None:
+    """The rule of the evaluation's rerank row, or None when there is none (``--rerank=false``, or FlowMPC
+    itself in rerank mode). Unset: pool_q with the camera, where it was chosen on validation seeds and held
+    on held-out ones (docs/results.md, twenty-fifth to twenty-eighth runs); j with the flat state."""
+    if not (rerank and flowmpc_mode == "flowmpc"):
+        return None
+    return rerank_rule or ("pool_q" if obs_mode == "rgb" else "j")
 
 
 @dataclass(frozen=True)
@@ -295,8 +301,7 @@ class DemoConfig:
     ablations: bool = False
     # With --flowmpc_mode=flowmpc, also evaluate the online checkpoint in rerank mode.
     rerank: bool = True
-    # The rerank row's rule: j (best of the FM's chunks by J) or pool_q (Q among the medoid's 4, plus a
-    # medoid-alone row); None: pool_q with --obs_mode=rgb, j with state.
+    # Rerank row: j (best FM chunk by J), pool_q (Q among the 4 most typical, + medoid); None: by obs_mode.
     rerank_rule: str | None = None
     # With --flowmpc_mode=flowmpc, also evaluate the FM through the planner (trust_radius=0), same seeds.
     control: bool = False
@@ -309,17 +314,22 @@ class DemoConfig:
 
     @reports_errors
     def __post_init__(self) -> None:
-        if self.rerank_rule not in (None, *RERANK_RULES):
-            raise ValueError(f"rerank_rule={self.rerank_rule!r}: choose one of {RERANK_RULES}; fix "
-                             "--rerank_rule")
-        if self.rerank_rule is not None and not (self.rerank and self.flowmpc_mode == "flowmpc"):
-            raise ValueError(f"rerank_rule={self.rerank_rule!r} sets the rerank row, which runs only with "
-                             "--flowmpc_mode=flowmpc --rerank=true: add those or drop --rerank_rule")
         choices = (("obs_mode", OBS_MODES), ("expert", EXPERTS), ("flowmpc_mode", FLOWMPC_MODES),
                    ("world_model", WORLD_MODELS), ("reward_mode", DEMO_REWARD_MODES))
         for name, allowed in choices:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {allowed}; fix --{name}")
+        if self.rerank_rule not in (None, *RERANK_RULES):
+            raise ValueError(f"rerank_rule={self.rerank_rule!r}: choose one of {RERANK_RULES}; fix "
+                             "--rerank_rule")
+        rule = rerank_row_rule(self.rerank_rule, self.obs_mode, self.flowmpc_mode, self.rerank)
+        if self.rerank_rule is not None and rule is None:
+            raise ValueError(f"rerank_rule={self.rerank_rule!r} sets the rerank row, which runs only with "
+                             "--flowmpc_mode=flowmpc --rerank=true: add those or drop --rerank_rule")
+        if rule == "pool_q" and self.size.num_fm_samples < POOL_Q_SIZE:
+            raise ValueError(f"size.num_fm_samples={self.size.num_fm_samples}: the pool_q rerank row chooses "
+                             f"among {POOL_Q_SIZE} FM chunks; raise --size.num_fm_samples or pass "
+                             "--rerank_rule=j")
         if self.expert_path is not None and self.expert != "sac":
             raise ValueError("--expert_path is only used with --expert=sac: add --expert=sac or drop it")
         if self.horizon < 1:
@@ -339,5 +349,5 @@ class DemoConfig:
                              "the camera latent: add --obs_mode=rgb or drop --size.fm_aux_coef")
 
 
-__all__ = ["BENCH", "BENCH_RGB", "FULL", "RERANK_RULES", "TOY", "BenchSize", "DemoConfig", "DemoSize",
-           "FullSize", "RgbBenchSize", "ToySize", "default_rerank_rule"]
+__all__ = ["BENCH", "BENCH_RGB", "FULL", "POOL_Q_SIZE", "RERANK_RULES", "TOY", "BenchSize", "DemoConfig",
+           "DemoSize", "FullSize", "RgbBenchSize", "ToySize", "rerank_row_rule"]

@@ -38,8 +38,10 @@ from lerobot_flowmpc.demo.config import (
     EVAL_SEED,
     ONLINE_EVAL_SEED,
     ONLINE_SEED,
+    POOL_Q_SIZE,
+    RERANK_RULES,
     DemoSize,
-    default_rerank_rule,
+    rerank_row_rule,
 )
 from lerobot_flowmpc.demo.processes import evaluate_in_processes, run_stage
 from lerobot_flowmpc.paths import check_new_output_dir
@@ -64,14 +66,15 @@ SAC_RECIPE = (
 )
 # The planner's control row (``control``): the FM's chunks executed through the planner, trust_radius = 0.
 CONTROL_LABEL = "FM through the planner (trust_radius=0)"
-# The rerank row's overrides per rerank rule (config.RERANK_RULES): j ranks all 24 FM chunks by J over one
-# action; pool_q ranks the 4 most typical of them by Q_min(x, a_0) (chosen on validation seeds,
-# docs/results.md, twenty-fifth run); its attribution row is the medoid alone, which reads no world model.
+# The rerank row's overrides per rerank rule (config.RERANK_RULES): j keeps the checkpoint's rerank settings
+# (J over one action, all the FM's chunks); pool_q ranks the POOL_Q_SIZE most typical of them by
+# Q_min(x, a_0) (chosen on validation seeds, docs/results.md, twenty-fifth run); its attribution row is the
+# medoid alone, which reads no world model (paired against it in results.md).
 RERANK_RULE_FLAGS = {
     "j": ("--mode=rerank",),
-    "pool_q": ("--mode=rerank", "--rerank_score=q", "--rerank_pool=4", "--rerank_horizon=0"),
+    "pool_q": ("--mode=rerank", "--rerank_score=q", f"--rerank_pool={POOL_Q_SIZE}", "--rerank_horizon=0"),
 }
-RERANK_LABELS = {"j": "FlowMPC rerank", "pool_q": "FlowMPC rerank (Q among the medoid's 4)"}
+RERANK_LABELS = {"j": "FlowMPC rerank", "pool_q": f"FlowMPC rerank (Q among the medoid's {POOL_Q_SIZE})"}
 MEDOID_FLAGS = ("--mode=rerank", "--rerank_score=consensus", "--rerank_horizon=0")
 MEDOID_LABEL = "medoid of the FM's chunks (no world model)"
 
@@ -156,18 +159,19 @@ def write_results(output_dir: Path, results: dict[str, dict], env_cfg, n_episode
 
 
 def eval_variants(fm: Path, online: Path, offline: Path, flowmpc_mode: str = "flowmpc",
-                  rerank_rule: str | None = "j", control: bool = False, ablations: bool = False) -> tuple:
+                  rerank_row: str | None = "j", control: bool = False, ablations: bool = False) -> tuple:
     """The evaluation stage's policies: (rows on every seed, ablation rows on the first seeds).
 
-    FM and FlowMPC always; with ``flowmpc_mode="flowmpc"`` the same online checkpoint also as the rerank row
-    by ``rerank_rule`` (None: none; ``pool_q`` adds the medoid alone after it), then the control row."""
+    FM and FlowMPC always; the same online checkpoint also as the rerank row by the rule ``rerank_row``
+    (``rerank_row_rule``'s answer; None: no row; ``pool_q`` adds the medoid alone after it), then, with
+    ``flowmpc_mode="flowmpc"``, the control row."""
     from lerobot_flowmpc.eval.evaluate import Variant
 
     online, offline = str(online), str(offline)
     variants = [Variant("FM", str(fm)), Variant("FlowMPC", online)]
-    if flowmpc_mode == "flowmpc" and rerank_rule is not None:  # the paper's planner and a reranker, one ckpt
-        variants.append(Variant(RERANK_LABELS[rerank_rule], online, list(RERANK_RULE_FLAGS[rerank_rule])))
-        if rerank_rule == "pool_q":  # its pool without the world model's choice within it
+    if rerank_row is not None:  # the paper's planner and a reranker, one checkpoint
+        variants.append(Variant(RERANK_LABELS[rerank_row], online, list(RERANK_RULE_FLAGS[rerank_row])))
+        if rerank_row == "pool_q":  # its pool without the world model's choice within it
             variants.append(Variant(MEDOID_LABEL, online, list(MEDOID_FLAGS)))
     if flowmpc_mode == "flowmpc" and control:
         variants.append(Variant(CONTROL_LABEL, online, ["--trust_radius=0.0"]))
@@ -205,7 +209,7 @@ def run_demo(
     """Run all stages into ``output_dir`` (must be new); returns the evaluation results.
 
     With ``flowmpc_mode="flowmpc"`` and ``rerank`` the online checkpoint is also evaluated in ``rerank`` mode
-    by ``rerank_rule`` (None: ``default_rerank_rule(obs_mode)``; ``pool_q`` adds the medoid alone);
+    by ``rerank_rule`` (None: ``rerank_row_rule``'s choice by ``obs_mode``; ``pool_q`` adds the medoid alone);
     with ``control``, also with ``trust_radius=0``: every candidate clamped onto the FM's own chunk, so it
     executes the FM's chunks while drawing the planner's random numbers (the FM through the planner), and
     the planner's own effect is its paired difference to that row, without the FM's sampling noise.
@@ -226,10 +230,9 @@ def run_demo(
     from lerobot_flowmpc.envs.configuration_maniskill import ManiSkillEnvConfig
     from lerobot_flowmpc.eval import evaluate
 
-    if not (rerank and flowmpc_mode == "flowmpc"):
-        rerank_rule = None  # no rerank row
-    elif rerank_rule is None:
-        rerank_rule = default_rerank_rule(obs_mode)
+    rerank_rule = rerank_row_rule(rerank_rule, obs_mode, flowmpc_mode, rerank)  # None: no rerank row
+    if rerank_rule not in (None, *RERANK_RULES):
+        raise ValueError(f"rerank_rule={rerank_rule!r}: choose one of {RERANK_RULES}")
     quiet_writer_logs()  # one progress bar for the collection, not one per saved episode
     output_dir = check_new_output_dir(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
@@ -317,7 +320,7 @@ def run_demo(
     eval_dir = output_dir / "eval"
     variants, ablation_variants = eval_variants(
         fm_dir / CKPT, online_dir / CKPT, wm_dir / CKPT, flowmpc_mode=flowmpc_mode,
-        rerank_rule=rerank_rule, control=control, ablations=ablations)
+        rerank_row=rerank_rule, control=control, ablations=ablations)
     env_cfg = evaluate.parse_env_config(envs)
     n_abl = min(size.ablation_episodes, size.eval_episodes)
     workers = eval_jobs or os.cpu_count() or 1
@@ -331,7 +334,8 @@ def run_demo(
         if ablation_variants:
             results.update(evaluate.evaluate_variants(ablation_variants, env_cfg, n_abl, size.eval_batch,
                                                       eval_seed))
-    baselines = ["FM", CONTROL_LABEL] if CONTROL_LABEL in results else None  # the control's own pairs
+    # The control's and the medoid's own pairs beside the FM's (the planner's and pool_q's attribution).
+    baselines = ["FM", *(b for b in (CONTROL_LABEL, MEDOID_LABEL) if b in results)]
     write_results(output_dir, results, env_cfg, size.eval_episodes, eval_seed, baselines)
     out = {"results": results, "output_dir": str(eval_dir)}
     stage_done("eval", t)
