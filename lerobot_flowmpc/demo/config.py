@@ -40,6 +40,8 @@ def rerank_row_rule(rerank_rule: str | None, obs_mode: str, flowmpc_mode: str, r
     """The rule of the evaluation's rerank row, or None when there is none (``--rerank=false``, or FlowMPC
     itself in rerank mode). Unset: pool_q with the camera, where it was chosen on validation seeds and held
     on held-out ones (docs/results.md, twenty-fifth to twenty-eighth runs); j with the flat state."""
+    if rerank_rule not in (None, *RERANK_RULES):
+        raise ValueError(f"rerank_rule={rerank_rule!r}: choose one of {RERANK_RULES}; fix --rerank_rule")
     if not (rerank and flowmpc_mode == "flowmpc"):
         return None
     return rerank_rule or ("pool_q" if obs_mode == "rgb" else "j")
@@ -319,9 +321,6 @@ class DemoConfig:
         for name, allowed in choices:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {allowed}; fix --{name}")
-        if self.rerank_rule not in (None, *RERANK_RULES):
-            raise ValueError(f"rerank_rule={self.rerank_rule!r}: choose one of {RERANK_RULES}; fix "
-                             "--rerank_rule")
         rule = rerank_row_rule(self.rerank_rule, self.obs_mode, self.flowmpc_mode, self.rerank)
         if self.rerank_rule is not None and rule is None:
             raise ValueError(f"rerank_rule={self.rerank_rule!r} sets the rerank row, which runs only with "

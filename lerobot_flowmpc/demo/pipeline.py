@@ -39,7 +39,6 @@ from lerobot_flowmpc.demo.config import (
     ONLINE_EVAL_SEED,
     ONLINE_SEED,
     POOL_Q_SIZE,
-    RERANK_RULES,
     DemoSize,
     rerank_row_rule,
 )
@@ -231,8 +230,6 @@ def run_demo(
     from lerobot_flowmpc.eval import evaluate
 
     rerank_rule = rerank_row_rule(rerank_rule, obs_mode, flowmpc_mode, rerank)  # None: no rerank row
-    if rerank_rule not in (None, *RERANK_RULES):
-        raise ValueError(f"rerank_rule={rerank_rule!r}: choose one of {RERANK_RULES}")
     quiet_writer_logs()  # one progress bar for the collection, not one per saved episode
     output_dir = check_new_output_dir(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
